@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .robot.ur import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from .files import as_array, as_float, atomic_write_text, check_format, field, load_document, read_text
 from .trajectory import DOF, MODES, Limits, Trajectory
 
@@ -157,7 +158,7 @@ def _vec(v) -> str:
 
 
 def trajectory_urscript(traj: Trajectory, blend_radius_m: float = 0.0, program: str = "pbd_program",
-                        servo_lookahead_s: float = 0.1, servo_gain: float = 300.0) -> str:
+                        servo_lookahead_s: float = SERVOJ_LOOKAHEAD_S, servo_gain: float = SERVOJ_GAIN) -> str:
     """A URScript program for the trajectory (see the module docstring).
 
     blend_radius_m : blend radius at intermediate waypoints [m] (waypoint trajectories;

@@ -43,13 +43,18 @@ LINK_NAMES = ("base", "shoulder_link", "upper_arm_link", "forearm_link",
 FLANGE_LINK = "tool0"
 UR_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
 
+# Time to reach full acceleration at the jerk limit [s]: jerk = acceleration / JERK_RAMP_S.
+JERK_RAMP_S = 0.02
+
 ACCEL_NOTE = (
     "UR publishes no joint acceleration or jerk limits. These are conservative values "
     "chosen for replaying demonstrations: accelerations well below the ~14 rad/s^2 "
     "(800 deg/s^2) the controller accepts for movej and below what the joint torques "
     "allow at full payload; larger joints (base/shoulder) get less than the elbow and "
-    "wrists; jerk = 10 x acceleration per second, i.e. full acceleration is reached in "
-    "0.1 s (smooth enough for the controller's 500 Hz / 125 Hz servo loop)."
+    "wrists. Jerk = 50 x acceleration per second: full acceleration is reached in "
+    "20 ms, 10 periods of the e-Series 500 Hz servo loop (2.5 of CB3's 125 Hz). UR's own "
+    "movej / movel use trapezoidal speed profiles, i.e. acceleration steps with no "
+    "jerk limit at all; the limit here keeps every acceleration change a ramp."
 )
 
 
@@ -365,7 +370,7 @@ def yaml_doc(spec: ArmSpec) -> dict:
             "position_max_rad": q_max,
             "velocity_rad_s": qd,
             "acceleration_rad_s2": list(spec.qdd_max),
-            "jerk_rad_s3": [10.0 * a for a in spec.qdd_max],
+            "jerk_rad_s3": [a / JERK_RAMP_S for a in spec.qdd_max],
         },
         "tcp_offset": {"xyz_m": [0.0, 0.0, 0.0], "rotvec_rad": [0.0, 0.0, 0.0]},
         "reach_m": spec.reach_m,

@@ -12,9 +12,10 @@ Stages (each a plain function of plain values; :func:`plan` runs them in order):
    never averaged).
 5. The targets. *waypoints*: :func:`find_waypoints` — dwells (tool held within a
    tolerance for a set time) and flagged samples; a dwell's pose is the median position
-   and the SO(3) mean rotation of its samples. *continuous*: :func:`decimate` —
-   Douglas-Peucker over position and orientation down to the fewest knots within a
-   tolerance.
+   and the SO(3) mean rotation of its samples. *continuous*: :func:`collapse_dwells` —
+   where the operator held the tool still mid-path the robot stops at the dwell's pose
+   and holds; then :func:`decimate` — Douglas-Peucker over position and orientation down
+   to the fewest knots within a tolerance (stops kept as knots).
 6. IK (``robot.ik_path``) and time parameterisation with ruckig, offline: one
    ``ruckig.Ruckig`` calculation per segment between knots, chained state to state.
    Pass-through velocities and accelerations come from a cubic spline q(t) through the
@@ -22,7 +23,9 @@ Stages (each a plain function of plain values; :func:`plan` runs them in order):
    velocity/acceleration and TCP speed limits, :func:`speed_profile`), then stretched
    where the spline itself would exceed a velocity, acceleration or jerk limit
    (:func:`knot_states`); each ruckig segment is at least as long as the spline's, so
-   the path is followed, not cut. Samples are taken on the robot's clock
+   the path is followed, not cut. A joint (PTP) move is ruckig's time-optimal move, or
+   where its TCP would be too fast, the straight joint line timed the same way (slowed
+   only where the TCP is fast). Samples are taken on the robot's clock
    (t_k = k * period). ``intermediate_positions`` is never used: the community ruckig
    would send those to a web service.
 7. Verification: the sampled TCP path (FK of every sample) is compared with the
@@ -542,14 +545,45 @@ def find_waypoints(times: np.ndarray, T_smooth: np.ndarray, T_raw: np.ndarray, f
     return out
 
 
+def collapse_dwells(times: np.ndarray, T_smooth: np.ndarray, T_raw: np.ndarray,
+                    settings: WaypointSettings = WaypointSettings()):
+    """A path's dwells (as :func:`find_waypoints` finds them; not those touching the path's
+    ends) collapsed to one sample each, at the dwell's robust mean pose: where the
+    operator held the tool still, the robot is to stop, not pass by.
+
+    Returns (times (R,), T (R, 4, 4), index (R,) of each sample in the input, stops (S,)
+    the collapsed samples' indices, dwell_s (S,) how long each dwell lasted [s]); the
+    times after a dwell are moved earlier by its duration (the dwell becomes a hold).
+    """
+    n = len(times)
+    dwells = [w for w in find_waypoints(times, T_smooth, T_raw, np.zeros(n, dtype=bool), settings)
+              if w.first > 0 and w.last < n - 1]
+    keep = np.ones(n, dtype=bool)
+    T = T_smooth.copy()
+    t = np.asarray(times, dtype=np.float64).copy()
+    for w in dwells:
+        keep[w.first + 1:w.last + 1] = False
+        T[w.first] = w.T_base_tcp
+        t[w.last + 1:] -= times[w.last] - times[w.first]
+    index = np.flatnonzero(keep)
+    stops = np.searchsorted(index, [w.first for w in dwells]).astype(int)
+    dwell_s = np.array([times[w.last] - times[w.first] for w in dwells])
+    return t[index], T[index], index, stops, dwell_s
+
+
 def decimate(T: np.ndarray, tol_m: float, tol_rad: float, max_step_m: float = math.inf,
-             max_step_rad: float = math.inf) -> np.ndarray:
+             max_step_rad: float = math.inf, keep: Sequence[int] = ()) -> np.ndarray:
     """Douglas-Peucker over position and orientation: the fewest knots (sorted indices into
-    T (N, 4, 4), ends included) such that every sample lies within tol_m of the chord
-    between its neighbouring knots and within tol_rad of the slerp between their
+    T (N, 4, 4), ends and ``keep`` included) such that every sample lies within tol_m of
+    the chord between its neighbouring knots and within tol_rad of the slerp between their
     rotations (at the chord parameter of its projection), and no two consecutive knots
     are more than max_step_m / max_step_rad apart."""
     n = len(T)
+    inner = sorted({int(k) for k in keep if 0 < int(k) < n - 1})
+    if inner:
+        bounds = [0, *inner, n - 1]
+        return np.unique(np.concatenate([a + decimate(T[a:b + 1], tol_m, tol_rad, max_step_m, max_step_rad)
+                                         for a, b in zip(bounds[:-1], bounds[1:])]))
     if n <= 2:
         return np.arange(n)
     P = T[:, :3, 3]
@@ -794,19 +828,39 @@ def knot_states(q: np.ndarray, t: np.ndarray, limits: Limits, P: np.ndarray | No
 
 def time_path(q: np.ndarray, limits: Limits, period_s: float, P: np.ndarray | None = None, *,
               speed_scale: np.ndarray | None = None, min_durations: np.ndarray | None = None,
-              what: str = "path") -> Timed:
+              stops: Sequence[int] = (), holds_s: Sequence[float] = (), what: str = "path") -> Timed:
     """Time knots q (K, 6) that the robot passes through without stopping (at rest at the
-    first and last). Pass-through states from :func:`speed_profile` and
-    :func:`knot_states`; then one ruckig calculation per segment from the state reached
-    to the next knot's state, at least as long as the spline's segment (so the knots'
-    velocities shape the path instead of a shortcut), sampled at period_s.
+    first and last, and at the knots ``stops``). Pass-through states from
+    :func:`speed_profile` and :func:`knot_states`; then one ruckig calculation per segment
+    from the state reached to the next knot's state, at least as long as the spline's
+    segment (so the knots' velocities shape the path instead of a shortcut), sampled at
+    period_s.
 
     P : (K, 3) TCP positions of the knots [m] (for the TCP speed limit), optional.
     min_durations : (K-1,) lower bounds on the segment durations [s] (demonstrated timing).
+    stops, holds_s : (S,) inner knot indices where the robot comes to rest, and how long it
+        stays there [s] (rounded up to whole periods).
     """
     q = np.asarray(q, dtype=np.float64)
     if len(q) < 2:
         raise PlanError(f"{what}: a path needs at least two knots")
+    if len(stops):
+        bounds = [0, *(int(k) for k in stops), len(q) - 1]
+        if any(b <= a for a, b in zip(bounds[:-1], bounds[1:])) or len(holds_s) != len(stops):
+            raise ValueError(f"stops must be increasing inner knot indices with one hold each, got {list(stops)}")
+        parts = []
+        for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+            part = time_path(q[a:b + 1], limits, period_s, None if P is None else P[a:b + 1],
+                             speed_scale=None if speed_scale is None else speed_scale[a:b + 1],
+                             min_durations=None if min_durations is None else min_durations[a:b],
+                             what=what)
+            if i < len(stops):       # rest there: repeat the last sample (at rest)
+                n_hold = int(math.ceil(holds_s[i] / period_s - 1e-9))
+                part = Timed(np.concatenate([part.q, np.repeat(part.q[-1:], n_hold, 0)]),
+                             np.concatenate([part.qd, np.zeros((n_hold, DOF))]),
+                             np.concatenate([part.qdd, np.zeros((n_hold, DOF))]), part.knot, part.knot_t)
+            parts.append(part)
+        return concatenate(parts, period_s)
     if len(q) == 2:
         md = None if min_durations is None else float(min_durations[0])
         return time_ptp(q[0], q[1], limits, period_s, min_duration=md, what=what)
@@ -847,7 +901,8 @@ def time_ptp(q0: np.ndarray, q1: np.ndarray, limits: Limits, period_s: float, *,
 
 
 def concatenate(parts: Sequence[Timed], period_s: float) -> Timed:
-    """Join timed pieces that each start where the previous one ends, at rest."""
+    """Join timed pieces that each start where the previous one ends, at rest (a piece
+    may hold its last knot's state for some samples after it)."""
     Q, QD, QDD = [parts[0].q[:1]], [parts[0].qd[:1]], [parts[0].qdd[:1]]
     knots, knot_t = [0], [0.0]
     offset = 0
@@ -865,13 +920,15 @@ def concatenate(parts: Sequence[Timed], period_s: float) -> Timed:
 
 @dataclass(frozen=True)
 class PathSettings:
-    """Knots of a path followed without stopping (continuous mode, linear segments)."""
+    """Knots of a path (continuous mode, linear segments) and where it stops."""
 
     decimate_m: float = 0.3e-3              # Douglas-Peucker tolerance, position [m]
     decimate_rad: float = math.radians(0.5)  # ... and orientation [rad]
     max_step_m: float = 0.05                # knots at most this far apart [m]
     max_step_rad: float = math.radians(10.0)
     deviation_m: float = 0.4e-3             # planned TCP path within this of the reference [m]
+    stop_at_dwells: bool = True             # continuous mode: rest where the operator held still ...
+    hold_s: float = 0.2                     # ... for this long (keep_timing: as long as demonstrated)
     max_refinements: int = 10
     linear_step_m: float = 1e-3             # reference of a linear segment: a pose every mm ...
     linear_step_rad: float = math.radians(0.5)  # ... or half a degree
@@ -984,9 +1041,12 @@ def _describe_unreachable(report, where: Callable[[int], str]) -> str:
 
 def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np.ndarray, q_start: np.ndarray,
                    limits: Limits, period_s: float, settings: PathSettings, min_speed_time: float | None,
-                   where: Callable[[int], str], what: str) -> _PathLeg:
+                   where: Callable[[int], str], what: str, stops: np.ndarray = np.zeros(0, dtype=int),
+                   holds_s: np.ndarray = np.zeros(0)) -> _PathLeg:
     """Knots on a reference path ref_T (R, 4, 4): IK, time, check the TCP path against the
-    reference and the TCP speed; add knots / slow down where needed; repeat."""
+    reference and the TCP speed; add knots / slow down where needed; repeat. ``stops``
+    (indices into the reference, each one of the knots): the robot rests there for
+    ``holds_s``."""
     ik = robot.ik_path(ref_T[knots], q_start)
     if not ik.report.ok:
         raise PlanError(f"{what}: part of the path cannot be reached, refusing to plan: "
@@ -1000,7 +1060,8 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
         min_dur = None
         if ref_t is not None and min_speed_time is not None:
             min_dur = np.diff(ref_t[knots]) / min_speed_time
-        timed = time_path(q_knots, limits, period_s, ref_P[knots], speed_scale=scale, min_durations=min_dur, what=what)
+        timed = time_path(q_knots, limits, period_s, ref_P[knots], speed_scale=scale, min_durations=min_dur,
+                          stops=np.searchsorted(knots, stops), holds_s=holds_s, what=what)
         T_traj = _fk_many(robot, timed.q)
         P = T_traj[:, :3, 3]
         dev = np.zeros(len(knots) - 1)
@@ -1052,21 +1113,38 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
     return _PathLeg(timed, q_knots, knots, float(dev.max(initial=0.0)), rot_dev, ik.report)
 
 
+PTP_KNOT_STEP_RAD = 0.02   # knot spacing along a joint line timed as a path (largest joint) [rad]
+
+
+def _tcp_too_fast(robot, timed: Timed, limits: Limits, period_s: float) -> np.ndarray:
+    """(M-1,) True where the sampled TCP speed exceeds the limit."""
+    P = _fk_many(robot, timed.q)[:, :3, 3]
+    return np.linalg.norm(np.diff(P, axis=0), axis=1) / period_s > limits.tcp_speed_max * (1 + 1e-4)
+
+
 def _plan_ptp(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None, what: str) -> Timed:
-    """A rest-to-rest joint move, slowed down (all limits by one time scale) until the TCP
-    speed limit holds."""
-    lim = limits
-    for _ in range(8):
-        timed = time_ptp(q0, q1, lim, period_s, min_duration=min_duration, what=what)
-        if not np.isfinite(limits.tcp_speed_max):
-            return timed
-        P = _fk_many(robot, timed.q)[:, :3, 3]
-        peak = float(np.max(np.linalg.norm(np.diff(P, axis=0), axis=1), initial=0.0)) / period_s
-        if peak <= limits.tcp_speed_max * (1 + 1e-4):
-            return timed
-        f = 0.97 * limits.tcp_speed_max / peak * (lim.qd_max[0] / limits.qd_max[0])
-        lim = Limits(limits.q_min, limits.q_max, limits.qd_max * f, limits.qdd_max * f**2,
-                     limits.qddd_max * f**3, limits.tcp_speed_max)
+    """A rest-to-rest joint move q0 -> q1: ruckig's time-optimal move under the joint limits
+    if its TCP keeps the speed limit; otherwise the straight joint-space line (as movej)
+    timed as a path, so that only where the TCP is fast is the move slowed (knot by knot,
+    further where the sampled TCP speed still exceeds the limit)."""
+    timed = time_ptp(q0, q1, limits, period_s, min_duration=min_duration, what=what)
+    if not np.isfinite(limits.tcp_speed_max) or not _tcp_too_fast(robot, timed, limits, period_s).any():
+        return timed
+    n = max(int(math.ceil(float(np.max(np.abs(q1 - q0))) / PTP_KNOT_STEP_RAD)), 4) + 1
+    u = np.linspace(0.0, 1.0, n)
+    q = q0[None, :] + u[:, None] * (q1 - q0)[None, :]
+    P = _fk_many(robot, q)[:, :3, 3]
+    min_durations = None if min_duration is None else np.diff(u) * min_duration
+    scale = np.ones(n)
+    for _ in range(12):
+        timed = time_path(q, limits, period_s, P, speed_scale=scale, min_durations=min_durations, what=what)
+        fast = _tcp_too_fast(robot, timed, limits, period_s)
+        if not fast.any():
+            return Timed(timed.q, timed.qd, timed.qdd, timed.knot[[0, -1]], timed.knot_t[[0, -1]])
+        seg = np.clip(np.searchsorted(timed.knot, np.flatnonzero(fast), side="right") - 1, 0, n - 2)
+        for i in np.unique(seg):
+            scale[i] *= 0.9
+            scale[i + 1] *= 0.9
     raise PlanError(f"{what}: cannot keep the TCP speed limit {limits.tcp_speed_max * 1e3:.0f} mm/s")
 
 
@@ -1142,13 +1220,24 @@ def plan(req: PlanRequest) -> PlanResult:
     if req.mode == "continuous":
         sl = trim_idle(times, T_smooth, req.filter)
         trimmed_s = float((times[sl.start] - times[0]) + (times[-1] - times[sl.stop - 1]))
-        ref_T, ref_t = T_smooth[sl], times[sl]
-        if len(ref_T) < 2 or sl.stop - sl.start < 2:
+        if sl.stop - sl.start < 2:
             raise PlanError("the tool never moves in the demonstration: nothing to plan")
-        knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad)
+        ref_t, ref_T, ref_index = times[sl], T_smooth[sl], np.arange(sl.stop - sl.start)
+        stops, holds = np.zeros(0, dtype=int), np.zeros(0)
+        if req.path.stop_at_dwells:
+            ref_t, ref_T, ref_index, stops, dwell_s = collapse_dwells(ref_t, ref_T, T_raw[sl], req.waypoint)
+            holds = np.full(len(stops), req.path.hold_s)
+            if req.keep_timing:
+                holds = np.maximum(holds, dwell_s / req.speed)
+            if len(stops):
+                notes.append(f"stops at {len(stops)} dwell(s) of the demonstration, holding "
+                             f"{holds.min():.2f}-{holds.max():.2f} s at each")
+        knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad,
+                         keep=stops)
         lap("decimate")
         leg = _plan_path_leg(robot, ref_T, ref_t, knots, q_seed, limits, period, req.path, timing_speed,
-                             lambda i: sample_name(i, sl.start), "continuous path")
+                             lambda i: sample_name(int(ref_index[i]), sl.start), "continuous path",
+                             stops=stops, holds_s=holds)
         stage["ik+timing+verify"] = time.perf_counter() - clock
         clock = time.perf_counter()
         timed, report = leg.timed, leg.reachability

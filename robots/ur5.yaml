@@ -20,9 +20,10 @@ limits:
     velocity: datasheet; acceleration/jerk: UR publishes no joint acceleration or jerk limits. These are
     conservative values chosen for replaying demonstrations: accelerations well below the ~14 rad/s^2
     (800 deg/s^2) the controller accepts for movej and below what the joint torques allow at full payload;
-    larger joints (base/shoulder) get less than the elbow and wrists; jerk = 10 x acceleration per second,
-    i.e. full acceleration is reached in 0.1 s (smooth enough for the controller''s 500 Hz / 125 Hz servo
-    loop).'
+    larger joints (base/shoulder) get less than the elbow and wrists. Jerk = 50 x acceleration per second:
+    full acceleration is reached in 20 ms, 10 periods of the e-Series 500 Hz servo loop (2.5 of CB3''s
+    125 Hz). UR''s own movej / movel use trapezoidal speed profiles, i.e. acceleration steps with no jerk
+    limit at all; the limit here keeps every acceleration change a ramp.'
   position_min_rad: [-6.283185307179586, -6.283185307179586, -3.141592653589793, -6.283185307179586, -6.283185307179586,
     -6.283185307179586]
   position_max_rad: [6.283185307179586, 6.283185307179586, 3.141592653589793, 6.283185307179586, 6.283185307179586,
@@ -30,7 +31,7 @@ limits:
   velocity_rad_s: [3.141592653589793, 3.141592653589793, 3.141592653589793, 3.141592653589793, 3.141592653589793,
     3.141592653589793]
   acceleration_rad_s2: [6.0, 6.0, 8.0, 12.0, 12.0, 12.0]
-  jerk_rad_s3: [60.0, 60.0, 80.0, 120.0, 120.0, 120.0]
+  jerk_rad_s3: [300.0, 300.0, 400.0, 600.0, 600.0, 600.0]
 tcp_offset:
   xyz_m: [0.0, 0.0, 0.0]
   rotvec_rad: [0.0, 0.0, 0.0]

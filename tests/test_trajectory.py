@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pbd_robot.bench.trajectory import synthetic_demo
+from pbd_robot.bench.trajectory import CASES, TOPP_RATIO_BOUND, reference_duration, synthetic_demo
 from pbd_robot.demo import Demonstration
 from pbd_robot.errors import InputError, PlanError
 from pbd_robot.geometry import inv_T, pose_error
 from pbd_robot.kinematics import load_robot
-from pbd_robot.trajectory import (REL_TOL, FilterSettings, Limits, PlanRequest, Trajectory, WaypointSettings,
-                                  check_limits, decimate, find_waypoints, plan, reject_outliers, smooth_path,
+from pbd_robot.trajectory import (REL_TOL, FilterSettings, Limits, PathSettings, PlanRequest, Trajectory,
+                                  WaypointSettings, check_limits, decimate, find_waypoints, plan, reject_outliers, smooth_path,
                                   tcp_poses, time_path, time_ptp, trim_idle)
 
 PERIOD = 0.002
@@ -254,6 +254,36 @@ def test_waypoint_plan_reaches_every_waypoint(segment, robot):
                 assert np.linalg.norm(A + tau[:, None] * (B - A) - P, axis=1).max() <= 0.5e-3
 
 
+def test_ptp_moves_are_slowed_only_where_the_tcp_is_fast(robot):
+    """Joint moves whose TCP would exceed the TCP speed limit keep it at every sample, and
+    spend most of the move near it (a move slowed uniformly would average ~60 %)."""
+    long_moves = 0
+    for seed in range(3):
+        sd = synthetic_demo(np.random.default_rng(10 + seed), "waypoints", n_waypoints=4, n_outliers=3)
+        tr = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, mode="waypoints", segment="joint",
+                             speed=1.0)).trajectory
+        v_max = tr.limits.tcp_speed_max
+        for a, b in zip(tr.knots[:-1], tr.knots[1:]):
+            step = np.linalg.norm(np.diff(tr.T_base_tcp[a:b + 1, :3, 3], axis=0), axis=1)
+            assert step.max() / tr.period_s <= v_max * (1 + 1e-4)
+            if step.sum() / v_max >= 0.5:               # long enough to cruise at the TCP limit
+                long_moves += 1
+                assert step.sum() / ((b - a) * tr.period_s) >= 0.75 * v_max
+    assert long_moves >= 3
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_duration_is_close_to_time_optimal(case, robot):
+    """Planned duration against TOPP-RA on the same joint path and v/a/TCP limits (no jerk
+    limit): within the bound, and never below it (which would mean a different path or
+    broken limits)."""
+    _, gen, plan_kw = case
+    sd = synthetic_demo(np.random.default_rng(2), n_samples=900, n_outliers=5, n_poor=3, **gen)
+    tr = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, speed=1.0, **plan_kw)).trajectory
+    ratio = tr.duration_s / reference_duration(tr)
+    assert 0.99 <= ratio <= TOPP_RATIO_BOUND
+
+
 def test_keep_timing_is_not_faster_than_the_demonstration(robot):
     sd = synthetic_demo(np.random.default_rng(4), "continuous", n_samples=600)
     fast = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, speed=1.0))
@@ -316,3 +346,56 @@ def test_trajectory_hash_tracks_content(robot):
                       tr.speed, tr.mode, tr.demo_hash, tr.knots, tr.segments)
     assert other.trajectory_hash != tr.trajectory_hash and same.trajectory_hash == tr.trajectory_hash
     assert len(tr.demo_hash) == 64
+
+
+def _rests(tr, min_samples: int) -> list[tuple[int, int]]:
+    """(first, last) sample ranges where q stays exactly the same for >= min_samples, inner only."""
+    still = np.all(np.diff(tr.q, axis=0) == 0.0, axis=1)
+    runs, k = [], 0
+    while k < len(still):
+        if still[k]:
+            j = k
+            while j + 1 < len(still) and still[j + 1]:
+                j += 1
+            if j - k + 1 >= min_samples and k > 0 and j + 1 < len(still):
+                runs.append((k, j + 1))
+            k = j + 1
+        else:
+            k += 1
+    return runs
+
+
+def test_continuous_path_stops_where_the_operator_held_still(robot):
+    """A continuous demonstration with dwells (the waypoint form, planned continuously):
+    the robot rests at every inner dwell, at its pose, for the hold time; the dwells at the
+    ends are trimmed as idle time. Without stop_at_dwells it passes by without resting."""
+    sd = synthetic_demo(np.random.default_rng(3), "waypoints", n_waypoints=4, dwell_s=0.8)
+    res = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, mode="continuous"))
+    tr = res.trajectory
+    hold = PathSettings().hold_s
+    rests = _rests(tr, int(round(hold / tr.period_s)))
+    assert len(rests) == 2, rests
+    for (a, _), T_true in zip(rests, sd.waypoints_true[1:3]):
+        dp, dr = pose_error(tr.T_base_tcp[a], T_true)
+        assert dp <= 0.2e-3 and dr <= math.radians(0.1)
+    assert "stops at 2 dwell(s)" in res.summary()
+    assert not check_limits(tr) and res.worst_deviation_m <= 0.5e-3
+    # keep_timing: each hold lasts as long as the demonstrated dwell (at speed 1)
+    kept = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, mode="continuous", speed=1.0, keep_timing=True)).trajectory
+    long_rests = _rests(kept, int(round(0.7 / kept.period_s)))
+    assert len(long_rests) == 2, long_rests
+    # without stops: no inner rest at all
+    through = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, mode="continuous",
+                               path=PathSettings(stop_at_dwells=False))).trajectory
+    assert _rests(through, 5) == []
+    assert through.duration_s < tr.duration_s
+
+
+def test_decimate_keeps_the_forced_knots():
+    rng = np.random.default_rng(0)
+    T = np.repeat(np.eye(4)[None], 200, 0)
+    T[:, :3, 3] = np.linspace(0, 0.1, 200)[:, None] * np.array([1.0, 0.0, 0.0]) + rng.normal(0, 1e-5, (200, 3))
+    plain = decimate(T, 0.3e-3, math.radians(0.5))
+    forced = decimate(T, 0.3e-3, math.radians(0.5), keep=[57, 120])
+    assert 57 not in plain and {0, 57, 120, 199} <= set(forced)
+    assert len(forced) <= len(plain) + 2

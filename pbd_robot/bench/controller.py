@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
+from ..robot.ur import SERVOJ_GAIN as GAIN
+from ..robot.ur import SERVOJ_LOOKAHEAD_S as LOOKAHEAD_S   # the servoJ settings replay uses
 from . import format_table, write_results
 
-LOOKAHEAD_S = 0.1
-GAIN = 300.0
 # controller watchdog of the URRobot path [s]: above the ~0.1 s scheduling stalls this
 # shared VM shows now and then (the yardstick's max), so a stall is measured, not fatal
 WATCHDOG_S = 0.5

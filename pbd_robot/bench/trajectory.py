@@ -21,6 +21,7 @@ from ..demo import Demonstration
 from ..geometry import inv_T, look_at, make_T
 from . import format_table, write_results
 
+TOPP_RATIO_BOUND = 1.3       # planned duration / time-optimal duration (issue #4)
 WORK_CENTRE_M = np.array([0.45, 0.05, 0.25])   # in front of a UR5e, in its base frame
 
 
@@ -162,6 +163,19 @@ def topp_duration(q: np.ndarray, P: np.ndarray, limits, gridpoints: int = 2000) 
     return float(jt.duration)
 
 
+def reference_duration(tr) -> float:
+    """TOPP-RA's duration [s] of the joint path of a planned trajectory ``tr``: through its
+    knots for a continuous path; for waypoints, leg by leg (each starts and ends at rest)
+    through 60 of the leg's samples (a linear leg's dense knots are internal)."""
+    if tr.mode == "continuous":
+        return topp_duration(tr.q[tr.knots], tr.T_base_tcp[tr.knots][:, :3, 3], tr.limits)
+    total = 0.0
+    for a, b in zip(tr.knots[:-1], tr.knots[1:]):
+        idx = np.unique(np.linspace(a, b, 60).round().astype(int))
+        total += topp_duration(tr.q[idx], tr.T_base_tcp[idx][:, :3, 3], tr.limits)
+    return total
+
+
 CASES = (
     # name, generator arguments, plan arguments
     ("seam (gentle curve), continuous", dict(form="continuous", size_m=0.15, curviness=0.5), dict(mode="continuous")),
@@ -193,16 +207,7 @@ def main(args) -> int:
                 res = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, speed=speed, **plan_kw))
                 tr = res.trajectory
                 assert not check_limits(tr)
-                # the same joint path: every planned knot (waypoints: the dense line knots are
-                # internal, so compare segment by segment for linear legs via all samples' knots)
-                if plan_kw["mode"] == "continuous":
-                    ref = sum_t = topp_duration(tr.q[tr.knots], tr.T_base_tcp[tr.knots][:, :3, 3], tr.limits)
-                else:
-                    sum_t = 0.0
-                    for a, b in zip(tr.knots[:-1], tr.knots[1:]):
-                        idx = np.unique(np.linspace(a, b, 60).round().astype(int))
-                        sum_t += topp_duration(tr.q[idx], tr.T_base_tcp[idx][:, :3, 3], tr.limits)
-                    ref = sum_t
+                ref = reference_duration(tr)
                 ratios.append(tr.duration_s / ref)
                 durations.append(tr.duration_s)
                 topps.append(ref)
@@ -213,6 +218,8 @@ def main(args) -> int:
                          "worst_deviation_m": devs})
     print(format_table(f"trajectory duration vs TOPP-RA (same joint path, same v/a/TCP limits; {args.seeds} demos x speed 1.0, 0.5)",
                        ["case", "ours s (mean)", "TOPP-RA s", "ratio max", "ratio mean", "worst dev mm"], rows))
+    worst = max(max(c["ratios"]) for c in per_case)
+    print(f"worst ratio {worst:.3f} (required <= {TOPP_RATIO_BOUND:g}): {'met' if worst <= TOPP_RATIO_BOUND else 'NOT met'}")
 
     # end to end: a continuous demonstration of args.samples samples
     stage_rows, totals, yard = [], [], []
@@ -242,7 +249,7 @@ def main(args) -> int:
           f"{np.median(totals) / np.median(yard):.2f} x the yardstick")
     path = write_results("trajectory", {
         "robot": args.robot, "samples": args.samples, "seeds": args.seeds,
-        "topp_ratio": per_case, "topp_ratio_max": max(max(c["ratios"]) for c in per_case),
+        "topp_ratio": per_case, "topp_ratio_max": worst, "topp_ratio_bound": TOPP_RATIO_BOUND,
         "plan_total_s": totals, "plan_stage_s": stage_sum, "yardstick_ik_path_s": yard,
         "plan_over_yardstick": float(np.median(totals) / np.median(yard)),
     }, args.output)

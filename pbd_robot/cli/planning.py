@@ -40,7 +40,7 @@ def register(commands, groups) -> None:
 
     p = groups["bench"].add_parser("trajectory", help="duration vs TOPP-RA time-optimal; end-to-end planning time per stage")
     p.add_argument("--samples", type=int, default=2000, help="samples of the continuous demonstration (default 2000)")
-    p.add_argument("--seeds", type=int, default=3, help="random demonstrations per case (default 3)")
+    p.add_argument("--seeds", type=int, default=8, help="random demonstrations per case (default 8)")
     p.add_argument("--robot", default="ur5e")
     p.add_argument("--output", help="JSON file (default bench_results/trajectory.json)")
     p.set_defaults(run=_bench)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..robot.ur import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from . import input_path
 
 
@@ -35,8 +36,9 @@ def register(commands, groups) -> None:
                                                          "after a soft approach")
     p.add_argument("--handeye", help="hand-eye calibration (T_base_cam) for planning a demonstration")
     p.add_argument("--plan-robot", default="ur5e", help="robot to plan a demonstration for (default ur5e)")
-    p.add_argument("--lookahead-s", type=float, default=0.1, help="UR servoJ lookahead time [s] (0.03..0.2, default 0.1)")
-    p.add_argument("--gain", type=float, default=300.0, help="UR servoJ gain (100..2000, default 300)")
+    p.add_argument("--lookahead-s", type=float, default=SERVOJ_LOOKAHEAD_S,
+                   help=f"UR servoJ lookahead time [s] (0.03..0.2, default {SERVOJ_LOOKAHEAD_S:g})")
+    p.add_argument("--gain", type=float, default=SERVOJ_GAIN, help=f"UR servoJ gain (100..2000, default {SERVOJ_GAIN:g})")
     p.add_argument("--watchdog-ms", type=float, default=100.0,
                    help="UR: while the arm moves, the controller stops it when no target arrives for this long "
                         "[ms] (default 100)")

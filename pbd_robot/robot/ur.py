@@ -47,6 +47,12 @@ from .stream import Settle
 # remove a watchdog is to stop the program, so at rest it is only made very long
 IDLE_WATCHDOG_S = 3600.0
 
+# servoJ defaults. The planned trajectories are already jerk-limited, so servoJ needs
+# little smoothing of its own: its commanded position lags the target by about the
+# lookahead time and rounds corners (UR's range 0.03..0.2 s; UR's ROS driver uses 0.03 s)
+SERVOJ_LOOKAHEAD_S = 0.05
+SERVOJ_GAIN = 300.0
+
 
 @dataclass(frozen=True)
 class URSettings:
@@ -61,8 +67,8 @@ class URSettings:
     settle_tolerance_rad : the last sample is held until every joint is this close to it [rad]
     settle_timeout_s : ... but at most this long after the lookahead time [s]
     """
-    lookahead_time_s: float = 0.1
-    gain: float = 300.0
+    lookahead_time_s: float = SERVOJ_LOOKAHEAD_S
+    gain: float = SERVOJ_GAIN
     watchdog_s: float = 0.1
     stop_deceleration: float = 2.0
     settle_tolerance_rad: float = 1e-4
