@@ -547,17 +547,28 @@ def find_waypoints(times: np.ndarray, T_smooth: np.ndarray, T_raw: np.ndarray, f
 
 def collapse_dwells(times: np.ndarray, T_smooth: np.ndarray, T_raw: np.ndarray,
                     settings: WaypointSettings = WaypointSettings()):
-    """A path's dwells (as :func:`find_waypoints` finds them; not those touching the path's
-    ends) collapsed to one sample each, at the dwell's robust mean pose: where the
-    operator held the tool still, the robot is to stop, not pass by.
+    """A path's dwells (as :func:`find_waypoints` finds them) collapsed to one sample each,
+    at the dwell's robust mean pose: where the operator held the tool still, the robot is
+    to stop, not pass by. Only dwells with motion before and after count: the path goes
+    more than twice the dwell tolerance away from the dwell on both sides, and no other
+    still stretch follows it back to back (the tool creeping, as at the start and end of a
+    slow move, gives such chains).
 
     Returns (times (R,), T (R, 4, 4), index (R,) of each sample in the input, stops (S,)
     the collapsed samples' indices, dwell_s (S,) how long each dwell lasted [s]); the
     times after a dwell are moved earlier by its duration (the dwell becomes a hold).
     """
     n = len(times)
-    dwells = [w for w in find_waypoints(times, T_smooth, T_raw, np.zeros(n, dtype=bool), settings)
-              if w.first > 0 and w.last < n - 1]
+    found = find_waypoints(times, T_smooth, T_raw, np.zeros(n, dtype=bool), settings)
+    bounds = [(-2, -2)] + [(w.first, w.last) for w in found] + [(n + 1, n + 1)]
+    P = T_smooth[:, :3, 3]
+
+    def moves_away(sel: slice, w: Waypoint) -> bool:
+        return float(np.linalg.norm(P[sel] - w.T_base_tcp[:3, 3], axis=1).max(initial=0.0)) > 2 * settings.dwell_m
+
+    dwells = [w for k, w in enumerate(found, start=1)
+              if bounds[k - 1][1] + 1 < w.first and w.last + 1 < bounds[k + 1][0]
+              and moves_away(slice(0, w.first), w) and moves_away(slice(w.last + 1, n), w)]
     keep = np.ones(n, dtype=bool)
     T = T_smooth.copy()
     t = np.asarray(times, dtype=np.float64).copy()
@@ -1230,8 +1241,8 @@ def plan(req: PlanRequest) -> PlanResult:
             if req.keep_timing:
                 holds = np.maximum(holds, dwell_s / req.speed)
             if len(stops):
-                notes.append(f"stops at {len(stops)} dwell(s) of the demonstration, holding "
-                             f"{holds.min():.2f}-{holds.max():.2f} s at each")
+                span = f"{holds.min():.2f}" if holds.max() - holds.min() < 5e-3 else f"{holds.min():.2f}-{holds.max():.2f}"
+                notes.append(f"stops at {len(stops)} dwell(s) of the demonstration, holding {span} s at each")
         knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad,
                          keep=stops)
         lap("decimate")

@@ -19,11 +19,9 @@ def test_demo_follows_the_drawn_path_within_a_millimetre(tmp_path, capsys):
     figures = json.loads((out / "figures.json").read_text())["figures"]
     assert figures["fidelity"]["rms_mm"] < 1.0
     assert figures["fidelity"]["max_mm"] < 3.0
-    # Holes: 0.3 mm on SimRobot. Through the controller stand-in (servoJ with lookahead,
-    # client and stand-in sharing this machine's two cores) the dip into a hole is rounded
-    # by 1.2-2.05 mm over seven runs; the figure is the RMS above.
-    through_standin = "stand-in" in figures["replay"]["on"]
-    assert max(figures["fidelity"]["holes_mm"]) < (3.0 if through_standin else 1.0)
+    # Holes: the plan stops and holds where the operator dwelt, so the tip reaches every
+    # hole (0.21 mm on SimRobot and through the controller stand-in's servoJ)
+    assert max(figures["fidelity"]["holes_mm"]) < 1.0
     assert figures["dryrun"]["passed"] and figures["replay"]["completed"]
 
 

@@ -279,7 +279,9 @@ def test_duration_is_close_to_time_optimal(case, robot):
     broken limits)."""
     _, gen, plan_kw = case
     sd = synthetic_demo(np.random.default_rng(2), n_samples=900, n_outliers=5, n_poor=3, **gen)
-    tr = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, speed=1.0, **plan_kw)).trajectory
+    res = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, speed=1.0, **plan_kw))
+    assert "stops at" not in res.summary()     # no dwell in these: the slow start and end are no stops
+    tr = res.trajectory
     ratio = tr.duration_s / reference_duration(tr)
     assert 0.99 <= ratio <= TOPP_RATIO_BOUND
 

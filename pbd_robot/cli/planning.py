@@ -25,8 +25,13 @@ def register(commands, groups) -> None:
                    help="rotation of the robot TCP in the tool frame, rotation vector [deg]")
     p.add_argument("--q-start-rad", nargs=6, type=float, metavar="Q",
                    help="the robot's joints to start the IK from [rad] (default: its home configuration)")
-    p.add_argument("--dwell-s", type=float, default=0.5, help="waypoint mode: still for this long is a waypoint [s] (default 0.5)")
-    p.add_argument("--dwell-tolerance-mm", type=float, default=1.5, help="waypoint mode: ... within this [mm] (default 1.5)")
+    p.add_argument("--dwell-s", type=float, default=0.5,
+                   help="the tool held still this long is a dwell [s]: a waypoint, or in continuous mode a stop "
+                        "(default 0.5)")
+    p.add_argument("--dwell-tolerance-mm", type=float, default=1.5, help="... within this [mm] (default 1.5)")
+    p.add_argument("--hold-s", type=float, default=0.2,
+                   help="continuous mode: rest this long at each dwell [s] (--keep-timing: as long as shown; default 0.2)")
+    p.add_argument("--no-stops", action="store_true", help="continuous mode: pass the dwells without stopping")
     p.add_argument("--out", required=True, help="trajectory file to write (JSON)")
     p.set_defaults(run=_plan)
 
@@ -54,7 +59,7 @@ def _plan(args) -> int:
     from ..handeye import load_handeye
     from ..kinematics import load_robot
     from ..resources import default_file
-    from ..trajectory import PlanRequest, WaypointSettings, plan
+    from ..trajectory import PathSettings, PlanRequest, WaypointSettings, plan
 
     read = read_demo(args.demo)
     if read.dropped:
@@ -68,11 +73,14 @@ def _plan(args) -> int:
         T_tool_tcp = make_T(matrix_from_rotvec(rv), p)
     if not (0 < args.speed <= 1):
         raise InputError(f"--speed must be in (0, 1], got {args.speed}")
+    if not args.hold_s >= 0:
+        raise InputError(f"--hold-s must not be negative, got {args.hold_s}")
     req = PlanRequest(demo=read.demo, robot=load_robot(args.robot), T_base_cam=T_base_cam, T_tool_tcp=T_tool_tcp,
                       mode=args.mode, segment=args.segments, speed=args.speed,
                       tcp_speed_max_m_s=args.tcp_speed_mm_s * 1e-3, keep_timing=args.keep_timing,
                       q_seed=None if args.q_start_rad is None else np.array(args.q_start_rad),
-                      waypoint=WaypointSettings(dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3))
+                      waypoint=WaypointSettings(dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3),
+                      path=PathSettings(stop_at_dwells=not args.no_stops, hold_s=args.hold_s))
     result = plan(req)
     what = "the waypoints" if args.mode == "waypoints" else "the path's knots"
     print(f"reachability of {what}: " + result.reachability.summary())
