@@ -496,11 +496,17 @@ class Waypoint:
 
 def _still_run_end(P: np.ndarray, R: np.ndarray, i: int, tol_m: float, tol_rad: float) -> int:
     """Last index j >= i such that samples i..j stay within tol of sample i."""
-    d = np.linalg.norm(P[i:] - P[i], axis=1)
-    c = (np.einsum("nij,ij->n", R[i:], R[i]) - 1.0) / 2.0
-    out = (d > tol_m) | (np.arccos(np.clip(c, -1, 1)) > tol_rad)
-    k = np.argmax(out) if out.any() else len(d)
-    return i + int(k) - 1
+    n, width = len(P), 32
+    while True:       # look at a growing window: a still run is short next to the path
+        end = min(i + width, n)
+        d = np.linalg.norm(P[i:end] - P[i], axis=1)
+        c = (np.einsum("nij,ij->n", R[i:end], R[i]) - 1.0) / 2.0
+        out = (d > tol_m) | (np.arccos(np.clip(c, -1, 1)) > tol_rad)
+        if out.any():
+            return i + int(np.argmax(out)) - 1
+        if end == n:
+            return n - 1
+        width *= 2
 
 
 def find_waypoints(times: np.ndarray, T_smooth: np.ndarray, T_raw: np.ndarray, flags: np.ndarray,
@@ -1243,6 +1249,7 @@ def plan(req: PlanRequest) -> PlanResult:
             if len(stops):
                 span = f"{holds.min():.2f}" if holds.max() - holds.min() < 5e-3 else f"{holds.min():.2f}-{holds.max():.2f}"
                 notes.append(f"stops at {len(stops)} dwell(s) of the demonstration, holding {span} s at each")
+            lap("dwells")
         knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad,
                          keep=stops)
         lap("decimate")
