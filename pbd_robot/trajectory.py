@@ -1027,16 +1027,21 @@ def _fk_many(robot, Q: np.ndarray) -> np.ndarray:
     return np.stack([robot.fk_tcp(q) for q in Q])
 
 
-def _point_polyline_distance(X: np.ndarray, V: np.ndarray) -> np.ndarray:
-    """Distance (n,) of points X (n, 3) to the polyline through vertices V (m, 3) [m]."""
+def _closest_on_polyline(X: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For points X (n, 3): distance (n,) [m] to the polyline through vertices V (m, 3),
+    and where the closest point lies: segment (n,) (from V[seg] to V[seg + 1]) and
+    parameter tau (n,) in [0, 1] along it."""
     if len(V) == 1:
-        return np.linalg.norm(X - V[0], axis=1)
+        zero = np.zeros(len(X), dtype=int)
+        return np.linalg.norm(X - V[0], axis=1), zero, zero.astype(float)
     A, B = V[:-1], V[1:]
     AB = B - A
     L2 = np.maximum(np.einsum("sd,sd->s", AB, AB), 1e-30)
     tau = np.clip(np.einsum("nsd,sd->ns", X[:, None, :] - A[None], AB) / L2, 0.0, 1.0)
-    closest = A[None] + tau[..., None] * AB[None]
-    return np.linalg.norm(X[:, None, :] - closest, axis=2).min(axis=1)
+    dist = np.linalg.norm(X[:, None, :] - (A[None] + tau[..., None] * AB[None]), axis=2)
+    seg = dist.argmin(axis=1)
+    rows = np.arange(len(X))
+    return dist[rows, seg], seg, tau[rows, seg]
 
 
 @dataclass(frozen=True)
@@ -1085,7 +1090,7 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
         for i in range(len(knots) - 1):
             a, b = timed.knot[i], timed.knot[i + 1]
             lo, hi = max(int(knots[i]) - 1, 0), min(int(knots[i + 1]) + 1, len(ref_P) - 1)
-            dev[i] = _point_polyline_distance(P[a:b + 1], ref_P[lo:hi + 1]).max()
+            dev[i] = _closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])[0].max()
         speed = np.linalg.norm(np.diff(P, axis=0), axis=1) / period_s
         too_fast = np.zeros(len(knots) - 1, dtype=bool)
         if np.isfinite(limits.tcp_speed_max):
@@ -1118,15 +1123,18 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
                 new_knots.append(m); new_q.append(qm); new_scale.append(0.5 * (scale[i] + scale[i + 1]))
             new_knots.append(b); new_q.append(q_knots[i + 1]); new_scale.append(scale[i + 1])
         knots, q_knots, scale = np.asarray(new_knots), np.asarray(new_q), np.asarray(new_scale)
-    # orientation error against the nearest reference pose of each segment's samples
+    # orientation error against the reference at the closest point of each segment's
+    # samples (slerp between the two reference poses around it)
     rot_dev = 0.0
     R_traj = Rotation.from_matrix(T_traj[:, :3, :3])
     for i in range(len(knots) - 1):
         a, b = timed.knot[i], timed.knot[i + 1]
         lo, hi = int(knots[i]), int(knots[i + 1])
-        Pr = ref_P[lo:hi + 1]
-        near = np.argmin(np.linalg.norm(P[a:b + 1, None, :] - Pr[None], axis=2), axis=1) + lo
-        rot_dev = max(rot_dev, float((ref_R[near].inv() * R_traj[a:b + 1]).magnitude().max()))
+        _, seg, tau = _closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])
+        seg = seg + lo
+        nxt = np.minimum(seg + 1, len(ref_P) - 1)
+        R_ref = ref_R[seg] * Rotation.from_rotvec(tau[:, None] * (ref_R[seg].inv() * ref_R[nxt]).as_rotvec())
+        rot_dev = max(rot_dev, float((R_ref.inv() * R_traj[a:b + 1]).magnitude().max()))
     return _PathLeg(timed, q_knots, knots, float(dev.max(initial=0.0)), rot_dev, ik.report)
 
 
