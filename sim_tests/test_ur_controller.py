@@ -272,11 +272,13 @@ def test_servoj_streaming_and_speedj(ur_standin):
         while time.monotonic() - t0 < 1.0:
             assert c.speedJ([0.2, 0, 0, 0, 0, 0], 1.0, DT)
             time.sleep(DT)
+        ran_s = time.monotonic() - t0      # >= 1 s: this process may have been paused
         assert abs(r.getActualQd()[0] - 0.2) < 0.01
         assert c.speedStop(1.0)
+        time.sleep(0.1)                    # the receive interface's next state
         moved = r.getActualQ()[0] - qa[0]
-        # ramp up 0.2 s (0.02 rad) + 0.8 s at speed (0.16) + ramp down 0.2 s (0.02)
-        assert moved == pytest.approx(0.2, abs=0.03)
+        # ramp up 0.2 s (0.02 rad) + (ran_s - 0.2) s at speed + ramp down 0.2 s (0.02)
+        assert moved == pytest.approx(0.2 * ran_s, abs=0.03)
         assert np.max(np.abs(np.array(r.getActualQ())[1:] - qa[1:])) <= 1e-3
     finally:
         close(r, c)
