@@ -67,21 +67,29 @@ def plot_paths(data: ReportData, path: Path) -> str:
     plt = _plt()
     fig = plt.figure(figsize=(11, 5.2))
     mm = 1e3
-    for k, (elev, azim, name) in enumerate(((28, -60, "3-D view"), (90, -90, "from above (x right, y up)"))):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        for P, style, label in ((data.drawn_base, dict(color="0.2", lw=2.4, alpha=0.35), "drawn (true)"),
-                                (data.taught_base, dict(color="tab:orange", lw=0, marker=".", ms=2), "taught (tracked)"),
-                                (data.planned_base, dict(color="tab:blue", lw=1.0), "planned"),
-                                (data.executed_base, dict(color="tab:red", lw=0.8, ls="--"), "executed")):
-            ax.plot(P[:, 0] * mm, P[:, 1] * mm, P[:, 2] * mm, label=label, **style)
-        H = data.holes_base * mm
-        ax.scatter(H[:, 0], H[:, 1], H[:, 2], color="k", marker="x", s=30, label="holes")
-        ax.set_xlabel("x [mm]"); ax.set_ylabel("y [mm]"); ax.set_zlabel("z [mm]")
-        ax.view_init(elev=elev, azim=azim)
-        ax.set_title(name)
-        if k == 0:
-            ax.legend(loc="upper left", fontsize=8)
+    curves = ((data.drawn_base, dict(color="0.2", lw=2.4, alpha=0.35), "drawn (true)"),
+              (data.taught_base, dict(color="tab:orange", lw=0, marker=".", ms=2), "taught (tracked)"),
+              (data.planned_base, dict(color="tab:blue", lw=1.0), "planned"),
+              (data.executed_base, dict(color="tab:red", lw=0.8, ls="--"), "executed"))
+    H = data.holes_base * mm
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    for P, style, label in curves:
+        ax.plot(P[:, 0] * mm, P[:, 1] * mm, P[:, 2] * mm, label=label, **style)
+    ax.scatter(H[:, 0], H[:, 1], H[:, 2], color="k", marker="x", s=30, label="holes")
+    ax.set_xlabel("x [mm]"); ax.set_ylabel("y [mm]"); ax.set_zlabel("z [mm]")
+    ax.view_init(elev=28, azim=-60)
+    ax.set_title("3-D view")
+    ax.legend(loc="upper left", fontsize=8)
+    top = fig.add_subplot(1, 2, 2)
+    for P, style, label in curves:
+        top.plot(P[:, 0] * mm, P[:, 1] * mm, label=label, **style)
+    top.scatter(H[:, 0], H[:, 1], color="k", marker="x", s=30, label="holes")
+    top.set_xlabel("x [mm]"); top.set_ylabel("y [mm]")
+    top.set_aspect("equal", adjustable="datalim")
+    top.grid(alpha=0.3)
+    top.set_title("from above")
     fig.suptitle("tool-tip paths in the robot base frame")
+    fig.subplots_adjust(wspace=0.35)
     name = _save(fig, path)
     plt.close(fig)
     return name
