@@ -91,7 +91,7 @@ def _teach(args) -> int:
         trigger = "key" if KeyTrigger.available() else "dwell"
     if trigger == "key" and not KeyTrigger.available():
         raise InputError("--trigger key needs a terminal on stdin; use --trigger dwell")
-    settings = TeachSettings(mode=args.mode, trigger="none" if trigger == "key" else trigger,
+    settings = TeachSettings(mode=args.mode, trigger=trigger,
                              dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3,
                              preview_every=args.preview_every, max_duration_s=args.max_duration_s)
     reach = None

@@ -170,6 +170,7 @@ class VideoSource:
         self._fps = 30.0
 
     def __enter__(self):
+        self._n = 0
         for side, p in zip(SIDES, self.paths):
             cap = self._factory(p)
             if cap is None or not cap.isOpened():
