@@ -90,3 +90,31 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=1)
+
+
+def closest_on_polyline(X: np.ndarray, V: np.ndarray, brute_max: int = 64
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For points X (n, 3): the distance (n,) to the polyline through V (m, 3), and where the
+    closest point lies: segment (n,) (from V[seg] to V[seg + 1]) and parameter tau (n,) in
+    [0, 1] along it. Every segment is tried when V has at most ``brute_max`` vertices;
+    otherwise those beside the 4 nearest vertices (k-d tree), which is exact unless a
+    segment is long next to the vertex spacing around it."""
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
+    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    n = len(X)
+    if len(V) == 1:
+        return np.linalg.norm(X - V[0], axis=1), np.zeros(n, dtype=int), np.zeros(n)
+    if len(V) <= brute_max:
+        cand = np.broadcast_to(np.arange(len(V) - 1), (n, len(V) - 1))
+    else:
+        from scipy.spatial import cKDTree
+        _, idx = cKDTree(V).query(X, k=4)
+        cand = np.clip(np.concatenate([idx - 1, idx], axis=1), 0, len(V) - 2)
+    A = V[cand]
+    AB = V[cand + 1] - A
+    L2 = np.maximum(np.einsum("ncd,ncd->nc", AB, AB), 1e-30)
+    tau = np.clip(np.einsum("ncd,ncd->nc", X[:, None, :] - A, AB) / L2, 0.0, 1.0)
+    dist = np.linalg.norm(X[:, None, :] - (A + tau[..., None] * AB), axis=2)
+    j = dist.argmin(axis=1)
+    rows = np.arange(n)
+    return dist[rows, j], cand[rows, j], tau[rows, j]

@@ -51,7 +51,7 @@ from scipy.spatial.transform import Rotation
 
 from .demo import Demonstration, demo_hash
 from .errors import InputError, PlanError, UnreachableError
-from .geometry import is_rigid, pose_error
+from .geometry import closest_on_polyline, is_rigid, pose_error
 
 DOF = 6
 MODES = ("continuous", "waypoints")
@@ -1027,23 +1027,6 @@ def _fk_many(robot, Q: np.ndarray) -> np.ndarray:
     return np.stack([robot.fk_tcp(q) for q in Q])
 
 
-def _closest_on_polyline(X: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For points X (n, 3): distance (n,) [m] to the polyline through vertices V (m, 3),
-    and where the closest point lies: segment (n,) (from V[seg] to V[seg + 1]) and
-    parameter tau (n,) in [0, 1] along it."""
-    if len(V) == 1:
-        zero = np.zeros(len(X), dtype=int)
-        return np.linalg.norm(X - V[0], axis=1), zero, zero.astype(float)
-    A, B = V[:-1], V[1:]
-    AB = B - A
-    L2 = np.maximum(np.einsum("sd,sd->s", AB, AB), 1e-30)
-    tau = np.clip(np.einsum("nsd,sd->ns", X[:, None, :] - A[None], AB) / L2, 0.0, 1.0)
-    dist = np.linalg.norm(X[:, None, :] - (A[None] + tau[..., None] * AB[None]), axis=2)
-    seg = dist.argmin(axis=1)
-    rows = np.arange(len(X))
-    return dist[rows, seg], seg, tau[rows, seg]
-
-
 @dataclass(frozen=True)
 class _PathLeg:
     timed: Timed
@@ -1090,7 +1073,7 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
         for i in range(len(knots) - 1):
             a, b = timed.knot[i], timed.knot[i + 1]
             lo, hi = max(int(knots[i]) - 1, 0), min(int(knots[i + 1]) + 1, len(ref_P) - 1)
-            dev[i] = _closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])[0].max()
+            dev[i] = closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])[0].max()
         speed = np.linalg.norm(np.diff(P, axis=0), axis=1) / period_s
         too_fast = np.zeros(len(knots) - 1, dtype=bool)
         if np.isfinite(limits.tcp_speed_max):
@@ -1130,7 +1113,7 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
     for i in range(len(knots) - 1):
         a, b = timed.knot[i], timed.knot[i + 1]
         lo, hi = int(knots[i]), int(knots[i + 1])
-        _, seg, tau = _closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])
+        _, seg, tau = closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])
         seg = seg + lo
         nxt = np.minimum(seg + 1, len(ref_P) - 1)
         R_ref = ref_R[seg] * Rotation.from_rotvec(tau[:, None] * (ref_R[seg].inv() * ref_R[nxt]).as_rotvec())

@@ -32,11 +32,10 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .files import atomic_write_text
-from .geometry import inv_T, make_T, transform_points
+from .geometry import closest_on_polyline, inv_T, make_T, transform_points
 
 MARKER = ".pbd-robot-demo"
 REPLAYS = ("controller", "sim")
@@ -124,33 +123,11 @@ def prepare_out_dir(path: str | os.PathLike, overwrite: bool = False) -> tuple[P
     return out, note
 
 
-def path_distances(X: np.ndarray, V: np.ndarray) -> np.ndarray:
-    """Distance (n,) of points X (n, 3) to the polyline through V (m, 3) [m]: nearest
-    vertex by a k-d tree, then exact distance to the segments beside the few nearest."""
-    V = np.asarray(V, dtype=np.float64)
-    X = np.asarray(X, dtype=np.float64)
-    if len(V) == 1:
-        return np.linalg.norm(X - V[0], axis=1)
-    k = min(4, len(V))
-    _, idx = cKDTree(V).query(X, k=k)
-    idx = np.atleast_2d(idx).reshape(len(X), k)
-    best = np.full(len(X), np.inf)
-    for j in range(k):
-        for s in (idx[:, j] - 1, idx[:, j]):
-            s = np.clip(s, 0, len(V) - 2)
-            A, B = V[s], V[s + 1]
-            AB = B - A
-            L2 = np.maximum(np.einsum("nd,nd->n", AB, AB), 1e-30)
-            tau = np.clip(np.einsum("nd,nd->n", X - A, AB) / L2, 0.0, 1.0)
-            best = np.minimum(best, np.linalg.norm(X - (A + tau[:, None] * AB), axis=1))
-    return best
-
-
 def fidelity(executed_base: np.ndarray, drawn_base: np.ndarray, holes_base: np.ndarray) -> Fidelity:
     """Executed tip positions (n, 3) against the drawn tip path (m, 3) (dense, in time
     order, restricted to the span that was planned) and the holes (H, 3), base frame [m]."""
-    d = path_distances(executed_base, drawn_base)
-    back = path_distances(drawn_base, executed_base)
+    d = closest_on_polyline(executed_base, drawn_base)[0]
+    back = closest_on_polyline(drawn_base, executed_base)[0]
     holes = np.array([np.linalg.norm(executed_base - h, axis=1).min() for h in holes_base])
     return Fidelity(float(np.sqrt(np.mean(d ** 2))), float(d.max()), float(back.max()), holes, len(d))
 
@@ -373,6 +350,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     # 6. replay
     execution, where = _replay(traj, tcp_model, rehearsal, st, out, notes, say)
     figures["replay"] = {"on": where, "completed": execution.completed, "samples": int(len(execution.sample)),
+                         "max_path_deviation_mm": execution.max_path_deviation_m * 1e3,
                          "max_tracking_deviation_mm": execution.max_deviation_m * 1e3, "cause": execution.cause}
     from .robot import save_execution
     save_execution(execution, traj, out / "execution.csv")
@@ -406,7 +384,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
         drawn_base=drawn, taught_base=taught_base, planned_base=planned_true_tip, executed_base=executed,
         holes_base=holes, traj_t=traj.t, traj_q=traj.q, traj_qd=traj.qd, q_min=traj.limits.q_min,
         q_max=traj.limits.q_max, qd_max=traj.limits.qd_max, exec_t=execution.t_s, exec_q=execution.q,
-        fidelity=fid, executed_deviation_m=path_distances(executed, drawn), figures=figures, stage_s=dict(stage), notes=tuple(notes), files={k: str(v.name) for k, v in files.items()})
+        fidelity=fid, executed_deviation_m=closest_on_polyline(executed, drawn)[0], figures=figures, stage_s=dict(stage), notes=tuple(notes), files={k: str(v.name) for k, v in files.items()})
     report = write_report(out, data)
     lap("report")
     total = time.perf_counter() - wall0

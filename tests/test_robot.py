@@ -17,12 +17,13 @@ from pbd_robot.trajectory import check_limits
 
 class FakeRTDE:
     """Both interfaces in one: actual q follows moveJ targets at once and covers ``follow``
-    of the remaining distance to a servoJ target per call (1: at once)."""
+    of the remaining distance to a servoJ target per call (1: at once), the target of
+    ``delay`` calls before (0: this call's)."""
 
-    def __init__(self, model, q0, pstop_at_servo=None, lose_at_servo=None, follow=1.0):
+    def __init__(self, model, q0, pstop_at_servo=None, lose_at_servo=None, follow=1.0, delay=0):
         self.model, self.q = model, np.asarray(q0, float).copy()
         self.calls, self.pstop_at, self.lose_at = [], pstop_at_servo, lose_at_servo
-        self.follow = follow
+        self.follow, self.delay, self.targets = follow, delay, []
         self.servos = 0
         self.protective = False
         self.progress = -1
@@ -54,8 +55,10 @@ class FakeRTDE:
         self._log("servoJ", t, lookahead, gain, list(q))
         if self.pstop_at is not None and self.servos >= self.pstop_at:
             self.protective = True
+        self.targets.append(np.asarray(q, float))
         if not self.protective:
-            self.q = self.q + self.follow * (np.asarray(q, float) - self.q)
+            target = self.targets[max(len(self.targets) - 1 - self.delay, 0)]
+            self.q = self.q + self.follow * (target - self.q)
         return True
 
     def servoStop(self, a): self._log("servoStop", a); return True
@@ -100,6 +103,24 @@ NO_STALL_S = 60.0
 
 def _ur(model, fake, **kw):
     return URRobot("10.0.0.5", model, period_s=model.period_s, connect=lambda host: (fake, fake), **kw)
+
+
+def test_replay_reports_lag_apart_from_path_deviation(model, traj, approval):
+    """A servo that follows every target exactly but 25 periods late: far from the sample
+    planned for each moment, yet on the planned path all along."""
+    fake = FakeRTDE(model, traj.q[0], delay=25)
+    with _ur(model, fake, settings=URSettings(lookahead_time_s=0.05, watchdog_s=0.08)) as ur:
+        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S)
+    assert rep.completed
+    P = traj.T_base_tcp[:, :3, 3]
+    lag_m = np.linalg.norm(P[25:] - P[:-25], axis=1).max()             # furthest 25 periods apart
+    assert rep.max_deviation_m == pytest.approx(lag_m, rel=1e-6) and lag_m > 1e-3
+    assert rep.max_path_deviation_m < 1e-9
+    assert "from the planned path 0.000 mm" in rep.summary()
+    fresh = FakeRTDE(model, traj.q[0], follow=0.05)     # a servo that smooths (cuts corners) leaves the path
+    with _ur(model, fresh, settings=URSettings(lookahead_time_s=0.05, watchdog_s=0.08)) as ur:
+        cut = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S)
+    assert 1e-4 < cut.max_path_deviation_m < 0.1 * cut.max_deviation_m     # 0.45 of 9.4 mm measured
 
 
 def test_replay_approaches_streams_and_stops(model, traj, approval):

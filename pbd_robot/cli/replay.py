@@ -254,7 +254,8 @@ def _write_state(path: Path, traj, result, stopped_at, address: str) -> None:
     doc = {"format": "pbd-robot.replay", "version": 1, "trajectory_hash": traj.trajectory_hash, "address": address,
            "completed": result.completed, "stopped_sample": stopped_at,
            "stopped_t_s": None if stopped_at is None else float(traj.t[stopped_at]), "cause": result.cause,
-           "max_deviation_m": result.max_deviation_m, "final_error_rad": result.final_error_rad,
+           "max_deviation_m": result.max_deviation_m, "max_path_deviation_m": result.max_path_deviation_m,
+           "final_error_rad": result.final_error_rad,
            "last_q_rad": result.q[-1].tolist() if len(result.q) else None}
     atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
 

@@ -33,7 +33,7 @@ from scipy.interpolate import CubicHermiteSpline
 
 from ..errors import DryRunFailed, InputError, PlanError
 from ..files import atomic_write_text
-from ..geometry import rotvec_from_matrix
+from ..geometry import closest_on_polyline, rotvec_from_matrix
 from ..trajectory import Trajectory, check_limits
 from .base import Robot, RobotState
 
@@ -61,6 +61,10 @@ class ExecutionReport:
     q : (K, 6) measured joints at the end of the period [rad]
     T_base_tcp : (K, 4, 4) measured TCP [m]
     deviation_m : (K,) distance of the measured TCP from the planned TCP of that sample [m]
+        (a servo that lags its targets shows here as its lag times the speed)
+    path_deviation_m : (K,) distance of the measured TCP from the planned TCP path (the
+        polyline through the planned samples up to the last one sent), whenever it got
+        there: how well the path itself is followed [m]
     stopped_sample, stopped_t_s : the last sample sent and its planned time when the
         stream did not complete (None if it did)
     cause : why it stopped ('' if completed); state : the robot state at the end
@@ -80,6 +84,7 @@ class ExecutionReport:
     q: np.ndarray
     T_base_tcp: np.ndarray
     deviation_m: np.ndarray
+    path_deviation_m: np.ndarray
     stopped_sample: int | None
     stopped_t_s: float | None
     cause: str
@@ -95,9 +100,14 @@ class ExecutionReport:
     def max_deviation_m(self) -> float:
         return float(self.deviation_m.max(initial=0.0))
 
+    @property
+    def max_path_deviation_m(self) -> float:
+        return float(self.path_deviation_m.max(initial=0.0))
+
     def summary(self) -> str:
         head = (f"replay on {self.address}: {len(self.sample)} of {self.n_samples} samples, "
-                f"worst TCP deviation {self.max_deviation_m * 1e3:.3f} mm")
+                f"worst TCP deviation from the planned path {self.max_path_deviation_m * 1e3:.3f} mm "
+                f"(from the sample planned for that moment {self.max_deviation_m * 1e3:.3f} mm)")
         if self.completed:
             tail = " - completed"
             if self.final_error_rad is not None:
@@ -216,11 +226,13 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         except Exception as e:
             completed, cause = False, f"cannot read the joints after the stop: {e}"
     stopped = None if completed else max(last, 0)
+    P_measured = np.asarray(Ts).reshape(-1, 4, 4)[:, :3, 3]
+    path_dev = closest_on_polyline(P_measured, traj.T_base_tcp[:max(last, 0) + 1, :3, 3])[0]
     return ExecutionReport(
         trajectory_hash=traj.trajectory_hash, address=robot.address, completed=completed, n_samples=M,
         sample=np.asarray(samples, dtype=int), t_s=np.asarray(traj.t)[np.asarray(samples, dtype=int)],
         q=np.asarray(qs).reshape(-1, 6), T_base_tcp=np.asarray(Ts).reshape(-1, 4, 4),
-        deviation_m=np.asarray(devs, dtype=float), stopped_sample=stopped,
+        deviation_m=np.asarray(devs, dtype=float), path_deviation_m=path_dev, stopped_sample=stopped,
         stopped_t_s=None if completed else float(traj.t[stopped]), cause=cause,
         state=_state_text(robot), fault_seen_s=seen, stop_issued_s=issued, approach_rad=approach,
         settle_s=settle_s, settled=settled, final_error_rad=final_err)
@@ -263,18 +275,18 @@ def _check_streamable(robot, traj: Trajectory, approval) -> None:
 def execution_csv(report: ExecutionReport, traj: Trajectory) -> str:
     """CSV text: per executed period the sample, planned time [s], planned and measured
     joints [rad], planned and measured TCP (x y z [m], rx ry rz UR rotation vector [rad])
-    and the TCP deviation [m]."""
+    and the TCP deviations [m] (from the sample's planned TCP, and from the planned path)."""
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
     w.writerow(["sample", "t_s"] + [f"q{j}_plan_rad" for j in range(1, 7)] + [f"q{j}_rad" for j in range(1, 7)]
                + [f"{c}_plan" for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")]
-               + [c for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")] + ["deviation_m"])
+               + [c for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")] + ["deviation_m", "path_deviation_m"])
     for i, k in enumerate(report.sample):
         Tp, Tm = traj.T_base_tcp[k], report.T_base_tcp[i]
         row = [int(k), f"{traj.t[k]:.6f}"] + [f"{x:.9f}" for x in traj.q[k]] + [f"{x:.9f}" for x in report.q[i]]
         row += [f"{x:.9f}" for x in np.r_[Tp[:3, 3], rotvec_from_matrix(Tp[:3, :3])]]
         row += [f"{x:.9f}" for x in np.r_[Tm[:3, 3], rotvec_from_matrix(Tm[:3, :3])]]
-        row.append(f"{report.deviation_m[i]:.9f}")
+        row += [f"{report.deviation_m[i]:.9f}", f"{report.path_deviation_m[i]:.9f}"]
         w.writerow(row)
     return out.getvalue()
 
