@@ -1130,14 +1130,27 @@ def _tcp_too_fast(robot, timed: Timed, limits: Limits, period_s: float) -> np.nd
     return np.linalg.norm(np.diff(P, axis=0), axis=1) / period_s > limits.tcp_speed_max * (1 + 1e-4)
 
 
-def _plan_ptp(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None, what: str) -> Timed:
-    """A rest-to-rest joint move q0 -> q1: ruckig's time-optimal move under the joint limits
-    if its TCP keeps the speed limit; otherwise the straight joint-space line (as movej)
-    timed as a path, so that only where the TCP is fast is the move slowed (knot by knot,
-    further where the sampled TCP speed still exceeds the limit)."""
-    timed = time_ptp(q0, q1, limits, period_s, min_duration=min_duration, what=what)
-    if not np.isfinite(limits.tcp_speed_max) or not _tcp_too_fast(robot, timed, limits, period_s).any():
-        return timed
+def _ptp_slowed_uniformly(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None,
+                          what: str) -> Timed:
+    """ruckig's rest-to-rest move with every limit slowed by one time scale until the
+    sampled TCP speed keeps its limit."""
+    lim = limits
+    for _ in range(8):
+        timed = time_ptp(q0, q1, lim, period_s, min_duration=min_duration, what=what)
+        P = _fk_many(robot, timed.q)[:, :3, 3]
+        peak = float(np.max(np.linalg.norm(np.diff(P, axis=0), axis=1), initial=0.0)) / period_s
+        if peak <= limits.tcp_speed_max * (1 + 1e-4):
+            return timed
+        f = 0.97 * limits.tcp_speed_max / peak * (lim.qd_max[0] / limits.qd_max[0])
+        lim = Limits(limits.q_min, limits.q_max, limits.qd_max * f, limits.qdd_max * f**2,
+                     limits.qddd_max * f**3, limits.tcp_speed_max)
+    raise PlanError(f"{what}: cannot keep the TCP speed limit {limits.tcp_speed_max * 1e3:.0f} mm/s")
+
+
+def _ptp_line_as_path(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None,
+                      what: str) -> Timed | None:
+    """The straight joint line q0 -> q1 timed as a path (knots every PTP_KNOT_STEP_RAD), slowed
+    knot by knot where the sampled TCP speed exceeds its limit; None if that does not settle."""
     n = max(int(math.ceil(float(np.max(np.abs(q1 - q0))) / PTP_KNOT_STEP_RAD)), 4) + 1
     u = np.linspace(0.0, 1.0, n)
     q = q0[None, :] + u[:, None] * (q1 - q0)[None, :]
@@ -1153,7 +1166,25 @@ def _plan_ptp(robot, q0, q1, limits: Limits, period_s: float, min_duration: floa
         for i in np.unique(seg):
             scale[i] *= 0.9
             scale[i + 1] *= 0.9
-    raise PlanError(f"{what}: cannot keep the TCP speed limit {limits.tcp_speed_max * 1e3:.0f} mm/s")
+    return None
+
+
+def _plan_ptp(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None, what: str) -> Timed:
+    """A rest-to-rest joint move q0 -> q1: ruckig's time-optimal move under the joint limits
+    if its TCP keeps the speed limit; otherwise the faster of two slower moves that keep it:
+    the straight joint-space line (as movej) timed as a path, slowed only where the TCP is
+    fast (usually the faster), and ruckig's move slowed as a whole."""
+    timed = time_ptp(q0, q1, limits, period_s, min_duration=min_duration, what=what)
+    if not np.isfinite(limits.tcp_speed_max) or not _tcp_too_fast(robot, timed, limits, period_s).any():
+        return timed
+    line = _ptp_line_as_path(robot, q0, q1, limits, period_s, min_duration, what)
+    try:
+        whole = _ptp_slowed_uniformly(robot, q0, q1, limits, period_s, min_duration, what)
+    except PlanError:
+        if line is None:
+            raise
+        return line
+    return whole if line is None or len(whole.q) < len(line.q) else line
 
 
 def _line(T_a: np.ndarray, T_b: np.ndarray, step_m: float, step_rad: float) -> np.ndarray:
