@@ -94,13 +94,14 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
 
 def closest_on_polyline(X: np.ndarray, V: np.ndarray, brute_max: int = 64
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For points X (n, 3): the distance (n,) to the polyline through V (m, 3), and where the
-    closest point lies: segment (n,) (from V[seg] to V[seg + 1]) and parameter tau (n,) in
-    [0, 1] along it. Every segment is tried when V has at most ``brute_max`` vertices;
-    otherwise those beside the 4 nearest vertices (k-d tree), which is exact unless a
-    segment is long next to the vertex spacing around it."""
-    X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
-    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    """For points X (n, d): the distance (n,) to the polyline through V (m, d) (d = 3 for
+    positions; any d), and where the closest point lies: segment (n,) (from V[seg] to
+    V[seg + 1]) and parameter tau (n,) in [0, 1] along it. Every segment is tried when V has
+    at most ``brute_max`` vertices; otherwise those beside the 4 nearest vertices (k-d
+    tree), which is exact unless a segment is long next to the vertex spacing around it."""
+    V = np.asarray(V, dtype=np.float64)
+    V = V.reshape(len(V), -1)
+    X = np.asarray(X, dtype=np.float64).reshape(-1, V.shape[1])
     n = len(X)
     if len(V) == 1:
         return np.linalg.norm(X - V[0], axis=1), np.zeros(n, dtype=int), np.zeros(n)

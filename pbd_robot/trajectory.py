@@ -943,7 +943,9 @@ class PathSettings:
     decimate_rad: float = math.radians(0.5)  # ... and orientation [rad]
     max_step_m: float = 0.05                # knots at most this far apart [m]
     max_step_rad: float = math.radians(10.0)
-    deviation_m: float = 0.4e-3             # planned TCP path within this of the reference [m]
+    deviation_m: float = 0.4e-3             # planned TCP path within this of the reference [m] ...
+    deviation_rad: float = math.radians(0.5)  # ... and its orientation refined towards this [rad] (at the
+                                             # closest reference pose, 1 rad counting as POSE_METRIC_M_PER_RAD)
     stop_at_dwells: bool = True             # continuous mode: rest where the operator held still ...
     hold_s: float = 0.2                     # ... for this long (keep_timing: as long as demonstrated)
     max_refinements: int = 10
@@ -1044,6 +1046,24 @@ def _describe_unreachable(report, where: Callable[[int], str]) -> str:
     return "; ".join(parts) + more
 
 
+POSE_METRIC_M_PER_RAD = 0.02   # matching poses, a radian of rotation counts as 20 mm (1 deg ~ 0.35 mm)
+
+
+def _rotation_deviation(P: np.ndarray, R: Rotation, ref_P: np.ndarray, ref_R: Rotation) -> float:
+    """Largest orientation error [rad] of poses (P (n, 3), R) against a reference path
+    (ref_P (m, 3), ref_R): at the closest reference pose in position and rotation together
+    (rotation as a rotation vector from the first reference pose, weighted by
+    POSE_METRIC_M_PER_RAD, so that where the tool turns in place the comparison still finds
+    its place), slerped between the two reference poses around it."""
+    frame = ref_R[0].inv()
+    X = np.hstack([P, POSE_METRIC_M_PER_RAD * (frame * R).as_rotvec()])
+    V = np.hstack([ref_P, POSE_METRIC_M_PER_RAD * (frame * ref_R).as_rotvec()])
+    _, seg, tau = closest_on_polyline(X, V)
+    nxt = np.minimum(seg + 1, len(ref_P) - 1)
+    R_ref = ref_R[seg] * Rotation.from_rotvec(tau[:, None] * (ref_R[seg].inv() * ref_R[nxt]).as_rotvec())
+    return float((R_ref.inv() * R).magnitude().max())
+
+
 def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np.ndarray, q_start: np.ndarray,
                    limits: Limits, period_s: float, settings: PathSettings, min_speed_time: float | None,
                    where: Callable[[int], str], what: str, stops: np.ndarray = np.zeros(0, dtype=int),
@@ -1069,21 +1089,26 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
                           stops=np.searchsorted(knots, stops), holds_s=holds_s, what=what)
         T_traj = _fk_many(robot, timed.q)
         P = T_traj[:, :3, 3]
-        dev = np.zeros(len(knots) - 1)
+        R_traj = Rotation.from_matrix(T_traj[:, :3, :3])
+        dev, rot_dev = np.zeros(len(knots) - 1), np.zeros(len(knots) - 1)
         for i in range(len(knots) - 1):
             a, b = timed.knot[i], timed.knot[i + 1]
             lo, hi = max(int(knots[i]) - 1, 0), min(int(knots[i + 1]) + 1, len(ref_P) - 1)
             dev[i] = closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])[0].max()
+            rot_dev[i] = _rotation_deviation(P[a:b + 1], R_traj[a:b + 1], ref_P[lo:hi + 1], ref_R[lo:hi + 1])
         speed = np.linalg.norm(np.diff(P, axis=0), axis=1) / period_s
         too_fast = np.zeros(len(knots) - 1, dtype=bool)
         if np.isfinite(limits.tcp_speed_max):
             seg_of_sample = np.clip(np.searchsorted(timed.knot, np.arange(len(speed)), side="right") - 1, 0, len(knots) - 2)
             fast = speed > limits.tcp_speed_max * (1 + 1e-4)
             too_fast[np.unique(seg_of_sample[fast])] = True
-        far = dev > settings.deviation_m
+        far_m = dev > settings.deviation_m
+        far = far_m | (rot_dev > settings.deviation_rad)     # orientation: refined as far as it goes
         if not far.any() and not too_fast.any():
             break
         if attempt == settings.max_refinements:
+            if not far_m.any() and not too_fast.any():
+                break                 # only the orientation is off: the figures report how far
             i = int(np.argmax(dev))
             raise PlanError(f"{what}: cannot follow the path within {settings.deviation_m * 1e3:.2f} mm "
                             f"(near {where(int(knots[i]))}: {dev[i] * 1e3:.2f} mm) or the TCP speed limit "
@@ -1106,19 +1131,7 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
                 new_knots.append(m); new_q.append(qm); new_scale.append(0.5 * (scale[i] + scale[i + 1]))
             new_knots.append(b); new_q.append(q_knots[i + 1]); new_scale.append(scale[i + 1])
         knots, q_knots, scale = np.asarray(new_knots), np.asarray(new_q), np.asarray(new_scale)
-    # orientation error against the reference at the closest point of each segment's
-    # samples (slerp between the two reference poses around it)
-    rot_dev = 0.0
-    R_traj = Rotation.from_matrix(T_traj[:, :3, :3])
-    for i in range(len(knots) - 1):
-        a, b = timed.knot[i], timed.knot[i + 1]
-        lo, hi = int(knots[i]), int(knots[i + 1])
-        _, seg, tau = closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])
-        seg = seg + lo
-        nxt = np.minimum(seg + 1, len(ref_P) - 1)
-        R_ref = ref_R[seg] * Rotation.from_rotvec(tau[:, None] * (ref_R[seg].inv() * ref_R[nxt]).as_rotvec())
-        rot_dev = max(rot_dev, float((R_ref.inv() * R_traj[a:b + 1]).magnitude().max()))
-    return _PathLeg(timed, q_knots, knots, float(dev.max(initial=0.0)), rot_dev, ik.report)
+    return _PathLeg(timed, q_knots, knots, float(dev.max(initial=0.0)), float(rot_dev.max(initial=0.0)), ik.report)
 
 
 PTP_KNOT_STEP_RAD = 0.02   # knot spacing along a joint line timed as a path (largest joint) [rad]

@@ -246,6 +246,7 @@ def test_waypoint_plan_reaches_every_waypoint(segment, robot):
             dp, dr = pose_error(robot.fk_tcp(tr.q[k]), w.T_base_tcp)
             assert dp <= 0.1e-3 and dr <= math.radians(0.05)
             assert np.abs(tr.qd[k]).max() < 1e-9           # stops there
+        assert res.worst_deviation_rad <= math.radians(0.5) + 1e-9 or segment == "joint"
         if segment == "linear":   # straight lines between the waypoints, within 0.5 mm
             for i, (a, b) in enumerate(zip(tr.knots[:-1], tr.knots[1:])):
                 A, B = wps[i].T_base_tcp[:3, 3], wps[i + 1].T_base_tcp[:3, 3]

@@ -198,7 +198,7 @@ def main(args) -> int:
     robot = load_robot(args.robot)
     rows, per_case = [], []
     for name, gen, plan_kw in CASES:
-        ratios, durations, topps, devs = [], [], [], []
+        ratios, durations, topps, devs, rdevs = [], [], [], [], []
         for seed in range(args.seeds):
             rng = np.random.default_rng(seed)
             n = args.samples if gen["form"] == "continuous" else 0
@@ -212,12 +212,14 @@ def main(args) -> int:
                 durations.append(tr.duration_s)
                 topps.append(ref)
                 devs.append(res.worst_deviation_m)
+                rdevs.append(res.worst_deviation_rad)
         rows.append([name, f"{np.mean(durations):.2f}", f"{np.mean(topps):.2f}", f"{np.max(ratios):.3f}",
-                     f"{np.mean(ratios):.3f}", "-" if np.all(np.isnan(devs)) else f"{np.nanmax(devs) * 1e3:.3f}"])
+                     f"{np.mean(ratios):.3f}", "-" if np.all(np.isnan(devs)) else f"{np.nanmax(devs) * 1e3:.3f}",
+                     "-" if np.all(np.isnan(rdevs)) else f"{np.degrees(np.nanmax(rdevs)):.3f}"])
         per_case.append({"case": name, "ratios": ratios, "durations_s": durations, "topp_s": topps,
-                         "worst_deviation_m": devs})
+                         "worst_deviation_m": devs, "worst_deviation_rad": rdevs})
     print(format_table(f"trajectory duration vs TOPP-RA (same joint path, same v/a/TCP limits; {args.seeds} demos x speed 1.0, 0.5)",
-                       ["case", "ours s (mean)", "TOPP-RA s", "ratio max", "ratio mean", "worst dev mm"], rows))
+                       ["case", "ours s (mean)", "TOPP-RA s", "ratio max", "ratio mean", "worst dev mm", "deg"], rows))
     worst = max(max(c["ratios"]) for c in per_case)
     print(f"worst ratio {worst:.3f} (required <= {TOPP_RATIO_BOUND:g}): {'met' if worst <= TOPP_RATIO_BOUND else 'NOT met'}")
 
