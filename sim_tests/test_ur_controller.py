@@ -608,4 +608,8 @@ def test_bench_controller_writes_its_figures(tmp_path, capsys):
     assert res["final_error_rad"] <= 1e-3
     assert res["client"]["periods"] == 500
     assert 0.0 <= res["client"]["jitter_p50_s"] <= res["client"]["jitter_p99_s"] <= res["client"]["jitter_max_s"]
-    assert "client periods on time" in capsys.readouterr().out
+    pauses = res["machine_pauses"]
+    assert pauses["duration_s"] == 1 and 0.0 <= pauses["time_lost_s"] <= 1.0
+    assert pauses["best_on_time_fraction"] == pytest.approx(1 - pauses["gaps_over_half_period"] * 0.002)
+    out = capsys.readouterr().out
+    assert "client periods on time" in out and "best any loop can be on time here" in out

@@ -5,7 +5,8 @@ Figures: client control-period timing (a period is *on time* when it lasts withi
 period of the nominal 2 ms: |period - dt| <= dt / 2), jitter |period - dt| p50/p99/max;
 a yardstick loop that only waits
 for its periods (same priority, measured in the same run: what the machine allows); the
-stand-in's own control loop (ticks later than dt / 2 on its absolute schedule);
+machine's pauses (a loop that only reads the clock: gaps over dt / 2, which bound the
+on-time fraction any loop can reach here); the stand-in's own control loop (ticks later than dt / 2 on its absolute schedule);
 tracking (commanded vs actual while streaming, and the final joint error after the stream
 holds its last sample and servoStop).
 """
@@ -146,6 +147,30 @@ def yardstick_periods(n: int, dt: float, realtime: bool) -> np.ndarray:
     return np.diff(starts)
 
 
+def machine_pauses(duration_s: float, dt: float, realtime: bool) -> dict:
+    """Gaps in a loop that does nothing but read the clock for ``duration_s`` [s] (same
+    priority as the stream): how often and how long this machine pauses a running process.
+    Each gap longer than dt / 2 makes at least one control period late, so
+    ``best_on_time_fraction`` = 1 - (such gaps) / (periods in the run) bounds what any
+    loop can reach here."""
+    rt = realtime and _realtime_priority(RT_PRIORITY)
+    gaps = []
+    try:
+        clock = time.perf_counter
+        t0 = prev = clock()
+        while prev - t0 < duration_s:
+            now = clock()
+            if now - prev > 0.5 * dt:
+                gaps.append(now - prev)
+            prev = now
+    finally:
+        if rt:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    g = np.asarray(gaps)
+    return {"duration_s": duration_s, "gaps_over_half_period": int(len(g)), "max_gap_s": float(g.max(initial=0.0)),
+            "time_lost_s": float(g.sum()), "best_on_time_fraction": 1.0 - len(g) * dt / duration_s}
+
+
 def timing_figures(periods_s: np.ndarray, dt: float) -> dict:
     jitter = np.abs(periods_s - dt)
     return {"periods": int(len(periods_s)), "on_time_fraction": float(np.mean(jitter <= 0.5 * dt)),
@@ -167,6 +192,7 @@ def run(duration_s: float = 30.0, robot: str = "ur5e", host: str = "127.0.0.1", 
     tim = timing_figures(res["periods_s"], res["dt"])
     yard = timing_figures(yardstick_periods(int(min(duration_s, 10.0) / res["dt"]), res["dt"], res["client_realtime"]),
                           res["dt"])
+    pauses = machine_pauses(min(duration_s, 10.0), res["dt"], res["client_realtime"])
     ticks = after["ticks"] - before["ticks"]
     late = after["late_ticks"] - before["late_ticks"]
     server = {"ticks": ticks, "late_ticks": late, "on_time_fraction": 1.0 - late / max(ticks, 1),
@@ -178,6 +204,10 @@ def run(duration_s: float = 30.0, robot: str = "ur5e", host: str = "127.0.0.1", 
         ["yardstick (empty loop) periods on time", f"{yard['on_time_fraction'] * 100:.3f} %", ""],
         ["yardstick jitter p50 / p99 / max", f"{yard['jitter_p50_s'] * 1e6:.0f} / {yard['jitter_p99_s'] * 1e6:.0f} / "
                                              f"{yard['jitter_max_s'] * 1e6:.0f} us", ""],
+        ["machine pauses (a loop only reading the clock)",
+         f"{pauses['gaps_over_half_period']} over {res['dt'] * 500:.0f} ms in {pauses['duration_s']:g} s, "
+         f"longest {pauses['max_gap_s'] * 1e3:.1f} ms", ""],
+        ["best any loop can be on time here", f"{pauses['best_on_time_fraction'] * 100:.3f} %", ""],
         ["on-time ratio client / yardstick", f"{tim['on_time_fraction'] / max(yard['on_time_fraction'], 1e-9):.4f}", "1"],
         ["client loop at real-time priority", "yes" if res["client_realtime"] else "no (not permitted)", ""],
         ["client rate / nominal", f"{res['dt'] / tim['mean_period_s']:.4f}", "1"],
@@ -191,7 +221,7 @@ def run(duration_s: float = 30.0, robot: str = "ur5e", host: str = "127.0.0.1", 
                        f"(lookahead {LOOKAHEAD_S} s, gain {GAIN:g}), {robot}", ["figure", "value", "goal"], rows))
     path = write_results("controller", {
         "robot": robot, "via": via, "duration_s": duration_s, "lookahead_s": LOOKAHEAD_S, "gain": GAIN,
-        "client": tim, "yardstick": yard, "client_realtime": res["client_realtime"], "stand_in": server, "final_error_rad": res["final_error_rad"],
+        "client": tim, "yardstick": yard, "machine_pauses": pauses, "client_realtime": res["client_realtime"], "stand_in": server, "final_error_rad": res["final_error_rad"],
         "tracking_error_rad": res["tracking_error_rad"],
         "tracking_error_lag_comp_rad": res["tracking_error_lag_comp_rad"]}, output)
     print(f"wrote {path}")
