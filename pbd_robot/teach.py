@@ -66,6 +66,8 @@ class TeachSettings:
             raise InputError(f"trigger must be one of {', '.join(TRIGGERS)}, got {self.trigger!r}")
         if not (self.dwell_s > 0 and self.dwell_m > 0):
             raise InputError(f"dwell time and tolerance must be positive, got {self.dwell_s} s, {self.dwell_m} m")
+        if self.max_duration_s is not None and not self.max_duration_s > 0:
+            raise InputError(f"maximum duration must be positive, got {self.max_duration_s} s")
         if int(self.preview_every) != self.preview_every or self.preview_every < 1:
             raise InputError(f"preview interval must be a positive number of frames, got {self.preview_every}")
 

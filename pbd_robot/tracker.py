@@ -141,15 +141,16 @@ class Tracker:
         return extra
 
     # ------------------------------------------------------------------ stages
-    def _fit_residual(self, T_cam_tool: np.ndarray, obs: dict, stereo: list[int]) -> float:
-        """RMS distance [m] between the markers seen in both images, triangulated from
-        their centre rays, and the tool model at T_cam_tool."""
+    def _fit_residual(self, T_cam_tool: np.ndarray, obs: dict, stereo: list[int]) -> tuple[float, np.ndarray]:
+        """(RMS distance [m] between the markers seen in both images, triangulated from
+        their centre rays, and the tool model at T_cam_tool; those triangulated points
+        (len(stereo), 3) in the left camera frame [m])."""
         if not stereo:
-            return float("inf")
+            return float("inf"), np.zeros((0, 3))
         x = [np.array([obs[(c, k)].axis[:2] / obs[(c, k)].axis[2] for k in stereo]) for c in range(2)]
         P_tri = triangulate(self.rig, x[0], x[1])
         d = transform_points(T_cam_tool, self.tool.P_tool[stereo]) - P_tri
-        return float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+        return float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))), P_tri
 
     def _check_images(self, left: np.ndarray, right: np.ndarray) -> None:
         want = (self.rig.left.height, self.rig.left.width)
@@ -233,7 +234,7 @@ class Tracker:
         # every centre again with the size fixed and refine once more; keep whichever set
         # of measurements the tool's geometry fits better in 3-D.
         stereo_now = [k for k in range(len(tool_P)) if (0, k) in keys and (1, k) in keys]
-        before = self._fit_residual(T, obs, stereo_now)
+        before = self._fit_residual(T, obs, stereo_now)[0]
         remeasured = dict(obs)
         for c, k in keys:
             P_c = transform_points(self._T_cams_cam[c] @ T, tool_P[k:k + 1])[0]
@@ -243,16 +244,14 @@ class Tracker:
                 remeasured[(c, k)] = circ
         observations = [(c, k, remeasured[(c, k)].axis, remeasured[(c, k)].sigma_px) for c, k in keys]
         T2, res2 = refine_pose(T, observations, tool_P, self._T_cams_cam, self._f)
-        if self._fit_residual(T2, remeasured, stereo_now) < before:
+        if self._fit_residual(T2, remeasured, stereo_now)[0] < before:
             T, res, obs = T2, res2, remeasured
             err = np.hypot(res[0::2], res[1::2])
         markers_used = sorted({k for _, k in keys})
         stereo = [k for k in markers_used if (0, k) in keys and (1, k) in keys]
         if len(markers_used) < cfg.min_markers or len(stereo) < 2:
             return ToolPose(None, reason="too few markers left after refinement")
-        residual = self._fit_residual(T, obs, stereo)
-        x = [np.array([obs[(c, k)].axis[:2] / obs[(c, k)].axis[2] for k in stereo]) for c in range(2)]
-        P_tri = triangulate(self.rig, x[0], x[1])
+        residual, P_tri = self._fit_residual(T, obs, stereo)
         reproj = float(np.sqrt(np.mean(err ** 2)))
         self.last_details = TrackDetails(circles, matches, keys, local, dict(zip(stereo, P_tri)))
         max_residual = cfg.max_residual_m if len(stereo) > 3 else 0.6 * cfg.max_residual_m   # 3 points: stricter

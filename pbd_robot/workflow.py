@@ -35,7 +35,7 @@ import numpy as np
 
 from .errors import InputError
 from .files import atomic_write_text
-from .geometry import closest_on_polyline, inv_T, make_T, transform_points
+from .geometry import closest_on_polyline, inv_T, make_T, pose_error, transform_points
 
 MARKER = ".pbd-robot-demo"
 REPLAYS = ("controller", "sim")
@@ -132,15 +132,6 @@ def fidelity(executed_base: np.ndarray, drawn_base: np.ndarray, holes_base: np.n
     return Fidelity(float(np.sqrt(np.mean(d ** 2))), float(d.max()), float(back.max()), holes, len(d))
 
 
-def _pool(workers: int):
-    import concurrent.futures
-    import multiprocessing
-    if workers <= 0:
-        return None
-    ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx)
-
-
 def _render_board(rig, T_cam_board, seed: int, index: int):
     from .sim.stereo_rig import render_chessboard
     return render_chessboard(rig, T_cam_board, np.random.default_rng([seed, 1000 + index]), supersample=4)
@@ -188,7 +179,8 @@ def run_demo(out_dir: str | os.PathLike = "pbd_demo_out", settings: DemoSettings
     out, note = prepare_out_dir(out_dir, overwrite)
     if note:
         say(note)
-    pool = _pool(settings.workers)
+    from .vision.sources import process_pool
+    pool = process_pool(settings.workers)
     try:
         return _run(out, settings, pool, progress, say, wall0)
     finally:
@@ -268,15 +260,15 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
                                        spin_rad=math.radians(40.0), position_spread_m=0.12, reachable=usable,
                                        seed=st.seed)
     A, truth = [], []
-    with SimRobot(model.with_tcp(np.eye(4)), cell=Cell()) as arm:
+    with SimRobot(flange_model, cell=Cell()) as arm:
         for T_bf in poses:
             q = flange_model.ik(T_bf, arm.joint_positions())
             arm.move_joint(q, 1.5, 3.0)
             T_meas = arm.tcp_pose()                      # the flange, as the controller reports it
             A.append(T_meas)
             truth.append(T_cam_base_true @ T_meas @ T_flange_tool_true)
-    from .vision.sources import _render_pair
-    images = _map(pool, _render_pair, [(true_rig, T, tool, None, st.seed, 5000 + i, 2) for i, T in enumerate(truth)],
+    from .vision.sources import render_pair
+    images = _map(pool, render_pair, [(true_rig, T, tool, None, st.seed, 5000 + i, 2) for i, T in enumerate(truth)],
                   None, "handeye")
     A_used, B_used, labels = [], [], []
     for i, (left, right) in enumerate(images):
@@ -289,7 +281,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
             notes.append(f"hand-eye: robot pose {i} skipped, tool not tracked ({pose.reason})")
     he = calibrate_robot_held(np.array(A_used), np.array(B_used), labels=labels)
     files["handeye"] = save_handeye(he, out / "handeye.yaml")
-    he_dp, he_dr = _pose_err(he.T_base_cam, T_base_cam_true)
+    he_dp, he_dr = pose_error(he.T_base_cam, T_base_cam_true)
     figures["handeye"] = {"pairs": len(A_used), "rms_position_mm": he.rms_position_m * 1e3,
                           "T_base_cam_error_mm": he_dp * 1e3, "T_base_cam_error_deg": math.degrees(he_dr),
                           "tool_tip_error_mm": float(np.linalg.norm(he.T_flange_tool[:3, 3] - T_flange_tool_true[:3, 3])) * 1e3}
@@ -399,11 +391,6 @@ def _natural_seed(model, T_base_tcp: np.ndarray) -> np.ndarray:
     """(6,) IK of the first pose closest to an elbow-up, wrist-down posture facing the work
     (+x of the UR base frame, where the base joint is near pi) [rad]."""
     return model.ik(T_base_tcp, np.array([math.pi, -1.3, 1.6, -1.9, -1.57, 0.0]))
-
-
-def _pose_err(T, T_ref):
-    from .geometry import pose_error
-    return pose_error(T, T_ref)
 
 
 def _plain(v):

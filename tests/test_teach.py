@@ -108,3 +108,11 @@ def test_a_camera_at_another_resolution_is_refused_before_recording(tmp_path, tr
         with pytest.raises(InputError, match="left camera delivers 1280x720 frames but the stereo calibration is for 1920x1080"):
             teach(src, tracker, out)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("kw, message", [(dict(mode="free"), "teach mode"), (dict(trigger="voice"), "trigger"),
+                                         (dict(dwell_s=0.0), "dwell time"), (dict(preview_every=0), "preview interval"),
+                                         (dict(max_duration_s=-1.0), "maximum duration")])
+def test_teach_settings_refuse_bad_values(kw, message):
+    with pytest.raises(InputError, match=message):
+        TeachSettings(**kw)

@@ -118,9 +118,9 @@ def _teach(args) -> int:
             style = "red" if not s.valid or s.reachable is False else "white"
             live.update(Text(s.line(), style=style))
 
-        hint = "Enter/space marks" if trigger == "key" else ("holding still marks" if trigger == "dwell" else "")
-        console.print(f"teaching from {source.name} into {args.out}; {hint + ' a ' if hint else ''}"
-                      f"{'waypoint' if args.mode == 'waypoints' else 'event' if hint else ''}; Ctrl-C ends the recording")
+        marked = "a waypoint" if args.mode == "waypoints" else "an event"
+        hint = {"key": f"Enter/space marks {marked}; ", "dwell": f"holding still marks {marked}; "}.get(trigger, "")
+        console.print(f"teaching from {source.name} into {args.out}; {hint}Ctrl-C ends the recording")
         with source:
             if trigger == "key":
                 with KeyTrigger() as keys:

@@ -374,7 +374,18 @@ class CameraSource:
 
 # ------------------------------------------------------------------------------ synthetic rig
 
-def _render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int):
+def process_pool(workers: int):
+    """A ``concurrent.futures`` pool of ``workers`` rendering processes (fork where the
+    platform has it: the workers inherit the loaded modules); None for 0 workers."""
+    if workers <= 0:
+        return None
+    import concurrent.futures
+    import multiprocessing
+    ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx)
+
+
+def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int):
     """Worker: one rendered pair (picklable arguments; the noise drawn from (seed, index))."""
     from ..sim.stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, Scene, render_stereo
     lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
@@ -443,13 +454,7 @@ class SimSource:
         return self._truth[index]
 
     def __enter__(self):
-        if self._external is not None:
-            self._executor = self._external
-        elif self._workers > 0:
-            import concurrent.futures
-            import multiprocessing
-            ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
-            self._executor = concurrent.futures.ProcessPoolExecutor(self._workers, mp_context=ctx)
+        self._executor = self._external if self._external is not None else process_pool(self._workers)
         self._n = self._next_submit = 0
         self._pending.clear()
         return self
@@ -475,11 +480,11 @@ class SimSource:
                 raise SourceFault(f"{self.name}: the {SIDES[cam]} camera stopped delivering frames at "
                                   f"t = {self.times[k]:.2f} s (after frame {k - 1})")
         if self._executor is None:
-            left, right = _render_pair(*self._args(k))
+            left, right = render_pair(*self._args(k))
         else:
             ahead = 3 * max(self._workers, 2)
             while self._next_submit < len(self.times) and self._next_submit < k + ahead:
-                self._pending.append(self._executor.submit(_render_pair, *self._args(self._next_submit)))
+                self._pending.append(self._executor.submit(render_pair, *self._args(self._next_submit)))
                 self._next_submit += 1
             left, right = self._pending.popleft().result()
         self._n += 1
