@@ -371,7 +371,9 @@ def test_standin_killed_mid_stream_is_noticed(ur_standin):
         if p.poll() is None:
             p.kill()
             p.wait()
-    res = json.loads(out.strip().splitlines()[-1])
+    lines = out.strip().splitlines()
+    assert lines and lines[-1].startswith("{"), f"the client ended without a result (exit {p.returncode}): {err[-800:]}"
+    res = json.loads(lines[-1])
     assert res["noticed"] is not None, f"client did not notice the dead controller: {err[-500:]}"
     # time.monotonic is system-wide on Linux, so the two processes' readings compare
     assert res["noticed"] - t_kill < 0.5, res
