@@ -39,7 +39,7 @@ from .files import atomic_write_text, check_format, load_document
 from .geometry import inv_T
 from .kinematics import SingularityThresholds, load_robot
 from .sim.arm import Cell, PyBulletArm, load_cell
-from .trajectory import Limits, Trajectory, check_limits
+from .trajectory.model import Limits, Trajectory, check_limits
 
 REPORT_FORMAT = "pbd-robot.dryrun"
 KINDS = ("limit", "tcp speed", "singularity", "self collision", "cell collision", "tracking")

@@ -123,7 +123,8 @@ class SimRobot(RobotBase):
         self._period()
 
     def move_joint(self, q, speed: float, acceleration: float) -> None:
-        from ..trajectory import Limits, time_ptp
+        from ..trajectory.model import Limits
+        from ..trajectory.timing import time_ptp
         q = self.arm._joint_vector(q, "move target")
         if not (speed > 0 and acceleration > 0):
             raise InputError(f"move_joint: speed and acceleration must be positive, got {speed}, {acceleration}")

@@ -34,7 +34,7 @@ from scipy.interpolate import CubicHermiteSpline
 from ..errors import DryRunFailed, InputError, PlanError
 from ..files import atomic_write_text
 from ..geometry import closest_on_polyline, rotvec_from_matrix
-from ..trajectory import Trajectory, check_limits
+from ..trajectory.model import Trajectory, check_limits
 from .base import Robot, RobotState
 
 APPROACH_SPEED_RAD_S = 0.3        # leading joint speed of the soft approach

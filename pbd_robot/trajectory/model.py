@@ -1,0 +1,206 @@
+"""The trajectory value and its limits: :class:`Limits`, :class:`Trajectory` (and its
+hash), and the finite-difference check of every sample against the limits
+(:func:`check_limits`), reusable by every stage that holds a trajectory."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..demo import demo_hash
+from ..errors import InputError
+
+
+DOF = 6
+MODES = ("continuous", "waypoints")
+SEGMENT_KINDS = ("joint", "linear")
+
+
+# ---------------------------------------------------------------------------------------
+# limits
+# ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Limits:
+    """Joint limits (each (6,), SI: rad, rad/s, rad/s^2, rad/s^3) and the TCP speed limit [m/s]
+    (``inf``: none)."""
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    qd_max: np.ndarray
+    qdd_max: np.ndarray
+    qddd_max: np.ndarray
+    tcp_speed_max: float = math.inf
+
+    @staticmethod
+    def from_robot(robot_limits, tcp_speed_max: float = math.inf) -> "Limits":
+        """From the robot description's limits (attributes q_min ... qddd_max)."""
+        return Limits(*(np.asarray(getattr(robot_limits, n), dtype=np.float64).copy()
+                        for n in ("q_min", "q_max", "qd_max", "qdd_max", "qddd_max")),
+                      tcp_speed_max=float(tcp_speed_max))
+
+    def scaled(self, speed: float) -> "Limits":
+        """Limits for a speed factor 0 < speed <= 1: velocity x speed, acceleration x speed^2,
+        jerk x speed^3 (a uniform slow-down of time), TCP speed x speed."""
+        if not (0.0 < speed <= 1.0):
+            raise InputError(f"speed factor must be in (0, 1], got {speed}")
+        return Limits(self.q_min, self.q_max, self.qd_max * speed, self.qdd_max * speed**2,
+                      self.qddd_max * speed**3, self.tcp_speed_max * speed)
+
+    def to_dict(self) -> dict:
+        return {"q_min_rad": self.q_min.tolist(), "q_max_rad": self.q_max.tolist(),
+                "qd_max_rad_s": self.qd_max.tolist(), "qdd_max_rad_s2": self.qdd_max.tolist(),
+                "qddd_max_rad_s3": self.qddd_max.tolist(),
+                "tcp_speed_max_m_s": None if math.isinf(self.tcp_speed_max) else self.tcp_speed_max}
+
+
+# ---------------------------------------------------------------------------------------
+# the trajectory value
+# ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A timed joint trajectory sampled at the robot's period.
+
+    t         : (M,) sample times [s], t[k] = k * period_s
+    q, qd, qdd: (M, 6) joint positions [rad], velocities [rad/s], accelerations [rad/s^2]
+    T_base_tcp: (M, 4, 4) TCP pose in the robot base frame per sample [m]
+    knots     : (K,) sample indices of the path's knots (waypoints, or decimated points)
+    segments  : (K-1,) kind of each knot-to-knot segment: "joint", "linear" or "path"
+    limits    : the (speed-scaled) limits the trajectory was planned for
+    """
+
+    robot: str
+    period_s: float
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    T_base_tcp: np.ndarray
+    limits: Limits
+    speed: float
+    mode: str
+    demo_hash: str
+    knots: np.ndarray
+    segments: tuple[str, ...]
+    trajectory_hash: str = ""
+
+    def __post_init__(self):
+        m = len(self.t)
+        for name, shape in (("t", (m,)), ("q", (m, DOF)), ("qd", (m, DOF)), ("qdd", (m, DOF)),
+                            ("T_base_tcp", (m, 4, 4))):
+            got = np.asarray(getattr(self, name)).shape
+            if got != shape:
+                raise InputError(f"trajectory: {name} must have shape {shape}, got {got}")
+        if len(self.segments) != max(len(self.knots) - 1, 0):
+            raise InputError(f"trajectory: {len(self.knots)} knots need {len(self.knots) - 1} segment kinds, "
+                             f"got {len(self.segments)}")
+        if not self.trajectory_hash:
+            object.__setattr__(self, "trajectory_hash", trajectory_hash(self))
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def trajectory_hash(traj: Trajectory) -> str:
+    """SHA-256 (hex) of a trajectory's content (robot, period, samples, limits, speed, mode,
+    source demonstration, knots). Exact: JSON keeps every float bit for bit."""
+    h = hashlib.sha256(b"pbd-robot.trajectory/1\0")
+    h.update(f"{traj.robot}\0{traj.period_s!r}\0{traj.speed!r}\0{traj.mode}\0{traj.demo_hash}\0".encode())
+    for a in (traj.t, traj.q, traj.qd, traj.qdd, traj.T_base_tcp):
+        h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
+    lim = traj.limits
+    for a in (lim.q_min, lim.q_max, lim.qd_max, lim.qdd_max, lim.qddd_max, [lim.tcp_speed_max]):
+        h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
+    h.update(np.asarray(traj.knots, dtype="<i8").tobytes())
+    h.update(",".join(traj.segments).encode())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------
+# limit check (reusable by other stages)
+# ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Violation:
+    sample: int
+    t: float         # [s]
+    joint: int       # 0..5, or -1 for the TCP
+    quantity: str    # "position", "velocity", "acceleration", "jerk", "tcp speed"
+    value: float     # SI
+    limit: float     # SI
+
+    def __str__(self) -> str:
+        unit = {"position": "rad", "velocity": "rad/s", "acceleration": "rad/s^2", "jerk": "rad/s^3",
+                "tcp speed": "m/s"}[self.quantity]
+        who = "TCP" if self.joint < 0 else f"joint {self.joint}"
+        return (f"sample {self.sample} (t = {self.t:.3f} s): {who} {self.quantity} {self.value:.6g} {unit}, "
+                f"limit {self.limit:.6g} {unit}")
+
+
+# Stated tolerance of the finite-difference check: a limit L is met when |x| <= L (1 + REL_TOL)
+# + the round-off of the k-th difference (16 eps max|q| / dt^k).
+REL_TOL = 1e-6
+
+
+def finite_differences(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Velocity (M-1, 6), acceleration (M-2, 6) and jerk (M-3, 6) of samples q (M, 6) at period dt
+    by first, second and third differences."""
+    d1 = np.diff(q, axis=0)
+    d2 = np.diff(d1, axis=0)
+    d3 = np.diff(d2, axis=0)
+    return d1 / dt, d2 / dt**2, d3 / dt**3
+
+
+def check_limits(traj: Trajectory, limits: Limits | None = None, max_report: int = 20) -> list[Violation]:
+    """Every sample against the position, velocity, acceleration and jerk limits (finite
+    differences of the sampled q at the trajectory's period) and the TCP speed limit
+    (differences of the sampled TCP positions). Returns at most ``max_report`` violations,
+    worst first within each quantity; empty when the trajectory is within its limits."""
+    lim = limits or traj.limits
+    q = np.asarray(traj.q)
+    dt = traj.period_s
+    roundoff = 16 * np.finfo(float).eps * max(1.0, float(np.abs(q).max(initial=0.0)))
+    out: list[Violation] = []
+
+    def add(values: np.ndarray, limit: np.ndarray, slack: float, quantity: str, offset: int):
+        excess = np.abs(values) - (limit * (1 + REL_TOL) + slack)
+        bad = np.argwhere(excess > 0)
+        order = np.argsort(-excess[tuple(bad.T)])[:max_report]
+        for k in order:
+            i, j = int(bad[k][0]), int(bad[k][1])
+            out.append(Violation(i + offset, float(traj.t[min(i + offset, len(traj.t) - 1)]), j, quantity,
+                                 float(values[i, j]), float(limit[j])))
+
+    # position: outside [q_min, q_max]
+    below = lim.q_min - q
+    above = q - lim.q_max
+    worst = np.maximum(below, above)
+    bad = np.argwhere(worst > 1e-9)
+    for i, j in bad[:max_report]:
+        out.append(Violation(int(i), float(traj.t[i]), int(j), "position", float(q[i, j]),
+                             float(lim.q_min[j] if below[i, j] > 0 else lim.q_max[j])))
+    if len(q) >= 2:
+        v, a, jk = finite_differences(q, dt)
+        add(v, lim.qd_max, roundoff / dt, "velocity", 1)
+        if len(a):
+            add(a, lim.qdd_max, roundoff / dt**2, "acceleration", 1)
+        if len(jk):
+            add(jk, lim.qddd_max, roundoff / dt**3, "jerk", 2)
+        if np.isfinite(lim.tcp_speed_max):
+            P = np.asarray(traj.T_base_tcp)[:, :3, 3]
+            speed = np.linalg.norm(np.diff(P, axis=0), axis=1) / dt
+            excess = speed - lim.tcp_speed_max * (1 + 1e-3)
+            for i in np.argsort(-excess)[:max_report]:
+                if excess[i] <= 0:
+                    break
+                out.append(Violation(int(i) + 1, float(traj.t[i + 1]), -1, "tcp speed", float(speed[i]),
+                                     lim.tcp_speed_max))
+    return out[:max_report]
