@@ -34,7 +34,7 @@ from typing import Any, Callable, Mapping
 import cv2
 import numpy as np
 
-from .demo import DemoRecorder
+from .demonstration import DemoRecorder
 from .errors import InputError, PbdError, TrackingError, UnreachableError
 from .geometry import transform_points
 from .tracker import Tracker, ToolPose

@@ -7,7 +7,7 @@ import yaml
 
 from pbd_robot.bench.trajectory import synthetic_demo
 from pbd_robot.cli import main
-from pbd_robot.demo import save_demo
+from pbd_robot.demonstration import save_demo
 from pbd_robot.errors import InputError
 from pbd_robot.export import (UR_JOINT_NAMES, export_trajectory, load_trajectory, read_csv, save_trajectory,
                               trajectory_ros_yaml, trajectory_urscript)

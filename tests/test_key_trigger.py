@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from pbd_robot.cli import main
-from pbd_robot.demo import read_demo
+from pbd_robot.demonstration import read_demo
 from pbd_robot.sim.operator import hole_task
 from pbd_robot.sim.stereo_rig import default_rig
 from pbd_robot.teach import KeyTrigger, TeachSettings, teach

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from pbd_robot.demo import read_demo
+from pbd_robot.demonstration import read_demo
 from pbd_robot.errors import InputError
 from pbd_robot.sim.operator import SyntheticCell, Tremor, hole_task
 from pbd_robot.sim.stereo_rig import default_rig

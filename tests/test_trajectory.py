@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pbd_robot.bench.trajectory import CASES, TOPP_RATIO_BOUND, reference_duration, synthetic_demo
-from pbd_robot.demo import Demonstration
+from pbd_robot.demonstration import Demonstration
 from pbd_robot.errors import InputError, PlanError
 from pbd_robot.geometry import inv_T, pose_error
 from pbd_robot.kinematics import load_robot

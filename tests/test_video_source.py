@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pbd_robot.cli import main
-from pbd_robot.demo import read_demo
+from pbd_robot.demonstration import read_demo
 from pbd_robot.errors import InputError
 from pbd_robot.resources import packaged_file
 from pbd_robot.sim.operator import hole_task

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..demo import Demonstration
+from ..demonstration import Demonstration
 from ..geometry import inv_T, look_at, make_T
 from . import format_table, write_results
 

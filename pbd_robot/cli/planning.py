@@ -52,7 +52,7 @@ def register(commands, groups) -> None:
 
 
 def _plan(args) -> int:
-    from ..demo import read_demo
+    from ..demonstration import read_demo
     from ..errors import InputError
     from ..export import save_trajectory
     from ..geometry import make_T, matrix_from_rotvec

@@ -176,7 +176,7 @@ def _tcp(model, traj):
 
 
 def _plan_demo(path: Path, args):
-    from ..demo import read_demo
+    from ..demonstration import read_demo
     from ..errors import InputError
     from ..handeye import load_handeye
     from ..kinematics import load_robot

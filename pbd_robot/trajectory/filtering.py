@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..demo import Demonstration
+from ..demonstration import Demonstration
 from ..errors import InputError
 from ..geometry import is_rigid
 

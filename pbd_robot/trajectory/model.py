@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..demo import demo_hash
+from ..demonstration import demo_hash
 from ..errors import InputError
 
 

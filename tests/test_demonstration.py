@@ -4,7 +4,7 @@ import warnings
 import numpy as np
 import pytest
 
-from pbd_robot.demo import (DemoRecorder, DemoRecoveryWarning, Demonstration, demo_hash, load_demo,
+from pbd_robot.demonstration import (DemoRecorder, DemoRecoveryWarning, Demonstration, demo_hash, load_demo,
                             read_demo, save_demo)
 from pbd_robot.errors import InputError
 from pbd_robot.geometry import make_T, pose_error, random_rotation

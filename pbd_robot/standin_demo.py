@@ -189,7 +189,7 @@ def run_demo(out_dir: str | os.PathLike = "pbd_demo_out", settings: DemoSettings
 
 
 def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
-    from .demo import load_demo
+    from .demonstration import load_demo
     from .dryrun import DryRunSettings, dry_run, save_report
     from .export import save_trajectory
     from .handeye import calibrate_robot_held, generate_calibration_poses, save_handeye
