@@ -20,8 +20,9 @@ Two ways to find ``T_base_cam`` (left camera optical frame in the robot base fra
   point registration (Kabsch) gives ``T_base_cam``.
 
 Both return a :class:`HandEyeResult`; :func:`save_handeye` / :func:`load_handeye` keep it
-in ``calib/handeye.yaml`` (format ``pbd-robot.handeye``, version 1). Frames as in
-DESIGN.md: ``tool`` origin at the pointer tip, ``flange`` = UR tool0.
+in ``calib/handeye.yaml`` (format ``pbd-robot.handeye``, version 1; every field in
+docs/formats.md). Frames as in docs/frames.md: ``tool`` origin at the pointer tip,
+``flange`` = UR tool0.
 """
 
 from __future__ import annotations

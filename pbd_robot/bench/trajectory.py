@@ -21,7 +21,7 @@ from ..demo import Demonstration
 from ..geometry import inv_T, look_at, make_T
 from . import format_table, write_results
 
-TOPP_RATIO_BOUND = 1.3       # planned duration / time-optimal duration (issue #4)
+TOPP_RATIO_BOUND = 1.3       # planned duration / time-optimal duration: the bound the README states
 WORK_CENTRE_M = np.array([0.45, 0.05, 0.25])   # in front of a UR5e, in its base frame
 
 

@@ -1,7 +1,7 @@
 """The synthetic stereo rig: a known two-camera rig that renders the teaching tool and
 chessboards with exact ground truth.
 
-Frames (DESIGN.md): ``cam`` = left camera optical frame (x right, y down, z forward),
+Frames (docs/frames.md): ``cam`` = left camera optical frame (x right, y down, z forward),
 ``cam2`` = right camera, ``X_cam2 = R @ X_cam + T``; ``tool`` = teaching tool (origin at
 the tip, +z towards the work); ``board`` = chessboard, origin at its first inner corner,
 x along a row of inner corners, y down the columns, z into the board (OpenCV's object
