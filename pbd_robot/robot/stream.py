@@ -18,6 +18,14 @@ slow-down, resumption after a stop).
    period, with the same checks - until the arm has caught up with it;
 5. always ends with ``stop`` (servo stop), and returns an :class:`ExecutionReport` that
    names the sample, the time and the cause where it stopped.
+
+Two hooks let a caller in another thread steer a running stream (the operator's station):
+``should_stop()`` is asked once per period, after the period's checks; a non-empty answer
+is a cause, and the arm is stopped in that same period. ``speed_scale()`` is an override
+in (0, 1] read once per period: the arm stays on the rehearsed path (targets interpolated
+between its samples) and never goes faster than rehearsed; the progress rate follows the
+override smoothly (:data:`OVERRIDE_RATE_PER_S`) and changes only as fast as the
+trajectory's joint acceleration limits allow where it is.
 """
 
 from __future__ import annotations
@@ -40,6 +48,9 @@ from .base import Robot, RobotState
 APPROACH_SPEED_RAD_S = 0.3        # leading joint speed of the soft approach
 APPROACH_ACCELERATION_RAD_S2 = 0.6
 APPROACH_TOLERANCE_RAD = 2e-3     # closer than this to the first sample: no approach move
+OVERRIDE_RATE_PER_S = 2.0         # the speed override's progress rate changes at most this fast [1/s]
+OVERRIDE_RATE_ACCEL_PER_S2 = 8.0  # ... and its change itself at most this fast [1/s^2]
+OVERRIDE_MIN = 0.05               # the smallest override a speed_scale() answer is raised to
 
 
 @dataclass(frozen=True)
@@ -123,13 +134,19 @@ class ExecutionReport:
 
 def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: float | None = None,
            approach_speed: float = APPROACH_SPEED_RAD_S, approach_acceleration: float = APPROACH_ACCELERATION_RAD_S2,
-           on_period: Callable[[int, float, float], None] | None = None) -> ExecutionReport:
+           on_period: Callable[[int, float, float], None] | None = None,
+           should_stop: Callable[[], str] | None = None,
+           speed_scale: Callable[[], float] | None = None) -> ExecutionReport:
     """Stream ``traj`` to ``robot`` (see the module docstring).
 
     approval : the passing DryRunReport of this trajectory (required if robot.moves_hardware)
     stall_timeout_s : a gap between two targets longer than one period plus this [s] stops
         the stream (default 10 periods); the first target has no gap before it
     on_period : called after every period with (sample index, planned time [s], TCP deviation [m])
+    should_stop : asked once per period (and before the approach); a non-empty string stops
+        the arm in that period and is the report's cause
+    speed_scale : the speed override in (0, 1], read once per period (None: the trajectory's
+        own timing, one sample per period)
     Raises PlanError / DryRunFailed / InputError before anything moves; faults while moving
     are reported in the ExecutionReport, never raised.
     """
@@ -147,7 +164,7 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
     def fault_now() -> str:
         st = robot.state()
         if st is RobotState.OK:
-            return ""
+            return (should_stop() or "") if should_stop is not None else ""
         return robot.fault() or st.value
 
     def stalled(gap_s: float) -> str:
@@ -169,20 +186,21 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
                         cause = f"approach to the first sample ended {left:.4f} rad short"
                 if cause:
                     cause = "during the approach to the first sample: " + cause
+        progress = _Progress(traj, period, speed_scale)
         t_prev = robot.time_s()
-        for k in range(M):
-            if cause:
-                break
-            robot.servo(traj.q[k])
+        while not cause and not progress.done:
+            k, q_target, p_plan = progress.next()
+            robot.servo(q_target)
+            first = last < 0
             last = k
             now = robot.time_s()
             cause = fault_now()
-            if not cause and k > 0:
+            if not cause and not first:
                 cause = stalled(now - t_prev)
             t_prev = now
             q = robot.joint_positions()
             T = robot.tcp_pose()
-            d = float(np.linalg.norm(T[:3, 3] - traj.T_base_tcp[k, :3, 3]))
+            d = float(np.linalg.norm(T[:3, 3] - p_plan))
             samples.append(k); qs.append(q); Ts.append(T); devs.append(d)
             if on_period is not None:
                 on_period(k, float(traj.t[k]), d)
@@ -236,6 +254,86 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         stopped_t_s=None if completed else float(traj.t[stopped]), cause=cause,
         state=_state_text(robot), fault_seen_s=seen, stop_issued_s=issued, approach_rad=approach,
         settle_s=settle_s, settled=settled, final_error_rad=final_err)
+
+
+class _Progress:
+    """The target of each period: sample k in period k, or, with a speed override, the
+    point ``s`` (in samples, fractional) that advances by the progress rate ``r`` per period.
+
+    ``r`` follows the override with |dr/dt| <= OVERRIDE_RATE_PER_S and |d2r/dt2| <=
+    OVERRIDE_RATE_ACCEL_PER_S2, and dr/dt is further held where the joint acceleration of
+    the target, r^2 qdd(s) + dr/dt qd(s), would leave the trajectory's acceleration limits.
+    Targets between samples are cubic Hermite in position and velocity."""
+
+    def __init__(self, traj: Trajectory, period_s: float, speed_scale):
+        self.traj, self.dt, self.scale = traj, float(period_s), speed_scale   # period_s: traj.period_s
+        self.M = len(traj)
+        self.k = 0
+        self.s = 0.0
+        self.r = 1.0 if speed_scale is None else self._wanted()
+        self.r_d = 0.0
+        self.done = self.M == 0
+
+    def _wanted(self) -> float:
+        x = float(self.scale())
+        if not math.isfinite(x):
+            return 1.0
+        return min(max(x, OVERRIDE_MIN), 1.0)
+
+    def next(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """(sample index, target q (6,) [rad], planned TCP position (3,) [m]) of this period."""
+        tr = self.traj
+        if self.scale is None:
+            k = self.k
+            self.k += 1
+            self.done = self.k >= self.M
+            return k, tr.q[k], tr.T_base_tcp[k, :3, 3]
+        s = min(self.s, self.M - 1.0)
+        i = min(int(s), self.M - 2) if self.M > 1 else 0
+        u = s - i
+        if self.M == 1 or u <= 1e-12:
+            q, p, qd, qdd = tr.q[i], tr.T_base_tcp[i, :3, 3], tr.qd[i], tr.qdd[i]
+        else:
+            dt = float(tr.t[i + 1] - tr.t[i])
+            h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+            q = h00 * tr.q[i] + h10 * dt * tr.qd[i] + h01 * tr.q[i + 1] + h11 * dt * tr.qd[i + 1]
+            p = (1 - u) * tr.T_base_tcp[i, :3, 3] + u * tr.T_base_tcp[i + 1, :3, 3]
+            qd = (1 - u) * tr.qd[i] + u * tr.qd[i + 1]
+            qdd = (1 - u) * tr.qdd[i] + u * tr.qdd[i + 1]
+        k = int(round(s))
+        if s >= self.M - 1 - 1e-9:
+            self.done = True
+            return self.M - 1, tr.q[-1], tr.T_base_tcp[-1, :3, 3]
+        self._advance(qd, qdd)
+        return k, q, p
+
+    def _advance(self, qd: np.ndarray, qdd: np.ndarray) -> None:
+        dt, r = self.dt, self.r
+        want = self._wanted()
+        # the rate change that brings r to the override, limited in speed and in its own change
+        r_d_goal = float(np.clip((want - r) / dt, -OVERRIDE_RATE_PER_S, OVERRIDE_RATE_PER_S))
+        # braking distance of the rate change: do not overshoot the override
+        if abs(want - r) < self.r_d ** 2 / (2 * OVERRIDE_RATE_ACCEL_PER_S2) and np.sign(self.r_d) == np.sign(want - r):
+            r_d_goal = 0.0
+        step = OVERRIDE_RATE_ACCEL_PER_S2 * dt
+        r_d = float(np.clip(r_d_goal, self.r_d - step, self.r_d + step))
+        # joint acceleration of the target: r^2 qdd + r_d qd within the trajectory's limits
+        a_max = self.traj.limits.qdd_max
+        lo, hi = -math.inf, math.inf
+        for j in range(len(qd)):
+            if abs(qd[j]) < 1e-9:
+                continue
+            a, b = (-a_max[j] - r * r * qdd[j]) / qd[j], (a_max[j] - r * r * qdd[j]) / qd[j]
+            lo, hi = max(lo, min(a, b)), min(hi, max(a, b))
+        if lo <= hi:
+            r_d = float(np.clip(r_d, lo, hi))
+        else:
+            r_d = 0.0
+        r += r_d * dt
+        if not OVERRIDE_MIN < r < 1.0:
+            r, r_d = min(max(r, OVERRIDE_MIN), 1.0), 0.0
+        self.r, self.r_d = r, r_d
+        self.s += r        # samples per period: the robot streams at the trajectory's period
 
 
 def _state_text(robot) -> str:
