@@ -24,7 +24,7 @@ import numpy as np
 
 from .errors import InputError
 from .files import as_array, as_float, atomic_write_text, check_format, field, load_document, read_text
-from .robot.ur import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
+from .robot.servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from .trajectory.model import DOF, MODES, Limits, Trajectory
 
 FORMAT = "pbd-robot.trajectory"

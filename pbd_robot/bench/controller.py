@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from ..robot.ur import SERVOJ_GAIN as GAIN
-from ..robot.ur import SERVOJ_LOOKAHEAD_S as LOOKAHEAD_S   # the servoJ settings replay uses
+from ..robot.servo import SERVOJ_GAIN as GAIN
+from ..robot.servo import SERVOJ_LOOKAHEAD_S as LOOKAHEAD_S   # the servoJ settings replay uses
 from . import format_table, write_results
 
 # controller watchdog of the URRobot path [s]: above the ~0.1 s scheduling stalls this

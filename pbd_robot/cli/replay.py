@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..robot.ur import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
+from ..robot.servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from . import input_path
 
 

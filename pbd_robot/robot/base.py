@@ -13,6 +13,7 @@ connection): the controller simply stops obeying, and :meth:`Robot.state` /
 from __future__ import annotations
 
 import enum
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -24,6 +25,16 @@ class RobotState(str, enum.Enum):
     PROTECTIVE_STOP = "protective stop"
     EMERGENCY_STOP = "emergency stop"
     DISCONNECTED = "disconnected"
+
+
+@dataclass(frozen=True)
+class Settle:
+    """How a stream ends on a backend whose servo lags its target: the last sample is held
+    (sent every period) for at least ``min_s`` [s], then until every measured joint is
+    within ``tolerance_rad`` [rad] of it, for at most ``max_s`` [s] in all."""
+    min_s: float
+    max_s: float
+    tolerance_rad: float
 
 
 @runtime_checkable

@@ -14,7 +14,7 @@ slow-down, resumption after a stop).
    state not OK, a stalled stream, Ctrl-C, an exception) makes it call ``stop`` in that
    same period;
 4. for a backend whose servo lags its target (it has a ``settle`` attribute, a
-   :class:`Settle`; URRobot: servoJ's lookahead), holds the last sample - sends it every
+   :class:`~.base.Settle`; URRobot: servoJ's lookahead), holds the last sample - sends it every
    period, with the same checks - until the arm has caught up with it;
 5. always ends with ``stop`` (servo stop), and returns an :class:`ExecutionReport` that
    names the sample, the time and the cause where it stopped.
@@ -51,16 +51,6 @@ APPROACH_TOLERANCE_RAD = 2e-3     # closer than this to the first sample: no app
 OVERRIDE_RATE_PER_S = 2.0         # the speed override's progress rate changes at most this fast [1/s]
 OVERRIDE_RATE_ACCEL_PER_S2 = 8.0  # ... and its change itself at most this fast [1/s^2]
 OVERRIDE_MIN = 0.05               # the smallest override a speed_scale() answer is raised to
-
-
-@dataclass(frozen=True)
-class Settle:
-    """How a stream ends on a backend whose servo lags its target: the last sample is held
-    (sent every period) for at least ``min_s`` [s], then until every measured joint is
-    within ``tolerance_rad`` [rad] of it, for at most ``max_s`` [s] in all."""
-    min_s: float
-    max_s: float
-    tolerance_rad: float
 
 
 @dataclass(frozen=True, eq=False)

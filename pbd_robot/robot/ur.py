@@ -40,18 +40,12 @@ import numpy as np
 
 from ..errors import InputError, RobotFault
 from ..geometry import make_T, matrix_from_rotvec
-from .base import RobotBase, RobotState
-from .stream import Settle
+from .base import RobotBase, RobotState, Settle
+from .servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 
 # watchdog period while the arm is at rest between motions [s]: the documented way to
 # remove a watchdog is to stop the program, so at rest it is only made very long
 IDLE_WATCHDOG_S = 3600.0
-
-# servoJ defaults. The planned trajectories are already jerk-limited, so servoJ needs
-# little smoothing of its own: its commanded position lags the target by about the
-# lookahead time and rounds corners (UR's range 0.03..0.2 s; UR's ROS driver uses 0.03 s)
-SERVOJ_LOOKAHEAD_S = 0.05
-SERVOJ_GAIN = 300.0
 
 
 @dataclass(frozen=True)
