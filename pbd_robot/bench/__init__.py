@@ -11,11 +11,12 @@ import json
 import platform
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from ..files import atomic_write_text
+from ..tables import format_table  # noqa: F401  (the benchmarks import it from here)
 
 DEFAULT_DIR = Path("bench_results")
 
@@ -38,16 +39,6 @@ def write_results(name: str, results: dict[str, Any], path: str | Path | None = 
     return atomic_write_text(result_path(name, path), json.dumps(doc, indent=2, default=_plain) + "\n")
 
 
-def format_table(title: str, columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A plain-text table (monospace), numbers formatted by the caller or with 4 significant digits."""
-    cells = [[_cell(v) for v in row] for row in rows]
-    widths = [max(len(str(c)) for c in col) for col in zip(columns, *cells)] if cells else [len(c) for c in columns]
-    line = "  ".join(f"{c:<{w}}" for c, w in zip(columns, widths))
-    out = [title, line, "-" * len(line)]
-    out += ["  ".join(f"{c:<{w}}" for c, w in zip(row, widths)) for row in cells]
-    return "\n".join(out)
-
-
 def timed(fn, *args, repeat: int = 1, **kwargs) -> tuple[Any, list[float]]:
     """Run ``fn`` ``repeat`` times; return (last result, list of wall times [s])."""
     times = []
@@ -57,12 +48,6 @@ def timed(fn, *args, repeat: int = 1, **kwargs) -> tuple[Any, list[float]]:
         result = fn(*args, **kwargs)
         times.append(time.perf_counter() - t0)
     return result, times
-
-
-def _cell(v: Any) -> str:
-    if isinstance(v, (float, np.floating)):
-        return f"{v:.4g}"
-    return str(v)
 
 
 def _plain(v: Any):

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from ..bench import format_table
+from ..tables import format_table
 from ..errors import InputError
 from ..geometry import rotvec_from_matrix
 from ..handeye import (ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points, load_pose_pairs,

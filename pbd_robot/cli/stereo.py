@@ -8,7 +8,7 @@ import math
 import os
 import sys
 
-from ..bench import format_table
+from ..tables import format_table
 from ..errors import InputError
 
 
