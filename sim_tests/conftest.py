@@ -1,6 +1,6 @@
 import pytest
 
-from pbd_robot.bench.dryrun import waypoint_trajectory
+from pbd_robot.testing import waypoint_trajectory
 from pbd_robot.kinematics import load_robot
 
 

@@ -469,7 +469,7 @@ def test_replay_through_urrobot_ends_on_the_last_sample(ur_standin, model, short
 @pytest.fixture(scope="module")
 def brief_traj(model):
     """A valid ~1.2 s trajectory (ur5e, 500 Hz)."""
-    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.testing import waypoint_trajectory
     return waypoint_trajectory(model, 0.6, seed=4)
 
 

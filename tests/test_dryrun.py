@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from pbd_robot.bench.dryrun import waypoint_trajectory
+from pbd_robot.testing import waypoint_trajectory
 from pbd_robot.dryrun import DryRunSettings, dry_run, load_report, report_path, save_report
 from pbd_robot.errors import InputError
 from pbd_robot.geometry import make_T

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 import yaml
 
-from pbd_robot.bench.trajectory import synthetic_demo
 from pbd_robot.cli import main
 from pbd_robot.demonstration import save_demo
 from pbd_robot.errors import InputError
@@ -14,6 +13,7 @@ from pbd_robot.export import (UR_JOINT_NAMES, export_trajectory, load_trajectory
 from pbd_robot.geometry import transform_points
 from pbd_robot.handeye import calibrate_touch_points, save_handeye
 from pbd_robot.kinematics import load_robot
+from pbd_robot.testing import synthetic_demo
 from pbd_robot.trajectory import PlanRequest, plan
 
 

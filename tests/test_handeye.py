@@ -11,6 +11,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
+from pbd_robot import testing
 from pbd_robot.bench import handeye as bench
 from pbd_robot.cli import main
 from pbd_robot.errors import CalibrationError, InputError
@@ -24,9 +25,9 @@ SEEDS = (1, 2, 3, 4, 5)
 
 def cell_and_pairs(seed, outlier=None, noise=True):
     rng = np.random.default_rng(seed)
-    cell = bench.make_cell(rng)
+    cell = testing.make_cell(rng)
     if noise:
-        A, B = bench.simulate_pairs(cell, rng, 15, outlier=outlier)
+        A, B = testing.simulate_pairs(cell, rng, 15, outlier=outlier)
     else:
         A = np.array(generate_calibration_poses(cell.center_base, 15, T_flange_tool=cell.T_flange_tool))
         B = np.array([inv_T(cell.T_base_cam) @ a @ cell.T_flange_tool for a in A])
@@ -81,7 +82,7 @@ def test_opencv_wrappers_solve_eye_to_hand_exactly():
 def test_outlier_pair_dropped_and_named(seed, offset_m, angle_deg):
     cell, A, B = cell_and_pairs(seed)
     k = 6
-    B[k] = bench._gross(B[k], np.random.default_rng(seed), offset_m, math.radians(angle_deg))
+    B[k] = testing._gross(B[k], np.random.default_rng(seed), offset_m, math.radians(angle_deg))
     labels = [f"samples.jsonl line {i + 1}" for i in range(len(A))]
     res = calibrate_robot_held(A, B, labels=labels, leave_one_out=True)
     assert [r.index for r in res.dropped] == [k]
@@ -100,7 +101,7 @@ def test_keep_outliers_uses_every_pair():
 
 def test_rotations_about_one_axis_rejected():
     rng = np.random.default_rng(3)
-    cell = bench.make_cell(rng)
+    cell = testing.make_cell(rng)
     A = np.array([make_T(Rotation.from_rotvec([0, 0, a]).as_matrix() @ np.diag([1.0, -1, -1]),
                          cell.center_base + rng.uniform(-0.1, 0.1, 3)) for a in np.linspace(-1, 1, 12)])
     B = np.array([inv_T(cell.T_base_cam) @ a @ cell.T_flange_tool for a in A])
@@ -114,7 +115,7 @@ def test_rotations_about_one_axis_rejected():
 
 def test_poor_diversity_warned():
     rng = np.random.default_rng(4)
-    cell = bench.make_cell(rng)
+    cell = testing.make_cell(rng)
     # mostly about z, a little about x: solvable, but the axes are nearly parallel and the range small
     A = np.array([make_T(Rotation.from_rotvec([0.02 * math.sin(3 * a), 0, 0.2 * a]).as_matrix() @ np.diag([1.0, -1, -1]),
                          cell.center_base + rng.uniform(-0.15, 0.15, 3)) for a in np.linspace(-1, 1, 12)])
@@ -180,14 +181,14 @@ def test_touch_points_bound_and_outlier_named():
     errs = []
     for seed in SEEDS:
         rng = np.random.default_rng(seed)
-        cell = bench.make_cell(rng)
-        P_base, P_cam = bench.simulate_touch(cell, rng, 8)
+        cell = testing.make_cell(rng)
+        P_base, P_cam = testing.simulate_touch(cell, rng, 8)
         res = calibrate_touch_points(P_base, P_cam)
         assert res.method == METHOD_TOUCH and not res.dropped
         e_mm, e_deg = errors_mm_deg(res.T_base_cam, cell.T_base_cam)
         assert e_mm < 4.0 and e_deg < 0.3, f"seed {seed}: {e_mm:.2f} mm {e_deg:.3f} deg"
         errs.append(e_mm)
-        P_base, P_cam = bench.simulate_touch(cell, rng, 8, outlier=2)
+        P_base, P_cam = testing.simulate_touch(cell, rng, 8, outlier=2)
         res = calibrate_touch_points(P_base, P_cam, labels=[f"p.jsonl line {i + 1}" for i in range(8)])
         assert [r.label for r in res.dropped] == ["p.jsonl line 3"]
         assert errors_mm_deg(res.T_base_cam, cell.T_base_cam)[0] < 4.0
@@ -197,7 +198,7 @@ def test_touch_points_bound_and_outlier_named():
 
 def test_touch_points_geometry_checks():
     rng = np.random.default_rng(21)
-    cell = bench.make_cell(rng)
+    cell = testing.make_cell(rng)
     line = cell.center_base + np.linspace(-0.2, 0.2, 6)[:, None] * [1.0, 0.5, 0.0]
     with pytest.raises(CalibrationError, match="collinear"):
         calibrate_touch_points(line, (inv_T(cell.T_base_cam) @ np.c_[line, np.ones(6)].T).T[:, :3])
@@ -231,7 +232,7 @@ def test_handeye_file_round_trip(tmp_path):
     assert back.dropped[0].reason == res.dropped[0].reason
     assert math.isclose(back.loo_spread_m, res.loo_spread_m) and back.date == res.date
 
-    touch = calibrate_touch_points(*bench.simulate_touch(cell, np.random.default_rng(1), 8))
+    touch = calibrate_touch_points(*testing.simulate_touch(cell, np.random.default_rng(1), 8))
     back = load_handeye(save_handeye(touch, tmp_path / "touch.yaml"))
     assert back.T_flange_tool is None and back.rms_rotation_rad is None
     assert np.allclose(back.T_base_cam, touch.T_base_cam, atol=1e-12)
@@ -272,7 +273,7 @@ def test_cli_handeye_and_touch(tmp_path, capsys):
     assert f"dropped {samples} line 5" in text and "leave-one-out spread" in text and "DROPPED" in text
     assert errors_mm_deg(load_handeye(out).T_base_cam, cell.T_base_cam)[0] < 2.5
 
-    P_base, P_cam = bench.simulate_touch(cell, np.random.default_rng(2), 8)
+    P_base, P_cam = testing.simulate_touch(cell, np.random.default_rng(2), 8)
     points = tmp_path / "points.jsonl"
     points.write_text("".join(json.dumps({"p_base": b.tolist(), "p_cam": c.tolist()}) + "\n\n" for b, c in zip(P_base, P_cam)))
     assert main(["calibrate", "touch", "--points", str(points), "--out", str(out)]) == 0

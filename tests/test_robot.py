@@ -6,7 +6,7 @@ import datetime
 import numpy as np
 import pytest
 
-from pbd_robot.bench.dryrun import waypoint_trajectory
+from pbd_robot.testing import waypoint_trajectory
 from pbd_robot.dryrun import DryRunSettings, dry_run
 from pbd_robot.errors import DryRunFailed, InputError, PlanError, RobotFault
 from pbd_robot.kinematics import load_robot

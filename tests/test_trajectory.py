@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pbd_robot.bench.trajectory import CASES, TOPP_RATIO_BOUND, reference_duration, synthetic_demo
+from pbd_robot.bench.trajectory import CASES, TOPP_RATIO_BOUND, reference_duration
 from pbd_robot.demonstration import Demonstration
 from pbd_robot.errors import InputError, PlanError
 from pbd_robot.geometry import inv_T, pose_error
 from pbd_robot.kinematics import load_robot
+from pbd_robot.testing import synthetic_demo
 from pbd_robot.trajectory import (REL_TOL, FilterSettings, Limits, PathSettings, PlanRequest, Trajectory,
                                   WaypointSettings, check_limits, decimate, find_waypoints, plan, reject_outliers, smooth_path,
                                   tcp_poses, time_path, time_ptp, trim_idle)

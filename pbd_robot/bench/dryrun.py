@@ -9,43 +9,9 @@ checks), measured in the same run.
 
 from __future__ import annotations
 
-import math
 import time
 
-import numpy as np
-
-from ..errors import InputError
-
-
-def waypoint_trajectory(model, duration_s: float, seed: int = 0, speed: float = 0.5, q_home=None):
-    """A valid Trajectory of at least ``duration_s`` [s]: joint moves through random
-    configurations within +-0.6 rad of ``q_home`` (default upper arm up, wrist down),
-    |sin q3| and |sin q5| > 0.4, wrist centre > 0.15 m from the shoulder singularity,
-    TCP at least 0.25 m above the base plane."""
-    from ..trajectory import Limits, Trajectory, concatenate, time_ptp
-    rng = np.random.default_rng(seed)
-    home = np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0]) if q_home is None else np.asarray(q_home, float)
-    lim = Limits.from_robot(model.limits).scaled(speed)
-    parts, q, total = [], home, 0.0
-    while total < duration_s:
-        for _ in range(1000):
-            cand = home + rng.uniform(-0.6, 0.6, 6)
-            if (abs(math.sin(cand[2])) > 0.4 and abs(math.sin(cand[4])) > 0.4
-                    and model.fk_tcp(cand)[2, 3] > 0.25 and model.singularity_measures(cand)[2] > 0.15):
-                break
-        else:
-            raise InputError("no valid random configuration found")
-        part = time_ptp(q, cand, lim, model.period_s)
-        parts.append(part)
-        total += (len(part.q) - 1) * model.period_s
-        q = cand
-    whole = concatenate(parts, model.period_s)
-    T = np.stack([model.fk_tcp(x) for x in whole.q])
-    n = len(whole.q)
-    return Trajectory(robot=model.name, period_s=model.period_s, t=np.arange(n) * model.period_s, q=whole.q,
-                      qd=whole.qd, qdd=whole.qdd, T_base_tcp=T, limits=lim, speed=speed, mode="waypoints",
-                      demo_hash=f"bench seed {seed}", knots=np.asarray(whole.knot),
-                      segments=("joint",) * (len(whole.knot) - 1))
+from ..testing import waypoint_trajectory
 
 
 def _yardstick_steps_per_s(model, n: int = 3000) -> float:

@@ -18,112 +18,21 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
-from ..geometry import inv_T, look_at, make_T, pose_error, transform_points
-from ..handeye import calibrate_robot_held, calibrate_touch_points, generate_calibration_poses
+from ..geometry import inv_T, make_T, pose_error
+from ..handeye import calibrate_robot_held, calibrate_touch_points
+from ..testing import (OUTLIER_M, OUTLIER_RAD, ROBOT_NOISE_M, ROBOT_NOISE_RAD, TOUCH_BASE_NOISE_M, TOUCH_CAM_NOISE_M,
+                       TRACKER_NOISE_M, TRACKER_NOISE_RAD, make_cell, simulate_pairs, simulate_touch)
 from . import format_table, write_results
-
-TRACKER_NOISE_M = 0.3e-3
-TRACKER_NOISE_RAD = math.radians(0.2)
-ROBOT_NOISE_M = 0.1e-3
-ROBOT_NOISE_RAD = math.radians(0.01)
-OUTLIER_M = 10e-3
-OUTLIER_RAD = math.radians(2.0)
-TOUCH_CAM_NOISE_M = 0.3e-3
-TOUCH_BASE_NOISE_M = 0.2e-3
 
 HAND_EYE_METHODS = (("TSAI", cv2.CALIB_HAND_EYE_TSAI), ("PARK", cv2.CALIB_HAND_EYE_PARK),
                     ("HORAUD", cv2.CALIB_HAND_EYE_HORAUD), ("ANDREFF", cv2.CALIB_HAND_EYE_ANDREFF),
                     ("DANIILIDIS", cv2.CALIB_HAND_EYE_DANIILIDIS))
 ROBOT_WORLD_METHODS = (("SHAH", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH), ("LI", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI))
-
-
-@dataclass(frozen=True, eq=False)
-class SyntheticCell:
-    """Ground truth of a synthetic cell.
-
-    T_base_cam : (4, 4) left camera in the base frame [m]
-    T_flange_tool : (4, 4) teaching tool on the flange [m]
-    center_base : (3,) workspace centre the poses are generated around [m]
-    """
-    T_base_cam: np.ndarray
-    T_flange_tool: np.ndarray
-    center_base: np.ndarray
-
-
-def make_cell(rng: np.random.Generator) -> SyntheticCell:
-    center = np.array([0.45, 0.0, 0.25]) + rng.uniform(-0.05, 0.05, 3)
-    az = math.radians(rng.uniform(-40.0, 40.0))
-    dist = rng.uniform(1.4, 1.6)
-    height = rng.uniform(0.5, 0.9)
-    horiz = math.sqrt(dist ** 2 - height ** 2)
-    eye = np.array([horiz * math.cos(az), horiz * math.sin(az), height])
-    T_base_cam = make_T(look_at(eye, center), eye)
-    offset = np.array([*rng.uniform(-0.03, 0.03, 2), rng.uniform(0.10, 0.20)])
-    R_ft = Rotation.from_rotvec([0, 0, rng.uniform(-math.pi, math.pi)]).as_matrix() @ \
-        Rotation.from_rotvec(np.append(rng.normal(size=2), 0.0) * math.radians(5)).as_matrix()
-    return SyntheticCell(T_base_cam, make_T(R_ft, offset), center)
-
-
-def ur5e_like_reachable(T_base_flange: np.ndarray) -> bool:
-    """A UR5e-sized reach shell: the flange 0.25-0.85 m from the shoulder (0.163 m above
-    the base) and above the table. A stand-in for IK, good enough for a synthetic cell."""
-    d = np.linalg.norm(T_base_flange[:3, 3] - [0.0, 0.0, 0.163])
-    return bool(0.25 <= d <= 0.85 and T_base_flange[2, 3] > 0.05)
-
-
-def visible(T_base_cam: np.ndarray, T_base_tool: np.ndarray, half_fov_rad: float = math.radians(30.0)) -> bool:
-    p = transform_points(inv_T(T_base_cam), T_base_tool[None, :3, 3])[0]
-    return bool(p[2] > 0.3 and math.atan2(math.hypot(p[0], p[1]), p[2]) < half_fov_rad)
-
-
-def _noisy(T: np.ndarray, rng, sigma_m: float, sigma_rad: float) -> np.ndarray:
-    """T @ exp(delta): per-axis Gaussian rotation and translation in T's own (moving) frame."""
-    d = make_T(Rotation.from_rotvec(rng.normal(scale=sigma_rad, size=3)).as_matrix(), rng.normal(scale=sigma_m, size=3))
-    return T @ d
-
-
-def _gross(T: np.ndarray, rng, offset_m: float, angle_rad: float) -> np.ndarray:
-    u, w = rng.normal(size=3), rng.normal(size=3)
-    return T @ make_T(Rotation.from_rotvec(w / np.linalg.norm(w) * angle_rad).as_matrix(), u / np.linalg.norm(u) * offset_m)
-
-
-def simulate_pairs(cell: SyntheticCell, rng: np.random.Generator, n: int = 15,
-                   outlier: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Noisy (T_base_flange (n, 4, 4), T_cam_tool (n, 4, 4)) for a robot-held calibration;
-    pair ``outlier`` (if given) is grossly wrong."""
-    X = cell.T_flange_tool
-    guess = make_T(np.eye(3), [0.0, 0.0, 0.15])   # what the user knows of the tool mount
-
-    def ok(T):
-        return ur5e_like_reachable(T) and visible(cell.T_base_cam, T @ X)
-
-    A_true = np.array(generate_calibration_poses(cell.center_base, n, T_flange_tool=guess, reachable=ok,
-                                                 seed=int(rng.integers(1 << 31))))
-    B_true = np.array([inv_T(cell.T_base_cam) @ A @ X for A in A_true])
-    A = np.array([_noisy(T, rng, ROBOT_NOISE_M, ROBOT_NOISE_RAD) for T in A_true])
-    B = np.array([_noisy(T, rng, TRACKER_NOISE_M, TRACKER_NOISE_RAD) for T in B_true])
-    if outlier is not None:
-        B[outlier] = _gross(B[outlier], rng, OUTLIER_M, OUTLIER_RAD)
-    return A, B
-
-
-def simulate_touch(cell: SyntheticCell, rng: np.random.Generator, n: int = 8,
-                   outlier: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Noisy (P_base (n, 3), P_cam (n, 3)) touched points; point ``outlier`` is off by 10 mm."""
-    P = cell.center_base + rng.uniform(-0.5, 0.5, (n, 3)) * [0.5, 0.5, 0.25]
-    P_base = P + rng.normal(scale=TOUCH_BASE_NOISE_M, size=P.shape)
-    P_cam = transform_points(inv_T(cell.T_base_cam), P) + rng.normal(scale=TOUCH_CAM_NOISE_M, size=P.shape)
-    if outlier is not None:
-        u = rng.normal(size=3)
-        P_cam[outlier] += u / np.linalg.norm(u) * OUTLIER_M
-    return P_base, P_cam
 
 
 def opencv_hand_eye(A: np.ndarray, B: np.ndarray, method: int) -> np.ndarray:

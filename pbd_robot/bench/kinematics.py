@@ -1,7 +1,8 @@
 """``pbd-robot bench kinematics``: FK against DH, IK success/accuracy/speed, unreachable
 poses, path reachability.
 
-The pose sets are built here so that tests can use the same constructions on small sets:
+The pose sets are built by :mod:`pbd_robot.testing` (the tests use the same constructions on
+small sets):
 - reachable poses: FK of random joints within the limits (ground truth q known);
 - beyond reach: TCP farther from the shoulder than the sum of all link offsets
   (|a2| + |a3| + d4 + d5 + d6 + |TCP offset|), so no joint values can reach them;
@@ -17,92 +18,14 @@ The pose sets are built here so that tests can use the same constructions on sma
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 
 from ..errors import UnreachableError
-from ..geometry import make_T, random_rotation, rotvec_from_matrix
-from ..kinematics import (BRANCH_FLIP, JointLimits, RobotModel, dh_fk, load_robot, shipped_robots)
+from ..kinematics import BRANCH_FLIP, RobotModel, dh_fk, load_robot, shipped_robots
+from ..testing import beyond_reach_poses, demo_path, outside_limits_poses, pose_errors, random_joints
 from . import format_table, write_results
-
-
-def random_joints(robot: RobotModel, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 6) joints uniform within the robot's position limits [rad]."""
-    return rng.uniform(robot.limits.q_min, robot.limits.q_max, size=(n, 6))
-
-
-def reach_bound(robot: RobotModel) -> float:
-    """Upper bound [m] of the TCP distance from the shoulder point (0, 0, d1) of a UR arm."""
-    a, d = robot.dh.a, robot.dh.d
-    return float(abs(a[1]) + abs(a[2]) + abs(d[3]) + abs(d[4]) + abs(d[5]) + np.linalg.norm(robot.T_flange_tcp[:3, 3]))
-
-
-def beyond_reach_poses(robot: RobotModel, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 4, 4) TCP poses farther than reach_bound + 10..500 mm from the shoulder."""
-    shoulder = np.array([0.0, 0.0, robot.dh.d[0]])
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    dist = reach_bound(robot) + rng.uniform(0.01, 0.5, size=n)
-    return np.array([make_T(random_rotation(rng), shoulder + ui * di) for ui, di in zip(u, dist)])
-
-
-def reduced_base_limits(robot: RobotModel, half_range: float = math.pi / 4) -> RobotModel:
-    """The robot with the base joint limited to [-half_range, half_range]."""
-    lim = robot.limits
-    q_min, q_max = lim.q_min.copy(), lim.q_max.copy()
-    q_min[0], q_max[0] = -half_range, half_range
-    return robot.with_limits(JointLimits(q_min, q_max, lim.qd_max, lim.qdd_max, lim.qddd_max))
-
-
-def outside_limits_poses(robot: RobotModel, n: int, rng: np.random.Generator,
-                         margin: float = 0.05) -> tuple[RobotModel, np.ndarray]:
-    """(reduced-limit model, (n, 4, 4) TCP poses reachable only with the base joint outside
-    [-pi/4, pi/4]); see the module docstring for why."""
-    reduced = reduced_base_limits(robot)
-    d4, d6 = robot.dh.d[3], robot.dh.d[5]
-    out = []
-    while len(out) < n:
-        for q in random_joints(robot, 4 * n, rng):
-            T_flange = robot.fk(q)
-            p5 = T_flange[:3, 3] - d6 * T_flange[:3, 2]
-            psi = math.atan2(p5[1], p5[0])
-            if math.pi / 4 + margin <= psi <= 3 * math.pi / 4 - margin and math.hypot(p5[0], p5[1]) > d4 + 0.01:
-                out.append(T_flange @ robot.T_flange_tcp)
-                if len(out) == n:
-                    break
-    return reduced, np.array(out)
-
-
-def demo_path(robot: RobotModel, n: int, rng: np.random.Generator, period_s: float = 0.008,
-              noise_m: float = 1e-4, noise_rad: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """A smooth demonstrated-like TCP path on one branch, away from singularities.
-
-    Returns (T_base_tcp (n, 4, 4) with tracking noise, q_true (n, 6) of the noise-free path).
-    Joints: sums of slow sines about an elbow-up, wrist-down configuration; the elbow
-    stays in [1.1, 2.1] rad and wrist 2 in [-2.2, -0.9] rad.
-    """
-    t = np.arange(n) * period_s
-    centre = np.array([0.0, -1.5, 1.6, -1.6, -1.57, 0.0])
-    amp = np.array([0.8, 0.3, 0.45, 0.6, 0.6, 1.0])
-    q = np.tile(centre, (n, 1))
-    for k, f in enumerate((0.05, 0.13, 0.31)):
-        phase = rng.uniform(0, 2 * np.pi, 6)
-        q += (amp / (k + 1.5)) * np.sin(2 * np.pi * f * t[:, None] + phase)
-    Ts = np.empty((n, 4, 4))
-    for i in range(n):
-        T = robot.fk_tcp(q[i])
-        T_noise = make_T(random_rotation(rng, noise_rad), rng.normal(0.0, noise_m / math.sqrt(3), 3))
-        Ts[i] = T @ T_noise
-    return Ts, q
-
-
-def pose_errors(T: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
-    """(position error [m], rotation error [rad]) of two poses; the angle from the rotation
-    vector, accurate down to 1e-16 rad (an arccos of the trace is not, below 1e-8 rad)."""
-    dp = float(np.linalg.norm(T[:3, 3] - T_ref[:3, 3]))
-    return dp, float(np.linalg.norm(rotvec_from_matrix(T[:3, :3].T @ T_ref[:3, :3])))
 
 
 def _fk_check(n: int, rng) -> list[dict]:

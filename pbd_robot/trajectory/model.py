@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..demonstration import demo_hash
 from ..errors import InputError
 
 
