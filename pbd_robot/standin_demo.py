@@ -179,7 +179,7 @@ def run_demo(out_dir: str | os.PathLike = "pbd_demo_out", settings: DemoSettings
     out, note = prepare_out_dir(out_dir, overwrite)
     if note:
         say(note)
-    from .vision.sources import process_pool
+    from .sim.source import process_pool
     pool = process_pool(settings.workers)
     try:
         return _run(out, settings, pool, progress, say, wall0)
@@ -204,7 +204,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     from .trajectory import PathSettings, PlanRequest, plan
     from .vision.calibrate import calibrate_stereo
     from .vision.camera import save_stereo
-    from .vision.sources import SimSource
+    from .sim.source import SimSource
 
     stage: dict[str, float] = {}
     files: dict[str, Path] = {}
@@ -267,7 +267,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
             T_meas = arm.tcp_pose()                      # the flange, as the controller reports it
             A.append(T_meas)
             truth.append(T_cam_base_true @ T_meas @ T_flange_tool_true)
-    from .vision.sources import render_pair
+    from .sim.source import render_pair
     images = _map(pool, render_pair, [(true_rig, T, tool, None, st.seed, 5000 + i, 2) for i, T in enumerate(truth)],
                   None, "handeye")
     A_used, B_used, labels = [], [], []

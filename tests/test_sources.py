@@ -115,7 +115,7 @@ def test_synthetic_source_truth_matches_the_tracker_within_a_millimetre():
     from pbd_robot.sim.operator import hole_task
     from pbd_robot.tool import load_tool
     from pbd_robot.tracker import Tracker
-    from pbd_robot.vision.sources import SimSource
+    from pbd_robot.sim.source import SimSource
     from pbd_robot.sim.stereo_rig import default_rig
     script = hole_task(holes=1, seed=3)
     src = SimSource(script, fps=2.0, seed=3, workers=0)

@@ -16,7 +16,7 @@ from pbd_robot.teach import PreviewWriter, TeachSettings, predict_pose, teach
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import Tracker
 from pbd_robot.vision.camera import Camera, StereoRig
-from pbd_robot.vision.sources import SimFaults, SimSource
+from pbd_robot.sim.source import SimFaults, SimSource
 
 
 @pytest.fixture(scope="module")

@@ -43,7 +43,8 @@ def _source(args, rig):
         if rest:
             raise InputError("--source sim takes no further values")
         from ..sim.operator import hole_task
-        return S.SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed), True
+        from ..sim.source import SimSource
+        return SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed), True
     if kind == "cameras":
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")

@@ -1,14 +1,14 @@
 """Where frame pairs come from while teaching: the :class:`StereoSource` protocol and its
-four implementations, equals behind one interface.
+implementations, equals behind one interface.
 
 - :class:`CameraSource` — two live ``cv2.VideoCapture`` devices (indices or URLs), each
   read by its own thread and time-stamped on arrival; pairs are formed by timestamp and
   frames that find no partner within ``pair_tolerance_s`` are dropped and counted.
 - :class:`VideoSource` — two video files, paired frame by frame.
 - :class:`ImageFolderSource` — two image folders (glob patterns), paired in sorted order.
-- :class:`SimSource` — the synthetic rig (:func:`pbd_robot.sim.stereo_rig.render_stereo`)
-  filming a scripted operator (:class:`pbd_robot.sim.operator.OperatorScript`), rendered
-  ahead in worker processes; it knows the true tool pose of every frame.
+- :class:`pbd_robot.sim.source.SimSource` (with the simulator, which builds on this
+  module) — the synthetic rig filming a scripted operator, rendered ahead in worker
+  processes; it knows the true tool pose of every frame.
 
 A source is a context manager (opening starts the cameras, leaving always releases
 them). :meth:`StereoSource.read` returns the next :class:`FramePair` or ``None`` at the
@@ -370,122 +370,3 @@ class CameraSource:
         self._n += 1
         return FramePair(n, t - self._t0, _grey(fl, f"{self.devices[0]} frame"), _grey(fr, f"{self.devices[1]} frame"),
                          skew_s=abs(tl - tr))
-
-
-# ------------------------------------------------------------------------------ synthetic rig
-
-def process_pool(workers: int):
-    """A ``concurrent.futures`` pool of ``workers`` rendering processes (fork where the
-    platform has it: the workers inherit the loaded modules); None for 0 workers."""
-    if workers <= 0:
-        return None
-    import concurrent.futures
-    import multiprocessing
-    ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx)
-
-
-def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int):
-    """Worker: one rendered pair (picklable arguments; the noise drawn from (seed, index))."""
-    from ..sim.stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, Scene, render_stereo
-    lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
-    rng = np.random.default_rng([seed, index])
-    if T_cam_tool is None:                       # out of view: only the background
-        T = np.eye(4)
-        T[:3, 3] = (0.0, 0.0, 1000.0)            # a kilometre away: far below a pixel
-        scene = Scene(T, tool=tool, lighting=lighting, body=False)
-    else:
-        scene = Scene(T_cam_tool, tool=tool, lighting=lighting)
-    return render_stereo(rig, scene, rng, supersample)
-
-
-@dataclass(frozen=True)
-class SimFaults:
-    """Camera faults of the synthetic rig, for tests and demonstrations.
-
-    camera_stops : (camera index 0/1, time [s]): that camera delivers nothing from then on
-    """
-
-    camera_stops: tuple[int, float] | None = None
-
-
-class SimSource:
-    """The synthetic rig filming a scripted operator at ``fps``.
-
-    script : an :class:`~pbd_robot.sim.operator.OperatorScript` (its ``T_cam_tool(t)`` is
-        the truth; ``away(t)`` times are rendered without the tool in view)
-    rig : the TRUE rig that renders (default :func:`default_rig`); a rig of another size
-        than the calibration is how a camera at the wrong resolution is simulated
-    workers : processes rendering ahead (0: render in this process); ``executor``: an
-        existing ``concurrent.futures`` executor to use instead
-    """
-
-    def __init__(self, script, *, rig=None, tool=None, lighting=None, fps: float = 30.0, seed: int = 0,
-                 supersample: int = 2, workers: int = 2, executor=None, faults: SimFaults = SimFaults(),
-                 duration_s: float | None = None):
-        from ..sim.stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, default_rig
-        from ..tool import load_tool
-        if not fps > 0:
-            raise InputError(f"synthetic rig: fps must be positive, got {fps}")
-        self.script = script
-        self.rig = rig or default_rig()
-        self.tool = tool or load_tool()
-        self.lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
-        self.fps = float(fps)
-        self.seed = int(seed)
-        self.supersample = int(supersample)
-        self.faults = faults
-        duration = script.duration_s if duration_s is None else float(duration_s)
-        self.times = np.arange(int(np.floor(duration * self.fps)) + 1) / self.fps
-        self.name = f"synthetic rig ({len(self.times)} frames at {self.fps:g} fps)"
-        self.dropped_pairs = 0
-        self._workers = int(workers)
-        self._external = executor
-        self._executor = None
-        self._pending: collections.deque = collections.deque()
-        self._next_submit = 0
-        self._n = 0
-        T = script.T_cam_tool(self.times)
-        away = script.away(self.times)
-        self._truth = [None if a else T[k] for k, a in enumerate(away)]
-
-    def truth(self, index: int) -> np.ndarray | None:
-        """True T_cam_tool (4, 4) of pair ``index`` [m] (None: the tool is out of view)."""
-        return self._truth[index]
-
-    def __enter__(self):
-        self._executor = self._external if self._external is not None else process_pool(self._workers)
-        self._n = self._next_submit = 0
-        self._pending.clear()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for f in self._pending:
-            f.cancel()
-        self._pending.clear()
-        if self._executor is not None and self._executor is not self._external:
-            self._executor.shutdown(wait=True, cancel_futures=True)
-        self._executor = None
-
-    def _args(self, k: int):
-        return (self.rig, self._truth[k], self.tool, self.lighting, self.seed, k, self.supersample)
-
-    def read(self) -> FramePair | None:
-        k = self._n
-        if k >= len(self.times):
-            return None
-        if self.faults.camera_stops is not None:
-            cam, t_stop = self.faults.camera_stops
-            if self.times[k] >= t_stop:
-                raise SourceFault(f"{self.name}: the {SIDES[cam]} camera stopped delivering frames at "
-                                  f"t = {self.times[k]:.2f} s (after frame {k - 1})")
-        if self._executor is None:
-            left, right = render_pair(*self._args(k))
-        else:
-            ahead = 3 * max(self._workers, 2)
-            while self._next_submit < len(self.times) and self._next_submit < k + ahead:
-                self._pending.append(self._executor.submit(render_pair, *self._args(self._next_submit)))
-                self._next_submit += 1
-            left, right = self._pending.popleft().result()
-        self._n += 1
-        return FramePair(k, float(self.times[k]), left, right, truth=self._truth[k])
