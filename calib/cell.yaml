@@ -16,3 +16,12 @@ boxes: []
 # example:
 # boxes:
 #   - {name: fixture, size_m: [0.30, 0.20, 0.10], xyz_m: [0.45, -0.30, 0.05], rotvec_rad: [0, 0, 0]}
+# Process outputs: a demonstration's events (process_on, ...) switch controller outputs at
+# their place on the path. Each event names one output (digital_out 0-7, tool_digital_out
+# 0-1, analog_out 0-1 with a value 0..1) and lead_ms, how early to command it (the valve's
+# latency). On a stop or fault every output used here goes to its safe state (default off;
+# set others under safe, e.g. safe: {digital_out[3]: true}).
+process:
+  events:
+    process_on: {digital_out: 0, value: true, lead_ms: 40}
+    process_off: {digital_out: 0, value: false, lead_ms: 20}

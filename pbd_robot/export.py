@@ -2,7 +2,9 @@
 
 - JSON, ``format: pbd-robot.trajectory``, ``version: 1``: robot, period, limits, speed
   factor, mode, knots and segment kinds, arrays ``t`` (M,), ``q``, ``qd``, ``qdd`` (M, 6),
-  ``T_base_tcp`` (M, 4, 4), the source demonstration's hash and the trajectory's own hash.
+  ``T_base_tcp`` (M, 4, 4), the source demonstration's hash and the trajectory's own hash,
+  and ``events``: the process events ``{name, t, sample, output, value, lead_s, path_s,
+  taught_xyz_m}`` (:class:`~pbd_robot.trajectory.events.TrajectoryEvent`).
   Floats are written with Python's shortest round-trip repr, so reading gives the same
   trajectory bit for bit; :func:`load_trajectory` checks every shape and the hash.
 - CSV: a header ``t,q0,...,q5`` then one sample a line (seconds, radians).
@@ -11,6 +13,9 @@
   robot stops at each waypoint as planned); continuous ones a ``servoj`` stream at the
   trajectory's period after a ``movej`` to the start.
 - ROS 2: a ``trajectory_msgs/JointTrajectory`` as YAML (UR joint names).
+- Process events: URScript output calls inline at their samples; beside a CSV export
+  ``<stem>.events.csv`` (:func:`events_csv`), beside a ROS export ``<stem>.io.json``, the
+  ``ur_msgs/srv/SetIO`` calls with their times (:func:`ros_io_calls`).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 from .errors import InputError
 from .files import as_array, as_float, atomic_write_text, check_format, field, load_document, read_text
 from .robot.ur import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
+from .trajectory.events import TrajectoryEvent
 from .trajectory.model import DOF, MODES, Limits, Trajectory
 
 FORMAT = "pbd-robot.trajectory"
@@ -47,6 +53,7 @@ def trajectory_to_dict(traj: Trajectory) -> dict:
         "joint_names": list(UR_JOINT_NAMES),
         "t": traj.t.tolist(), "q": traj.q.tolist(), "qd": traj.qd.tolist(), "qdd": traj.qdd.tolist(),
         "T_base_tcp": traj.T_base_tcp.tolist(),
+        "events": [e.to_dict() for e in traj.events],
     }
 
 
@@ -107,11 +114,15 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
         raise InputError(f"{path}: segments must be a list of names")
     if len(segments) != max(len(knots) - 1, 0):
         raise InputError(f"{path}: {len(knots)} knots need {max(len(knots) - 1, 0)} segments, got {len(segments)}")
+    events_doc = doc.get("events", [])
+    if not isinstance(events_doc, list):
+        raise InputError(f"{path}: events must be a list")
+    events = tuple(TrajectoryEvent.from_dict(e, f"{path}: events[{i}]", m) for i, e in enumerate(events_doc))
     stored = field(doc, "trajectory_hash", path)
     traj = Trajectory(robot=robot, period_s=period, t=t, q=q, qd=qd, qdd=qdd, T_base_tcp=T,
                       limits=_limits_from(doc, path), speed=speed, mode=mode,
                       demo_hash=str(field(doc, "demo_hash", path)), knots=np.asarray(knots, dtype=int),
-                      segments=tuple(segments))
+                      segments=tuple(segments), events=events)
     if stored != traj.trajectory_hash:
         raise InputError(f"{path}: trajectory_hash does not match the content (the file was changed after "
                          f"planning; plan it again)")
@@ -166,6 +177,10 @@ def trajectory_urscript(traj: Trajectory, blend_radius_m: float = 0.0, program: 
         no longer reached exactly).
     servo_lookahead_s, servo_gain : servoj smoothing of continuous trajectories (UR ranges
         0.03-0.2 s and 100-2000).
+
+    Process events: the output call (:func:`urscript_io_call`) comes right before the
+    ``servoj`` of the sample that commands it; a waypoint trajectory with events is
+    streamed with ``servoj`` as well, so that its outputs switch at their samples.
     """
     if blend_radius_m < 0:
         raise InputError(f"blend radius must not be negative, got {blend_radius_m} m")
@@ -182,7 +197,7 @@ def trajectory_urscript(traj: Trajectory, blend_radius_m: float = 0.0, program: 
            f"  # joint limits used [rad/s, rad/s^2]: v {_vec(lim.qd_max)}, a {_vec(lim.qdd_max)}",
            f"  # TCP speed limit {v_l * 1e3:.1f} mm/s",
            "  # the controller's TCP must be the one the trajectory was planned for"]
-    if traj.mode == "waypoints":
+    if traj.mode == "waypoints" and not traj.events:
         k = traj.knots
         out.append(f"  movej({_vec(traj.q[k[0]])}, a={a_j:.4f}, v={v_j:.4f}, r=0)  # waypoint 0 (start)")
         for i in range(1, len(k)):
@@ -192,9 +207,15 @@ def trajectory_urscript(traj: Trajectory, blend_radius_m: float = 0.0, program: 
             else:
                 out.append(f"  movej({_vec(traj.q[k[i]])}, a={a_j:.4f}, v={v_j:.4f}, r={r:.4f})  # waypoint {i}")
     else:
+        # continuous, or waypoints with process events (their outputs switch at streamed samples)
+        calls = {}
+        for e in traj.events:
+            calls.setdefault(e.sample, []).append(f"  {urscript_io_call(e)}  # {e.name} at sample {e.sample}")
         out.append(f"  movej({_vec(traj.q[0])}, a={a_j:.4f}, v={v_j:.4f}, r=0)  # to the start")
         out.append(f"  # {len(traj)} set points, one per {traj.period_s * 1e3:g} ms control cycle")
-        for q in traj.q[1:]:
+        out += calls.get(0, [])
+        for k, q in enumerate(traj.q[1:], start=1):
+            out += calls.get(k, [])
             out.append(f"  servoj({_vec(q)}, a=0, v=0, t={traj.period_s:g}, lookahead_time={servo_lookahead_s:g}, gain={servo_gain:g})")
         out.append("  stopj(2.0)")
     out += ["end", f"{program}()"]
@@ -239,4 +260,69 @@ def export_trajectory(traj: Trajectory, fmt: str, path: str | os.PathLike, **opt
     if fmt == "json":
         return save_trajectory(traj, path)
     text = {"csv": trajectory_csv, "urscript": trajectory_urscript, "ros": trajectory_ros_yaml}[fmt](traj, **options)
-    return atomic_write_text(path, text)
+    out = atomic_write_text(path, text)
+    for side, side_text in event_sidecars(traj, fmt, out).items():
+        atomic_write_text(side, side_text)
+    return out
+
+
+# -- process events beside the exports -------------------------------------------------------
+
+def urscript_io_call(e) -> str:
+    """The URScript call that sets an event's output (``set_standard_digital_out(0, True)``)."""
+    from .process import Output
+    o = Output.parse(e.output)
+    fn = {"digital_out": "set_standard_digital_out", "tool_digital_out": "set_tool_digital_out",
+          "analog_out": "set_standard_analog_out"}[o.kind]
+    value = ("True" if e.value else "False") if o.digital else f"{float(e.value):.6g}"
+    return f"{fn}({o.index}, {value})"
+
+
+# ur_robot_driver's io_and_status_controller: ur_msgs/srv/SetIO (fun 1 digital out, 3 analog
+# out; pins 0-7 standard digital outputs, 16-17 tool digital outputs, 0-1 analog outputs)
+ROS_SET_IO_SERVICE = "/io_and_status_controller/set_io"
+_ROS_FUN = {"digital_out": 1, "tool_digital_out": 1, "analog_out": 3}
+_ROS_PIN_OFFSET = {"digital_out": 0, "tool_digital_out": 16, "analog_out": 0}
+
+EVENTS_CSV_HEADER = ("event,output,value,sample,command_t_s,t_s,lead_s,path_s_m,x_m,y_m,z_m")
+
+
+def events_csv(traj: Trajectory) -> str:
+    """CSV text, one process event a line: name, output, value (1/0 or a fraction), the sample
+    that commands it and its time [s], when the TCP reaches the place [s], the lead [s], the
+    place along the path [m] and its taught position (base frame) [m]."""
+    rows = [EVENTS_CSV_HEADER]
+    for e in traj.events:
+        value = (1 if e.value else 0) if isinstance(e.value, bool) else repr(float(e.value))
+        rows.append(",".join(str(x) for x in (e.name, e.output, value, e.sample, repr(e.sample * traj.period_s),
+                                               repr(e.t), repr(e.lead_s), repr(e.path_s), *map(repr, e.taught_xyz_m))))
+    return "\n".join(rows) + "\n"
+
+
+def ros_io_calls(traj: Trajectory) -> dict:
+    """The ROS sidecar: every process event as a ``ur_msgs/srv/SetIO`` call with the time
+    from the trajectory's start at which to make it (the commanding sample's time)."""
+    from .process import Output
+    calls = []
+    for e in traj.events:
+        o = Output.parse(e.output)
+        ns = int(round(e.sample * traj.period_s * 1e9))
+        state = (1.0 if e.value else 0.0) if o.digital else float(e.value)
+        calls.append({"time_from_start": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
+                      "t_s": e.sample * traj.period_s, "sample": e.sample, "event": e.name, "output": e.output,
+                      "fun": _ROS_FUN[o.kind], "pin": _ROS_PIN_OFFSET[o.kind] + o.index, "state": state})
+    return {"format": "pbd-robot.ros-io", "version": 1, "trajectory_hash": traj.trajectory_hash,
+            "service": ROS_SET_IO_SERVICE, "type": "ur_msgs/srv/SetIO", "calls": calls}
+
+
+def event_sidecars(traj: Trajectory, fmt: str, path: Path) -> dict[Path, str]:
+    """Files written beside an export when the trajectory has process events: CSV ->
+    ``<stem>.events.csv``, ROS -> ``<stem>.io.json`` (URScript carries its calls inline)."""
+    if not traj.events:
+        return {}
+    path = Path(path)
+    if fmt == "csv":
+        return {path.with_name(path.stem + ".events.csv"): events_csv(traj)}
+    if fmt == "ros":
+        return {path.with_name(path.stem + ".io.json"): json.dumps(ros_io_calls(traj), indent=1) + "\n"}
+    return {}

@@ -32,6 +32,9 @@ def register(commands, groups) -> None:
     p.add_argument("--hold-s", type=float, default=0.2,
                    help="continuous mode: rest this long at each dwell [s] (--keep-timing: as long as shown; default 0.2)")
     p.add_argument("--no-stops", action="store_true", help="continuous mode: pass the dwells without stopping")
+    p.add_argument("--cell", type=input_path,
+                   help="cell file whose process section maps the demonstration's events to outputs "
+                        "(default ./calib/cell.yaml or the shipped one)")
     p.add_argument("--out", required=True, help="trajectory file to write (JSON)")
     p.set_defaults(run=_plan)
 
@@ -58,6 +61,7 @@ def _plan(args) -> int:
     from ..geometry import make_T, matrix_from_rotvec
     from ..handeye import load_handeye
     from ..kinematics import load_robot
+    from ..process import load_process_map
     from ..resources import default_file
     from ..trajectory import PathSettings, PlanRequest, WaypointSettings, plan
 
@@ -80,7 +84,8 @@ def _plan(args) -> int:
                       tcp_speed_max_m_s=args.tcp_speed_mm_s * 1e-3, keep_timing=args.keep_timing,
                       q_seed=None if args.q_start_rad is None else np.array(args.q_start_rad),
                       waypoint=WaypointSettings(dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3),
-                      path=PathSettings(stop_at_dwells=not args.no_stops, hold_s=args.hold_s))
+                      path=PathSettings(stop_at_dwells=not args.no_stops, hold_s=args.hold_s),
+                      process=load_process_map(args.cell or default_file("calib", "cell.yaml")))
     result = plan(req)
     what = "the waypoints" if args.mode == "waypoints" else "the path's knots"
     print(f"reachability of {what}: " + result.reachability.summary())

@@ -42,6 +42,7 @@ from scipy.interpolate import CubicHermiteSpline
 from ..errors import DryRunFailed, InputError, PlanError
 from ..files import atomic_write_text
 from ..geometry import closest_on_polyline, rotvec_from_matrix
+from ..trajectory.events import retime_events
 from ..trajectory.model import Trajectory, check_limits
 from .base import Robot, RobotState
 
@@ -414,7 +415,8 @@ def _resample(robot_model, traj: Trajectory, sigma: np.ndarray, sigma_d: np.ndar
     segs = tuple(traj.segments[:len(knots) - 1]) if len(traj.segments) >= len(knots) - 1 else ("path",) * (len(knots) - 1)
     return Trajectory(robot=traj.robot, period_s=traj.period_s, t=np.arange(n) * traj.period_s, q=q, qd=qd, qdd=qdd,
                       T_base_tcp=T, limits=traj.limits, speed=speed, mode=traj.mode,
-                      demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs)
+                      demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs,
+                      events=retime_events(traj.events, sigma, T[:, :3, 3], traj.period_s))
 
 
 def slow_down(robot_model, traj: Trajectory, factor: float) -> Trajectory:
@@ -483,8 +485,24 @@ def resume_from(robot_model, traj: Trajectory, from_sample: int, speed: float = 
         done = sigma >= traj.duration_s
         s_d, s_dd = np.where(done, 0.0, s_d), np.where(done, 0.0, s_dd)
         out = _resample(robot_model, traj, sigma, s_d, s_dd, traj.speed * speed, f"resumed from sample {from_sample}")
+        out = _restore_outputs(out, traj, t0)
         bad = check_limits(out)
         if not bad:
             return Resumption(out, sigma, from_sample, T_r, speed)
         last_err = str(bad[0])
     raise PlanError(f"cannot ramp up from standstill at sample {from_sample} within the limits ({last_err})")
+
+
+def _restore_outputs(resumed: Trajectory, traj: Trajectory, t0: float) -> Trajectory:
+    """A resumed trajectory starts with the process outputs as the original had set them by
+    its source time t0 [s] (a stop put them in their safe state): an event at sample 0 for
+    each output that was switched on (true or above 0)."""
+    from dataclasses import replace
+    from ..trajectory.events import TrajectoryEvent, output_states
+    p0 = tuple(float(x) for x in resumed.T_base_tcp[0, :3, 3])
+    last = {e.output: e for e in traj.events if e.t < t0}
+    restore = [TrajectoryEvent(f"{last[o].name} (restored)", 0.0, 0, o, v, 0.0, 0.0, p0)
+               for o, v in sorted(output_states(traj.events, t0).items()) if v]
+    if not restore:
+        return resumed
+    return replace(resumed, events=tuple(restore) + tuple(resumed.events), trajectory_hash="")

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..demonstration import demo_hash
 from ..errors import InputError
+from .events import TrajectoryEvent, events_hash_bytes
 
 
 DOF = 6
@@ -71,6 +72,7 @@ class Trajectory:
     knots     : (K,) sample indices of the path's knots (waypoints, or decimated points)
     segments  : (K-1,) kind of each knot-to-knot segment: "joint", "linear" or "path"
     limits    : the (speed-scaled) limits the trajectory was planned for
+    events    : the process events on it (:class:`~.events.TrajectoryEvent`), sorted by time
     """
 
     robot: str
@@ -87,6 +89,7 @@ class Trajectory:
     knots: np.ndarray
     segments: tuple[str, ...]
     trajectory_hash: str = ""
+    events: tuple[TrajectoryEvent, ...] = ()
 
     def __post_init__(self):
         m = len(self.t)
@@ -98,6 +101,7 @@ class Trajectory:
         if len(self.segments) != max(len(self.knots) - 1, 0):
             raise InputError(f"trajectory: {len(self.knots)} knots need {len(self.knots) - 1} segment kinds, "
                              f"got {len(self.segments)}")
+        object.__setattr__(self, "events", tuple(sorted(self.events, key=lambda e: e.t)))
         if not self.trajectory_hash:
             object.__setattr__(self, "trajectory_hash", trajectory_hash(self))
 
@@ -111,7 +115,7 @@ class Trajectory:
 
 def trajectory_hash(traj: Trajectory) -> str:
     """SHA-256 (hex) of a trajectory's content (robot, period, samples, limits, speed, mode,
-    source demonstration, knots). Exact: JSON keeps every float bit for bit."""
+    source demonstration, knots, process events when there are any). Exact: JSON keeps every float bit for bit."""
     h = hashlib.sha256(b"pbd-robot.trajectory/1\0")
     h.update(f"{traj.robot}\0{traj.period_s!r}\0{traj.speed!r}\0{traj.mode}\0{traj.demo_hash}\0".encode())
     for a in (traj.t, traj.q, traj.qd, traj.qdd, traj.T_base_tcp):
@@ -121,6 +125,8 @@ def trajectory_hash(traj: Trajectory) -> str:
         h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
     h.update(np.asarray(traj.knots, dtype="<i8").tobytes())
     h.update(",".join(traj.segments).encode())
+    if traj.events:
+        h.update(b"\0events\0" + events_hash_bytes(traj.events))
     return h.hexdigest()
 
 

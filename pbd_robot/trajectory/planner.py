@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -19,6 +19,7 @@ from ..errors import InputError, PlanError, UnreachableError
 from ..geometry import closest_on_polyline, pose_error
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
+from .events import Placed, place_events
 from .timing import Timed, concatenate, time_path, time_ptp
 from .waypoints import WaypointSettings, collapse_dwells, decimate, find_waypoints
 
@@ -48,7 +49,10 @@ class PlanRequest:
     frame (identity: the TCP is the pointer tip). ``speed`` scales the joint limits (see
     :meth:`Limits.scaled`); ``tcp_speed_max_m_s`` caps the TCP speed before that scaling.
     ``keep_timing``: segments take at least as long as demonstrated (divided by speed).
-    ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home)."""
+    ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home).
+    ``process``: the cell's :class:`~pbd_robot.process.ProcessMap`; the demonstration's
+    events are placed on the trajectory by their place on the path (:mod:`.events`); an
+    event it does not name is refused (the neutral marker ``mark`` is left out, with a note)."""
 
     demo: Demonstration
     robot: Any
@@ -63,6 +67,7 @@ class PlanRequest:
     filter: FilterSettings = FilterSettings()
     waypoint: WaypointSettings = WaypointSettings()
     path: PathSettings = PathSettings()
+    process: Any = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,6 +79,8 @@ class PlanResult:
         smoothed demonstration; linear segments: the line) [m], and orientation error [rad]
     waypoint_errors : (W, 2) position [m] and rotation [rad] error at each waypoint
     stage_s : wall time per stage [s]
+    event_offsets_m : (E,) per process event, the planned TCP at the event's time from its
+        taught position [m]
     """
 
     trajectory: Trajectory
@@ -89,6 +96,7 @@ class PlanResult:
     trimmed_s: float
     stage_s: dict
     notes: tuple[str, ...] = ()
+    event_offsets_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def summary(self) -> str:
         tr = self.trajectory
@@ -107,6 +115,9 @@ class PlanResult:
             lines.append(f"{len(self.waypoint_errors)} waypoints reached within "
                          f"{self.waypoint_errors[:, 0].max() * 1e3:.4f} mm, "
                          f"{math.degrees(self.waypoint_errors[:, 1].max()):.4f} deg")
+        if tr.events:
+            lines.append(f"{len(tr.events)} process event(s) placed on the path, at most "
+                         f"{self.event_offsets_m.max() * 1e3:.3f} mm from where they were taught")
         lines.append("time per stage: " + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in self.stage_s.items()))
         lines += list(self.notes)
         return "\n".join(lines)
@@ -382,6 +393,7 @@ def plan(req: PlanRequest) -> PlanResult:
         stage["ik+timing+verify"] = time.perf_counter() - clock
         clock = time.perf_counter()
         timed, report = leg.timed, leg.reachability
+        knot_demo_t = times[sl][ref_index[leg.knots]]
         segments = ("path",) * (len(timed.knot) - 1)
         dev_m, dev_rad = leg.deviation_m, leg.deviation_rad
     else:
@@ -419,15 +431,17 @@ def plan(req: PlanRequest) -> PlanResult:
         # keep only the waypoints as knots (intermediate knots of linear legs are internal)
         ends = np.cumsum([0] + [len(p.q) - 1 for p in parts])
         timed = Timed(whole.q, whole.qd, whole.qdd, ends, ends * period)
+        knot_demo_t = np.array([w.t_s for w in wps])
         segments = (req.segment,) * (len(wps) - 1)
         if req.segment == "joint":
             dev_m = dev_rad = float("nan")
         lap("timing")
     T_traj = _fk_many(robot, timed.q)
+    placed = _place_events(req, times, T_smooth, knot_demo_t, timed.knot, T_traj, period, notes)
     traj = Trajectory(robot=str(robot.name), period_s=period, t=np.arange(len(timed.q)) * period,
                       q=timed.q, qd=timed.qd, qdd=timed.qdd, T_base_tcp=T_traj, limits=limits,
                       speed=float(req.speed), mode=req.mode, demo_hash=demo_hash(demo),
-                      knots=np.asarray(timed.knot), segments=segments)
+                      knots=np.asarray(timed.knot), segments=segments, events=placed.events)
     if req.mode == "waypoints":
         errs = [pose_error(T_traj[k], w.T_base_tcp) for k, w in zip(traj.knots, wps)]
         waypoint_errors = np.asarray(errs)
@@ -441,4 +455,23 @@ def plan(req: PlanRequest) -> PlanResult:
                       peak_qd=np.abs(traj.qd).max(axis=0), qd_limit=limits.qd_max.copy(),
                       peak_tcp_speed_m_s=float(speed.max(initial=0.0)), worst_deviation_m=float(dev_m),
                       worst_deviation_rad=float(dev_rad), waypoint_errors=waypoint_errors, outliers=outliers,
-                      trimmed_s=trimmed_s, stage_s=stage, notes=tuple(notes))
+                      trimmed_s=trimmed_s, stage_s=stage, notes=tuple(notes), event_offsets_m=placed.offset_m)
+
+
+NEUTRAL_EVENT = "mark"     # what teach records for a trigger in continuous mode: no output
+
+
+def _place_events(req: PlanRequest, times, T_smooth, knot_demo_t, knot_samples, T_traj, period, notes) -> Placed:
+    """The demonstration's events placed on the planned path (see :mod:`.events`)."""
+    from ..process import EMPTY
+    events = [(t, n) for t, n in req.demo.events if n != NEUTRAL_EVENT]
+    marks = len(req.demo.events) - len(events)
+    if marks:
+        notes.append(f"{marks} '{NEUTRAL_EVENT}' event(s) of the demonstration switch no output (left out)")
+    placed = place_events(events, req.process or EMPTY, times, T_smooth[:, :3, 3], knot_demo_t, knot_samples,
+                          T_traj[:, :3, 3], period)
+    early = [e for e in placed.events if e.command_t < -0.5 * period]
+    if early:
+        notes.append(f"{len(early)} event(s) need their output before the trajectory starts: commanded at "
+                     f"its first sample, up to {-min(e.command_t for e in early) * 1e3:.0f} ms later than the lead")
+    return placed

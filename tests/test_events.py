@@ -1,0 +1,179 @@
+"""Process events: the cell's output map, events placed on the path by their place, kept
+there when the path is re-timed, and carried into the trajectory file and every export."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from pbd_robot.bench.trajectory import synthetic_demo
+from pbd_robot.demonstration import Demonstration
+from pbd_robot.errors import InputError
+from pbd_robot.export import export_trajectory, load_trajectory, save_trajectory
+from pbd_robot.kinematics import load_robot
+from pbd_robot.process import Output, load_process_map, process_map_from
+from pbd_robot.resources import packaged_file
+from pbd_robot.robot.stream import resume_from, slow_down
+from pbd_robot.trajectory import PlanRequest, plan
+from pbd_robot.trajectory.events import at_time
+
+PROCESS = {"events": {"process_on": {"digital_out": 0, "value": True, "lead_ms": 40},
+                      "process_off": {"digital_out": 0, "value": False, "lead_ms": 20},
+                      "flow": {"analog_out": 1, "value": 0.6},
+                      "blow": {"tool_digital_out": 1, "value": True, "lead_ms": 10}},
+           "safe": {"tool_digital_out[1]": False}}
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("ur5e")
+
+
+@pytest.fixture(scope="module")
+def taught():
+    """A noisy continuous demonstration with four events while the tool moves, and its truth."""
+    sd = synthetic_demo(np.random.default_rng(3), "continuous", n_samples=600)
+    d = sd.demo
+    idx = [150, 230, 330, 420]
+    names = ["process_on", "flow", "blow", "process_off"]
+    # events between samples, as a trigger fires between frames
+    ev = [(float(d.times[i] + 0.4 * (d.times[i + 1] - d.times[i])), n) for i, n in zip(idx, names)]
+    demo = Demonstration.from_arrays(d.times, d.T_cam_tool, d.markers, d.residual_m, d.reproj_px, d.waypoint,
+                                     events=ev)
+    truth = [0.6 * sd.T_base_tcp_true[i, :3, 3] + 0.4 * sd.T_base_tcp_true[i + 1, :3, 3] for i in idx]
+    return sd, demo, np.array(truth)
+
+
+@pytest.fixture(scope="module")
+def plans(robot, taught):
+    sd, demo, _ = taught
+    pm = process_map_from(PROCESS, "test cell")
+    return {speed: plan(PlanRequest(demo, robot, sd.T_base_cam, speed=speed, process=pm)) for speed in (1.0, 0.5)}
+
+
+def _tcp_at_events(traj):
+    P = traj.T_base_tcp[:, :3, 3]
+    return np.array([at_time(P, traj.period_s, e.t) for e in traj.events])
+
+
+def test_process_map_reads_outputs_leads_and_safe_states(tmp_path):
+    pm = process_map_from(PROCESS, "cell")
+    on = pm.action("process_on")
+    assert on.output == Output("digital_out", 0) and on.value is True and on.lead_s == pytest.approx(0.04)
+    assert pm.action("flow").output.name == "analog_out[1]" and pm.action("flow").value == 0.6
+    assert pm.safe == {Output("digital_out", 0): False, Output("analog_out", 1): 0.0,
+                       Output("tool_digital_out", 1): False}
+    # the shipped cell maps process_on / process_off
+    shipped = load_process_map(packaged_file("calib", "cell.yaml"))
+    assert set(shipped.events) >= {"process_on", "process_off"}
+    for bad, msg in (({"events": {"x": {"digital_out": 9, "value": True}}}, "0..7"),
+                     ({"events": {"x": {"digital_out": 0, "analog_out": 1, "value": True}}}, "exactly one"),
+                     ({"events": {"x": {"analog_out": 0, "value": 1.5}}}, "fraction"),
+                     ({"events": {"x": {"digital_out": 0, "value": True, "lead_ms": -3}}}, "lead_ms"),
+                     ({"safe": {"relay[0]": True}}, "digital_out[N]")):
+        with pytest.raises(InputError, match=re.escape(msg)):
+            process_map_from(bad, "cell")
+    with pytest.raises(InputError, match="'glue' is not in the process map"):
+        pm.action("glue")
+
+
+def test_events_are_placed_where_they_were_taught_at_any_speed(plans, taught):
+    """Planned at speed 1.0 and 0.5: the TCP at each event's time is within 0.5 mm of the
+    true taught position (noise 0.15 mm + sway 0.15 mm on the demonstration), and the two
+    plans put every event at the same place within 0.5 mm."""
+    _, demo, truth = taught
+    places = {}
+    for speed, res in plans.items():
+        tr = res.trajectory
+        assert [e.name for e in tr.events] == ["process_on", "flow", "blow", "process_off"]
+        places[speed] = _tcp_at_events(tr)
+        assert np.linalg.norm(places[speed] - truth, axis=1).max() < 0.5e-3
+        assert res.event_offsets_m.max() < 0.1e-3        # on the planned path, at its taught point
+        for e in tr.events:
+            assert e.sample == round((e.t - e.lead_s) / tr.period_s)
+            assert e.path_s == pytest.approx(np.linalg.norm(np.diff(tr.T_base_tcp[:int(e.t / tr.period_s) + 1, :3, 3],
+                                                                   axis=0), axis=1).sum(), abs=1e-3)
+    assert np.linalg.norm(places[1.0] - places[0.5], axis=1).max() < 0.5e-3
+    assert plans[0.5].trajectory.events[0].t > 1.5 * plans[1.0].trajectory.events[0].t   # the time moved
+
+
+def test_slow_down_and_resume_keep_events_at_their_place(plans, robot):
+    tr = plans[1.0].trajectory
+    before = _tcp_at_events(tr)
+    slow = slow_down(robot, tr, 0.5)
+    assert len(slow.events) == 4
+    assert np.linalg.norm(_tcp_at_events(slow) - before, axis=1).max() < 0.5e-3
+    # resume between the first and the second event: the first's output is switched on again
+    k = int((tr.events[0].t + tr.events[1].t) / 2 / tr.period_s)
+    res = resume_from(robot, tr, k).trajectory
+    assert res.events[0].name == "process_on (restored)" and res.events[0].sample == 0 and res.events[0].value is True
+    assert [e.name for e in res.events[1:]] == ["flow", "blow", "process_off"]
+    assert np.linalg.norm(_tcp_at_events(res)[1:] - before[1:], axis=1).max() < 0.5e-3
+
+
+def test_trajectory_file_keeps_events_and_hash(plans, tmp_path):
+    tr = plans[1.0].trajectory
+    path = save_trajectory(tr, tmp_path / "traj.json")
+    back = load_trajectory(path)
+    assert back.trajectory_hash == tr.trajectory_hash and back.events == tr.events
+    doc = json.loads(path.read_text())
+    assert set(doc["events"][0]) >= {"t", "sample", "output", "value", "path_s"}
+    doc["events"][0]["sample"] += 1          # an edited event is refused by the hash
+    (tmp_path / "edited.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="trajectory_hash does not match"):
+        load_trajectory(tmp_path / "edited.json")
+
+
+def test_unknown_event_is_refused_naming_it(robot, taught):
+    sd, demo, _ = taught
+    with pytest.raises(InputError, match="event 'flow'.*not in the process map"):
+        plan(PlanRequest(demo, robot, sd.T_base_cam, process=process_map_from(
+            {"events": {k: v for k, v in PROCESS["events"].items() if k != "flow"}}, "cell")))
+
+
+def _parse_urscript(text):
+    """(sample -> [io call]) from the exported program: a call belongs to the sample of the
+    next servoj (sample k is the k-th servoj; calls before the first servoj: sample 0 or 1)."""
+    calls, servo, pending = {}, 0, []
+    for line in text.splitlines():
+        s = line.strip()
+        if re.match(r"set_(standard_digital|tool_digital|standard_analog)_out\(", s):
+            pending.append(s.split("  #")[0])
+        elif s.startswith("servoj("):
+            servo += 1
+            for c in pending:
+                calls.setdefault(servo, []).append(c)
+            pending = []
+    return calls, servo
+
+
+def test_exports_switch_each_output_at_its_sample_and_agree(plans, tmp_path):
+    tr = plans[1.0].trajectory
+    script = export_trajectory(tr, "urscript", tmp_path / "t.script").read_text()
+    calls, n_servo = _parse_urscript(script)
+    assert n_servo == len(tr) - 1
+    expected = {}
+    for e in tr.events:
+        o = Output.parse(e.output)
+        fn = {"digital_out": "set_standard_digital_out", "tool_digital_out": "set_tool_digital_out",
+              "analog_out": "set_standard_analog_out"}[o.kind]
+        v = ("True" if e.value else "False") if o.digital else f"{e.value:.6g}"
+        expected.setdefault(max(e.sample, 1), []).append(f"{fn}({o.index}, {v})")
+    assert calls == expected
+    export_trajectory(tr, "ros", tmp_path / "t.yaml")
+    io = json.loads((tmp_path / "t.io.json").read_text())
+    assert io["trajectory_hash"] == tr.trajectory_hash and len(io["calls"]) == len(tr.events)
+    export_trajectory(tr, "csv", tmp_path / "t.csv")
+    rows = (tmp_path / "t.events.csv").read_text().splitlines()
+    assert rows[0].startswith("event,output,value,sample,command_t_s")
+    for e, call, row in zip(tr.events, io["calls"], rows[1:]):
+        f = row.split(",")
+        assert call["sample"] == int(f[3]) == e.sample and call["event"] == f[0] == e.name
+        assert call["t_s"] == pytest.approx(float(f[4])) == pytest.approx(e.sample * tr.period_s)
+        ns = call["time_from_start"]["sec"] * 1e9 + call["time_from_start"]["nanosec"]
+        assert ns * 1e-9 == pytest.approx(call["t_s"], abs=1e-9)
+        o = Output.parse(e.output)
+        assert call["pin"] == {"digital_out": 0, "tool_digital_out": 16, "analog_out": 0}[o.kind] + o.index
+        assert call["state"] == float(e.value) and f[1] == e.output
+        assert float(f[7]) == pytest.approx(e.path_s)
