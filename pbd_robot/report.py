@@ -25,7 +25,10 @@ JOINTS = ("base", "shoulder", "elbow", "wrist 1", "wrist 2", "wrist 3")
 class ReportData:
     """Everything the report shows. Paths are (N, 3) tool-tip positions in the robot base
     frame [m]; traj_t (M,) [s], traj_q / traj_qd (M, 6) [rad], [rad/s]; limits (6,);
-    exec_t (K,) planned time of each executed sample [s], exec_q (K, 6) measured [rad]."""
+    exec_t (K,) when each executed sample's measurement was taken, on the trajectory's time
+    axis (the controller's timestamps from the stream's first period on) [s]; exec_q,
+    exec_qd (K, 6) measured joints [rad] and joint speeds [rad/s] (the controller's
+    ``actual_qd``, not differences of samples)."""
 
     title: str
     drawn_base: np.ndarray
@@ -41,6 +44,7 @@ class ReportData:
     qd_max: np.ndarray
     exec_t: np.ndarray
     exec_q: np.ndarray
+    exec_qd: np.ndarray
     fidelity: object
     executed_deviation_m: np.ndarray    # (K,) distance of each executed sample from the drawn path [m]
     figures: dict
@@ -116,11 +120,8 @@ def plot_joints(data: ReportData, path: Path, speeds: bool) -> str:
     for j, ax in enumerate(axes.ravel()):
         if speeds:
             ax.plot(data.traj_t, data.traj_qd[:, j], lw=1.0, label="planned")
-            if len(data.exec_t) > 2:
-                dt = np.diff(data.exec_t)
-                ok = dt > 0
-                v = np.diff(data.exec_q[:, j])[ok] / dt[ok]
-                ax.plot(data.exec_t[1:][ok], v, lw=0.6, ls="--", color="tab:red", label="executed")
+            if len(data.exec_t):
+                ax.plot(data.exec_t, data.exec_qd[:, j], lw=0.6, ls="--", color="tab:red", label="executed")
             for s in (-1, 1):
                 ax.axhline(s * data.qd_max[j], color="k", lw=0.8, ls=":")
             ax.set_ylabel("speed [rad/s]")

@@ -343,7 +343,10 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     execution, where = _replay(traj, tcp_model, rehearsal, st, out, notes, say)
     figures["replay"] = {"on": where, "completed": execution.completed, "samples": int(len(execution.sample)),
                          "max_path_deviation_mm": execution.max_path_deviation_m * 1e3,
-                         "max_tracking_deviation_mm": execution.max_deviation_m * 1e3, "cause": execution.cause}
+                         "max_tracking_deviation_mm": execution.max_deviation_m * 1e3, "cause": execution.cause,
+                         "streamed_s": execution.streamed_s, "planned_s": execution.planned_s,
+                         "lateness": {(k[:-2] + "_ms" if k.endswith("_s") else k): (v * 1e3 if k.endswith("_s") else v)
+                                      for k, v in execution.lateness().items()}}
     from .robot import save_execution
     save_execution(execution, traj, out / "execution.csv")
     files["execution"] = out / "execution.csv"
@@ -375,7 +378,8 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
         title="pbd-robot demo: teach -> plan -> dry run -> replay on the synthetic cell",
         drawn_base=drawn, taught_base=taught_base, planned_base=planned_true_tip, executed_base=executed,
         holes_base=holes, traj_t=traj.t, traj_q=traj.q, traj_qd=traj.qd, q_min=traj.limits.q_min,
-        q_max=traj.limits.q_max, qd_max=traj.limits.qd_max, exec_t=execution.t_s, exec_q=execution.q,
+        q_max=traj.limits.q_max, qd_max=traj.limits.qd_max, exec_t=execution.t_s[0] + execution.measured_s - execution.measured_s[0],
+        exec_q=execution.q, exec_qd=execution.qd,
         fidelity=fid, executed_deviation_m=closest_on_polyline(executed, drawn)[0], figures=figures, stage_s=dict(stage), notes=tuple(notes), files={k: str(v.name) for k, v in files.items()})
     report = write_report(out, data)
     lap("report")

@@ -456,6 +456,9 @@ def test_replay_through_urrobot_ends_on_the_last_sample(ur_standin, model, short
         time.sleep(0.3)
         q_end = robot.joint_positions()
     assert lag_err > 1e-3                                     # the defect the hold fixes is there
+    # every target reaches the servo: on the planned path within 1 mm (a watchdog kick after
+    # each servoJ overwrote the command register, so targets were lost: 2-11 mm)
+    assert rep.max_path_deviation_m < 1e-3, rep.summary()
     assert settings.lookahead_time_s <= rep.settle_s <= settings.lookahead_time_s + settings.settle_timeout_s
     assert rep.settled and rep.final_error_rad <= settings.settle_tolerance_rad + 1e-4
     # the stand-in's arm really is there, at rest after the stop
@@ -599,19 +602,32 @@ def test_cli_replay_limits_are_checked(tmp_path, short_traj, capsys):
         assert len(err) == 1 and flag in err[0] and "positive" in err[0]
 
 
-def test_bench_controller_writes_its_figures(tmp_path, capsys):
+def test_bench_controller_writes_its_figures(tmp_path, capsys, short_traj):
+    """The stream keeps its absolute schedule through ur_rtde and the stand-in: it takes its
+    planned time (a loop that waits a whole period after its work was 7-9 % slower), most
+    periods on time; a clock-only loop on the same schedule is measured beside it."""
     from pbd_robot.cli import main
+    from pbd_robot.export import save_trajectory
     from pbd_robot.sim.ur_controller import free_loopback_host
+    path = save_trajectory(short_traj, tmp_path / "t.json")
     out = tmp_path / "controller.json"
-    assert main(["bench", "controller", "--duration-s", "1", "--host", free_loopback_host(), "--output", str(out)]) == 0
+    assert main(["bench", "controller", "--trajectory", str(path), "--host", free_loopback_host(),
+                 "--output", str(out)]) == 0
     doc = json.loads(out.read_text())
     res = doc["results"]
-    assert doc["benchmark"] == "controller" and res["via"] == "urrobot"
-    assert res["final_error_rad"] <= 1e-3
-    assert res["client"]["periods"] == 500
-    assert 0.0 <= res["client"]["jitter_p50_s"] <= res["client"]["jitter_p99_s"] <= res["client"]["jitter_max_s"]
+    assert doc["benchmark"] == "controller" and res["via"] == "urrobot" and res["trajectory"] == str(path)
+    assert res["final_error_rad"] <= 1e-3 and res["max_path_deviation_m"] < 1e-3
+    assert res["planned_s"] == pytest.approx(short_traj.duration_s)
+    dt = short_traj.period_s
+    # 0.06 s: the pauses this shared machine makes now and then (up to ~50 ms)
+    assert res["streamed_s"] <= res["planned_s"] + 0.06, res
+    lat = res["lateness"]
+    assert lat["periods"] == len(short_traj) and lat["p50_s"] < 0.25 * dt, lat
+    assert res["client"]["periods"] == len(short_traj) - 1 and res["client"]["jitter_p50_s"] < 0.25 * dt
+    clock = res["clock_only"]
+    assert clock["periods"] == int(short_traj.duration_s / dt) + 1 and clock["p50_s"] < 0.25 * dt, clock
     pauses = res["machine_pauses"]
-    assert pauses["duration_s"] == 1 and 0.0 <= pauses["time_lost_s"] <= 1.0
-    assert pauses["best_on_time_fraction"] == pytest.approx(1 - pauses["gaps_over_half_period"] * 0.002)
+    assert pauses["duration_s"] == pytest.approx(short_traj.duration_s)
+    assert pauses["time_lost_s"] >= pauses["gaps_over_half_period"] * 0.5 * dt
     out = capsys.readouterr().out
-    assert "client periods on time" in out and "best any loop can be on time here" in out
+    assert "streamed / planned duration" in out and "clock-only loop, same schedule" in out

@@ -2,6 +2,7 @@
 stand-in), stream's checks, and the replay trajectory transformations."""
 
 import datetime
+import time
 
 import numpy as np
 import pytest
@@ -18,15 +19,23 @@ from pbd_robot.trajectory import check_limits
 class FakeRTDE:
     """Both interfaces in one: actual q follows moveJ targets at once and covers ``follow``
     of the remaining distance to a servoJ target per call (1: at once), the target of
-    ``delay`` calls before (0: this call's)."""
+    ``delay`` calls before (0: this call's). Timed as the real ones: ``initPeriod`` is the
+    monotonic clock, ``waitPeriod(t0)`` sleeps until t0 + one period; each reading of the
+    joints costs ``read_s`` [s] (a network round trip, a loaded machine); the timestamp
+    is when the state last changed, on a clock that started with the fake."""
 
-    def __init__(self, model, q0, pstop_at_servo=None, lose_at_servo=None, follow=1.0, delay=0):
+    def __init__(self, model, q0, pstop_at_servo=None, lose_at_servo=None, follow=1.0, delay=0, read_s=0.0):
         self.model, self.q = model, np.asarray(q0, float).copy()
+        self.qd = np.zeros(6)
         self.calls, self.pstop_at, self.lose_at = [], pstop_at_servo, lose_at_servo
         self.follow, self.delay, self.targets = follow, delay, []
         self.servos = 0
         self.protective = False
         self.progress = -1
+        self.dt, self.read_s = model.period_s, read_s
+        self.t_boot = time.monotonic()
+        self.stamp = 0.0
+        self.servo_times = []
 
     def _log(self, name, *a):
         self.calls.append((name,) + a)
@@ -34,8 +43,13 @@ class FakeRTDE:
     # control
     def setWatchdog(self, f): self._log("setWatchdog", f); return True
     def kickWatchdog(self): self._log("kick"); return True
-    def initPeriod(self): return datetime.timedelta(0)
-    def waitPeriod(self, t0): pass
+    def initPeriod(self): return datetime.timedelta(seconds=time.monotonic())
+
+    def waitPeriod(self, t0):
+        left = t0.total_seconds() + self.dt - time.monotonic()
+        if left > 0:
+            time.sleep(left)
+
     def isConnected(self): return True
     def isProgramRunning(self): return True
     def getAsyncOperationProgress(self):
@@ -56,9 +70,12 @@ class FakeRTDE:
         if self.pstop_at is not None and self.servos >= self.pstop_at:
             self.protective = True
         self.targets.append(np.asarray(q, float))
+        self.servo_times.append(time.monotonic())
         if not self.protective:
             target = self.targets[max(len(self.targets) - 1 - self.delay, 0)]
-            self.q = self.q + self.follow * (target - self.q)
+            q_new = self.q + self.follow * (target - self.q)
+            self.qd, self.q = (q_new - self.q) / self.dt, q_new
+            self.stamp = time.monotonic() - self.t_boot
         return True
 
     def servoStop(self, a): self._log("servoStop", a); return True
@@ -67,7 +84,13 @@ class FakeRTDE:
     def disconnect(self): self._log("disconnect")
 
     # receive
-    def getActualQ(self): return self.q.tolist()
+    def getActualQ(self):
+        if self.read_s:
+            time.sleep(self.read_s)
+        return self.q.tolist()
+
+    def getActualQd(self): return self.qd.tolist()
+    def getTimestamp(self): return self.stamp
     def getActualTCPPose(self):
         from pbd_robot.geometry import rotvec_from_matrix
         T = self.model.fk_tcp(self.q)
@@ -96,8 +119,8 @@ def approval(model, traj):
     return rep
 
 
-# the fake does not pace its periods and the stream's clock is the wall clock: a scheduling
-# pause of this process between two calls is no stall of a real arm
+# the stream's clock is the wall clock: a scheduling pause of this process between two calls
+# is no stall of a real arm
 NO_STALL_S = 60.0
 
 
@@ -140,7 +163,12 @@ def test_replay_approaches_streams_and_stops(model, traj, approval):
     assert rep.final_error_rad == pytest.approx(0.0, abs=1e-12)
     assert n.index("servoStop") > max(i for i, x in enumerate(n) if x == "servoJ")       # servoStop at the end
     assert n[-3:] == ["stopScript", "disconnect", "disconnect"]
-    assert sum(1 for c in fake.calls if c[0] == "kick") >= len(traj)                     # watchdog kept alive
+    # the servoJ packages feed the watchdog (they write its register): no kick while streaming,
+    # which would overwrite the servoJ command in the same register
+    first = next(i for i, c in enumerate(fake.calls) if c[0] == "servoJ")
+    last = max(i for i, c in enumerate(fake.calls) if c[0] == "servoJ")
+    assert not any(c[0] == "kick" for c in fake.calls[first:last])
+    assert any(c[0] == "kick" for c in fake.calls[:first])                                # kicked while moveJ runs
     # the watchdog is armed (1 / 0.08 Hz) only around each motion, relaxed once at rest
     wd = [(i, c[1]) for i, c in enumerate(fake.calls) if c[0] == "setWatchdog"]
     first_servo = next(i for i, c in enumerate(fake.calls) if c[0] == "servoJ")
@@ -283,3 +311,31 @@ def test_resume_starts_at_rest_on_the_path(model, traj, k):
     ref = CubicHermiteSpline(traj.t, traj.q, traj.qd, axis=0)(r.source_t_s)
     np.testing.assert_allclose(t.q, ref, atol=1e-12)
     assert np.all(np.diff(r.source_t_s) >= 0) and r.source_t_s[0] == pytest.approx(traj.t[k])
+
+
+def test_stream_keeps_an_absolute_schedule(model, traj, approval):
+    """Reading the arm costs 0.6 ms per period here (of a 2 ms period): on an absolute
+    schedule it stays inside the period, so the stream takes its planned time and no
+    period is late because an earlier one was; the log holds the controller's timestamps
+    and measured speeds."""
+    fake = FakeRTDE(model, traj.q[0], read_s=0.6e-3)
+    with _ur(model, fake) as ur:
+        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S)
+    assert rep.completed
+    dt = traj.period_s
+    sent = np.asarray(fake.servo_times[:len(traj)])
+    # on schedule: most targets within a quarter period of their slot, none pushed back by
+    # an earlier late one (a loop that waits a whole period after its work drifts 0.6 ms
+    # per period: 275 ms after 459 periods)
+    slots = sent[0] + np.arange(len(traj)) * dt
+    assert np.median(np.abs(sent - slots)) < 0.25 * dt
+    assert (sent[-1] - sent[0]) < traj.duration_s + 0.05          # (0.05 s: this machine's pauses)
+    assert rep.streamed_s == pytest.approx(sent[-1] - sent[0], abs=1e-3)
+    np.testing.assert_allclose(rep.sent_s, sent - sent[0], atol=1e-3)
+    assert rep.lateness()["p50_s"] < 0.25 * dt and rep.lateness()["periods"] == len(traj)
+    # the measurement of each period: the state after its own target (timestamp of that servoJ)
+    stamps = sent - fake.t_boot
+    assert np.abs(rep.measured_s - stamps).max() < 1e-3
+    np.testing.assert_allclose(rep.q, traj.q, atol=1e-12)
+    qd_fake = np.diff(np.vstack([traj.q[:1], traj.q]), axis=0) / dt
+    np.testing.assert_allclose(rep.qd, qd_fake, atol=1e-9)

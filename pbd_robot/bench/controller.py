@@ -1,14 +1,21 @@
 """``pbd-robot bench controller``: a long servoJ stream through the real ``ur_rtde`` client
 to the controller stand-in (its own process), in real time.
 
-Figures: client control-period timing (a period is *on time* when it lasts within half a
-period of the nominal 2 ms: |period - dt| <= dt / 2), jitter |period - dt| p50/p99/max;
-a yardstick loop that only waits
-for its periods (same priority, measured in the same run: what the machine allows); the
-machine's pauses (a loop that only reads the clock: gaps over dt / 2, which bound the
-on-time fraction any loop can reach here); the stand-in's own control loop (ticks later than dt / 2 on its absolute schedule);
-tracking (commanded vs actual while streaming, and the final joint error after the stream
-holds its last sample and servoStop).
+``--via urrobot`` (default) streams a planned trajectory (``--trajectory FILE``, e.g. the
+demo's ``pbd_demo_out/trajectory.json``, else a random one of joint moves) the way
+``replay`` does: dry run, :func:`pbd_robot.robot.stream.stream` on :class:`URRobot`.
+Figures: how long the stream took against its planned duration; lateness per period
+against the stream's absolute schedule (p50/p99/max, periods late by over half a period);
+the same for a loop on the same schedule that only waits for its periods (same priority,
+measured in the same run: what the machine allows); the machine's pauses (a loop that
+only reads the clock: gaps over dt / 2, which bound the on-time fraction any loop can reach
+here); the stand-in's own control loop (ticks later than dt / 2 on its absolute schedule);
+tracking (TCP deviation from the plan, and the final joint error after the stream holds
+its last sample and servoJ stops).
+
+``--via rtde`` streams straight through rtde_control, paced as ur_rtde's examples do
+(``initPeriod`` / ``servoJ`` / reading the joints / ``waitPeriod``: each period timed from
+its own start): period jitter and the rate against nominal.
 """
 
 from __future__ import annotations
@@ -19,13 +26,15 @@ import time
 
 import numpy as np
 
+from ..robot.base import sleep_until
 from ..robot.ur import SERVOJ_GAIN as GAIN
 from ..robot.ur import SERVOJ_LOOKAHEAD_S as LOOKAHEAD_S   # the servoJ settings replay uses
 from . import format_table, write_results
 
-# controller watchdog of the URRobot path [s]: above the ~0.1 s scheduling stalls this
-# shared VM shows now and then (the yardstick's max), so a stall is measured, not fatal
+# controller watchdog and stall limit of the URRobot path [s]: above the tens of ms of
+# scheduling stalls this shared VM shows now and then, so a stall is measured, not fatal
 WATCHDOG_S = 0.5
+STALL_S = 0.5
 RT_PRIORITY = 10     # SCHED_FIFO priority of the streaming loop, as ur_rtde advises for servo loops
 
 
@@ -38,7 +47,11 @@ def _realtime_priority(priority: int) -> bool:
         return False
 
 
-def demo_trajectory(q0: np.ndarray, duration_s: float, dt: float) -> np.ndarray:
+def _normal_priority() -> None:
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def wave_trajectory(q0: np.ndarray, duration_s: float, dt: float) -> np.ndarray:
     """Joint samples (N, 6) [rad] every dt [s]: from q0 to q0 + offset along a smoothstep,
     with a slow sine on top that fades in and out (zero velocity at both ends)."""
     t = np.arange(int(round(duration_s / dt)) + 1) * dt
@@ -51,100 +64,98 @@ def demo_trajectory(q0: np.ndarray, duration_s: float, dt: float) -> np.ndarray:
     return q0[None, :] + smooth[:, None] * offset[None, :] + wave * amp[None, :]
 
 
-def stream(host: str, duration_s: float, robot: str = "ur5e", via: str = "urrobot") -> dict:
-    """Stream :func:`demo_trajectory` with servoJ to a stand-in at ``host``, through the
-    ``URRobot`` backend (``via="urrobot"``: servoJ + kickWatchdog per period) or straight
-    through rtde_control (``via="rtde"``); return raw figures (arrays) and summary numbers."""
+def stream_urrobot(host: str, traj, model):
+    """Dry-run ``traj`` (default cell) and stream it to the stand-in at ``host`` through
+    URRobot, as ``replay`` does; (ExecutionReport, whether the loop ran at real-time priority)."""
+    from ..dryrun import DryRunSettings, dry_run, tcp_offset_of
+    from ..errors import DryRunFailed
+    from ..robot import stream
+    from ..robot.ur import URRobot, URSettings
+    tcp_model = model.with_tcp(tcp_offset_of(model, traj))
+    approval = dry_run(traj, DryRunSettings(), tcp_model)
+    if not approval.passed:
+        raise DryRunFailed(f"the trajectory's dry run failed ({approval.first}); nothing streamed")
+    settings = URSettings(lookahead_time_s=LOOKAHEAD_S, gain=GAIN, watchdog_s=WATCHDOG_S)
+    with URRobot(host, tcp_model, period_s=traj.period_s, settings=settings) as robot:
+        realtime = _realtime_priority(RT_PRIORITY)
+        try:
+            rep = stream(robot, traj, approval=approval, stall_timeout_s=STALL_S)
+        finally:
+            if realtime:
+                _normal_priority()
+    return rep, realtime
+
+
+def stream_rtde(host: str, duration_s: float, robot: str = "ur5e") -> dict:
+    """Stream :func:`wave_trajectory` with servoJ straight through rtde_control, each period
+    ``initPeriod`` / servoJ / getActualQ / ``waitPeriod``; raw figures and summary numbers."""
+    import rtde_control
+    import rtde_receive
     from ..kinematics import load_robot
-    model = load_robot(robot)
-    dt = model.period_s
-    if via == "urrobot":
-        from ..robot.ur import URRobot, URSettings
-        link = URRobot(host, model, period_s=dt,
-                       settings=URSettings(lookahead_time_s=LOOKAHEAD_S, gain=GAIN, watchdog_s=WATCHDOG_S))
-
-        def finish():
-            state = link.state()
-            if link.fault():
-                raise RuntimeError(f"the stream was stopped: {link.fault()} (robot state {state.value})")
-            link.stop()
-        read_q = link.joint_positions
-        servo = link.servo
-        prepare = lambda q: link.move_joint(q, 1.0, 1.0)
-        close = link.close
-    elif via == "rtde":
-        import rtde_control
-        import rtde_receive
-        r = rtde_receive.RTDEReceiveInterface(host)
-        c = rtde_control.RTDEControlInterface(host)
-        read_q = lambda: np.asarray(r.getActualQ())
-
-        def servo(q):
-            t_start = c.initPeriod()
-            if not c.servoJ(list(q), 0.0, 0.0, dt, LOOKAHEAD_S, GAIN):
-                raise RuntimeError("servoJ refused by the controller")
-            c.waitPeriod(t_start)
-        prepare = lambda q: c.moveJ(list(q), 1.0, 1.0)
-        finish = lambda: c.servoStop(10.0)
-
-        def close():
-            c.stopScript()
-            c.disconnect()
-            r.disconnect()
-    else:
-        raise ValueError(f"via must be 'urrobot' or 'rtde', got {via!r}")
+    dt = load_robot(robot).period_s
+    r = rtde_receive.RTDEReceiveInterface(host)
+    c = rtde_control.RTDEControlInterface(host)
     realtime = False
     try:
-        q0 = read_q()
-        prepare(q0)
-        Q = demo_trajectory(q0, duration_s, dt)
+        q0 = np.asarray(r.getActualQ())
+        c.moveJ(list(q0), 1.0, 1.0)
+        Q = wave_trajectory(q0, duration_s, dt)
         n = len(Q)
         starts = np.empty(n)
         actual = np.empty((n, 6))
         realtime = _realtime_priority(RT_PRIORITY)
         for k in range(n):
-            starts[k] = time.perf_counter()
-            servo(Q[k])
-            actual[k] = read_q()
+            t_start = c.initPeriod()
+            starts[k] = time.monotonic()
+            if not c.servoJ(list(Q[k]), 0.0, 0.0, dt, LOOKAHEAD_S, GAIN):
+                raise RuntimeError("servoJ refused by the controller")
+            actual[k] = r.getActualQ()
+            c.waitPeriod(t_start)
         for _ in range(int(round(0.5 / dt))):     # hold the last sample while servoJ catches up
-            servo(Q[-1])
+            t_start = c.initPeriod()
+            c.servoJ(list(Q[-1]), 0.0, 0.0, dt, LOOKAHEAD_S, GAIN)
+            c.waitPeriod(t_start)
         if realtime:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        finish()
+            _normal_priority()
+        c.servoStop(10.0)
         time.sleep(0.2)
-        q_final = read_q()
+        q_final = np.asarray(r.getActualQ())
     finally:
         if realtime:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        close()
-    periods = np.diff(starts)
+            _normal_priority()
+        c.stopScript()
+        c.disconnect()
+        r.disconnect()
     lag = int(round(LOOKAHEAD_S / dt))
-    return {"dt": dt, "via": via, "periods_s": periods, "client_realtime": realtime, "q_cmd": Q, "q_actual": actual,
-            "q_final": q_final, "final_error_rad": float(np.max(np.abs(q_final - Q[-1]))),
+    return {"dt": dt, "periods_s": np.diff(starts), "client_realtime": realtime, "planned_s": (n - 1) * dt,
+            "streamed_s": float(starts[-1] - starts[0]), "final_error_rad": float(np.max(np.abs(q_final - Q[-1]))),
             "tracking_error_rad": float(np.max(np.abs(actual - Q))),
             "tracking_error_lag_comp_rad": float(np.max(np.abs(actual[lag:] - Q[:-lag]))) if lag else float("nan")}
 
 
-def yardstick_periods(n: int, dt: float, realtime: bool) -> np.ndarray:
-    """Periods [s] of a loop that does nothing but wait for the next period (same waiting
-    scheme and priority as the stream): what this machine allows, measured in the same run."""
+def clock_only_lateness(n: int, dt: float, realtime: bool) -> np.ndarray:
+    """Lateness [s] of each of ``n`` periods of a loop on an absolute schedule that does
+    nothing but wait for its periods (the stream's waiting, same priority): what this
+    machine allows, measured in the same run."""
     rt = realtime and _realtime_priority(RT_PRIORITY)
     try:
-        starts = np.empty(n)
-        nxt = time.perf_counter()
+        late = np.empty(n)
+        t0 = time.monotonic()
         for k in range(n):
-            starts[k] = time.perf_counter()
-            nxt += dt
-            while True:
-                d = nxt - time.perf_counter()
-                if d <= 0:
-                    break
-                if d > 2e-4:
-                    time.sleep(d - 2e-4)
+            start = t0 + k * dt
+            sleep_until(start)
+            late[k] = time.monotonic() - start
     finally:
         if rt:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    return np.diff(starts)
+            _normal_priority()
+    return late
+
+
+def lateness_figures(lateness_s: np.ndarray, dt: float) -> dict:
+    x = np.asarray(lateness_s, dtype=float)
+    return {"periods": int(len(x)), "p50_s": float(np.percentile(x, 50)), "p99_s": float(np.percentile(x, 99)),
+            "max_s": float(x.max()), "late_periods": int(np.sum(x > 0.5 * dt)),
+            "on_time_fraction": float(np.mean(x <= 0.5 * dt))}
 
 
 def machine_pauses(duration_s: float, dt: float, realtime: bool) -> dict:
@@ -165,7 +176,7 @@ def machine_pauses(duration_s: float, dt: float, realtime: bool) -> dict:
             prev = now
     finally:
         if rt:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            _normal_priority()
     g = np.asarray(gaps)
     return {"duration_s": duration_s, "gaps_over_half_period": int(len(g)), "max_gap_s": float(g.max(initial=0.0)),
             "time_lost_s": float(g.sum()), "best_on_time_fraction": 1.0 - len(g) * dt / duration_s}
@@ -179,50 +190,97 @@ def timing_figures(periods_s: np.ndarray, dt: float) -> dict:
 
 
 def run(duration_s: float = 30.0, robot: str = "ur5e", host: str = "127.0.0.1", output=None,
-        via: str = "urrobot") -> int:
+        via: str = "urrobot", trajectory=None, seed: int = 0) -> int:
     from ..errors import InputError
     from ..sim.ur_controller import ControllerProcess
 
-    if not duration_s > 0:
+    if via not in ("urrobot", "rtde"):
+        raise InputError(f"via must be 'urrobot' or 'rtde', got {via!r}")
+    if trajectory is not None and via != "urrobot":
+        raise InputError("--trajectory streams through URRobot (--via urrobot)")
+    if trajectory is None and not duration_s > 0:
         raise InputError(f"--duration-s must be positive, got {duration_s}")
+    if via == "urrobot":
+        from ..kinematics import load_robot
+        if trajectory is not None:
+            from ..export import load_trajectory
+            traj = load_trajectory(trajectory)
+            what = str(trajectory)
+        else:
+            from .dryrun import waypoint_trajectory
+            traj = waypoint_trajectory(load_robot(robot), duration_s, seed=seed)
+            what = f"joint moves (seed {seed})"
+        robot = traj.robot
+        model = load_robot(robot)
     with ControllerProcess(robot=robot, host=host) as ctl:
         before = ctl.state()
-        res = stream(ctl.host, duration_s, robot=robot, via=via)
+        if via == "urrobot":
+            rep, realtime = stream_urrobot(ctl.host, traj, model)
+        else:
+            res = stream_rtde(ctl.host, duration_s, robot=robot)
+            realtime = res["client_realtime"]
         after = ctl.state()
-    tim = timing_figures(res["periods_s"], res["dt"])
-    yard = timing_figures(yardstick_periods(int(min(duration_s, 10.0) / res["dt"]), res["dt"], res["client_realtime"]),
-                          res["dt"])
-    pauses = machine_pauses(min(duration_s, 10.0), res["dt"], res["client_realtime"])
     ticks = after["ticks"] - before["ticks"]
     late = after["late_ticks"] - before["late_ticks"]
     server = {"ticks": ticks, "late_ticks": late, "on_time_fraction": 1.0 - late / max(ticks, 1),
               "max_lateness_s": after["max_lateness_s"]}
-    rows = [
-        ["client periods on time", f"{tim['on_time_fraction'] * 100:.3f} %", ">= 99.9 %"],
+    if via == "urrobot":
+        dt = traj.period_s
+        if not rep.completed:
+            raise InputError(f"the stream through the stand-in did not complete: {rep.cause}")
+        planned_s, streamed_s = rep.planned_s, rep.streamed_s
+        periods = np.diff(rep.sent_s)
+        lat = lateness_figures(rep.lateness_s, dt)
+    else:
+        dt = res["dt"]
+        planned_s, streamed_s = res["planned_s"], res["streamed_s"]
+        periods = res["periods_s"]
+        lat = None
+    n_clock = int(min(planned_s, 10.0) / dt) + 1
+    clock = lateness_figures(clock_only_lateness(n_clock, dt, realtime), dt)
+    pauses = machine_pauses(min(planned_s, 10.0), dt, realtime)
+    tim = timing_figures(periods, dt)
+    ratio = streamed_s / planned_s
+    rows = [["streamed / planned duration", f"{streamed_s:.3f} / {planned_s:.3f} s = {ratio:.4f}", "<= 1.005"]]
+    if lat is not None:
+        rows += [["lateness per period p50 / p99 / max", f"{lat['p50_s'] * 1e6:.0f} / {lat['p99_s'] * 1e6:.0f} / "
+                                                         f"{lat['max_s'] * 1e6:.0f} us", ""],
+                 ["periods late by over half a period", f"{lat['late_periods']} of {lat['periods']}", ""]]
+    rows += [
+        ["clock-only loop, same schedule: lateness p50 / p99 / max",
+         f"{clock['p50_s'] * 1e6:.0f} / {clock['p99_s'] * 1e6:.0f} / {clock['max_s'] * 1e6:.0f} us", ""],
+        ["clock-only loop: periods late by over half a period", f"{clock['late_periods']} of {clock['periods']}", ""],
+        ["client periods (target to target) on time", f"{tim['on_time_fraction'] * 100:.3f} %", ">= 99.9 %"],
         ["client jitter p50 / p99 / max", f"{tim['jitter_p50_s'] * 1e6:.0f} / {tim['jitter_p99_s'] * 1e6:.0f} / "
                                           f"{tim['jitter_max_s'] * 1e6:.0f} us", ""],
-        ["yardstick (empty loop) periods on time", f"{yard['on_time_fraction'] * 100:.3f} %", ""],
-        ["yardstick jitter p50 / p99 / max", f"{yard['jitter_p50_s'] * 1e6:.0f} / {yard['jitter_p99_s'] * 1e6:.0f} / "
-                                             f"{yard['jitter_max_s'] * 1e6:.0f} us", ""],
         ["machine pauses (a loop only reading the clock)",
-         f"{pauses['gaps_over_half_period']} over {res['dt'] * 500:.0f} ms in {pauses['duration_s']:g} s, "
+         f"{pauses['gaps_over_half_period']} over {dt * 500:.0f} ms in {pauses['duration_s']:g} s, "
          f"longest {pauses['max_gap_s'] * 1e3:.1f} ms", ""],
         ["best any loop can be on time here", f"{pauses['best_on_time_fraction'] * 100:.3f} %", ""],
-        ["on-time ratio client / yardstick", f"{tim['on_time_fraction'] / max(yard['on_time_fraction'], 1e-9):.4f}", "1"],
-        ["client loop at real-time priority", "yes" if res["client_realtime"] else "no (not permitted)", ""],
-        ["client rate / nominal", f"{res['dt'] / tim['mean_period_s']:.4f}", "1"],
+        ["client loop at real-time priority", "yes" if realtime else "no (not permitted)", ""],
         ["stand-in ticks on time", f"{server['on_time_fraction'] * 100:.3f} % of {ticks}", ">= 99.9 %"],
         ["stand-in max lateness", f"{server['max_lateness_s'] * 1e3:.2f} ms", ""],
-        ["tracking error (raw / lag-compensated)", f"{res['tracking_error_rad']:.4f} / "
-                                                   f"{res['tracking_error_lag_comp_rad']:.4f} rad", ""],
-        ["final joint error", f"{res['final_error_rad']:.2e} rad", "<= 1e-3 rad"],
     ]
-    print(format_table(f"controller stand-in: {duration_s:g} s servoJ stream at {1 / res['dt']:g} Hz via {via} "
-                       f"(lookahead {LOOKAHEAD_S} s, gain {GAIN:g}), {robot}", ["figure", "value", "goal"], rows))
-    path = write_results("controller", {
-        "robot": robot, "via": via, "duration_s": duration_s, "lookahead_s": LOOKAHEAD_S, "gain": GAIN,
-        "client": tim, "yardstick": yard, "machine_pauses": pauses, "client_realtime": res["client_realtime"], "stand_in": server, "final_error_rad": res["final_error_rad"],
-        "tracking_error_rad": res["tracking_error_rad"],
-        "tracking_error_lag_comp_rad": res["tracking_error_lag_comp_rad"]}, output)
+    doc = {"robot": robot, "via": via, "lookahead_s": LOOKAHEAD_S, "gain": GAIN, "planned_s": planned_s,
+           "streamed_s": streamed_s, "duration_ratio": ratio, "client": tim, "clock_only": clock,
+           "machine_pauses": pauses, "client_realtime": realtime, "stand_in": server, "load_1min": os.getloadavg()[0]}
+    if via == "urrobot":
+        rows += [["TCP deviation from the plan: path / planned sample", f"{rep.max_path_deviation_m * 1e3:.3f} / "
+                                                                       f"{rep.max_deviation_m * 1e3:.3f} mm", ""],
+                 ["final joint error", f"{rep.final_error_rad:.2e} rad", "<= 1e-3 rad"]]
+        doc.update({"trajectory": what, "lateness": lat, "final_error_rad": rep.final_error_rad,
+                    "max_path_deviation_m": rep.max_path_deviation_m, "max_deviation_m": rep.max_deviation_m})
+        title = f"controller stand-in: {what}, {planned_s:.2f} s at {1 / dt:g} Hz through URRobot"
+    else:
+        rows += [["tracking error (raw / lag-compensated)", f"{res['tracking_error_rad']:.4f} / "
+                                                            f"{res['tracking_error_lag_comp_rad']:.4f} rad", ""],
+                 ["final joint error", f"{res['final_error_rad']:.2e} rad", "<= 1e-3 rad"]]
+        doc.update({"duration_s": duration_s, "final_error_rad": res["final_error_rad"],
+                    "tracking_error_rad": res["tracking_error_rad"],
+                    "tracking_error_lag_comp_rad": res["tracking_error_lag_comp_rad"]})
+        title = f"controller stand-in: {duration_s:g} s servoJ stream at {1 / dt:g} Hz straight through rtde_control"
+    print(format_table(f"{title} (lookahead {LOOKAHEAD_S} s, gain {GAIN:g}), {robot}; load {os.getloadavg()[0]:.2f}",
+                       ["figure", "value", "goal"], rows))
+    path = write_results("controller", doc, output)
     print(f"wrote {path}")
     return 0

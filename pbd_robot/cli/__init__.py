@@ -26,8 +26,19 @@ EXIT_INTERNAL = 3
 EXIT_INTERRUPTED = 130
 
 
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser that never takes an abbreviation for an option (argparse's default
+    would read ``--tcp 200`` as ``--tcp-speed-mm-s 200``: for a program that moves an arm a
+    guessed option is an error). Subparsers are made of the parser's own class, so every
+    command's parser is one too."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs["allow_abbrev"] = False
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="pbd-robot",
         description="Programming by demonstration for robot cells: teach with the tracked tool, check, rehearse, replay.",
     )

@@ -19,8 +19,10 @@ def register(commands, groups) -> None:
     p.set_defaults(run=_serve)
 
     b = groups["bench"].add_parser("controller", help="servoJ streaming through the real ur_rtde client and the stand-in: "
-                                                      "period timing and tracking")
-    b.add_argument("--duration-s", type=float, default=30.0, help="trajectory length (default 30 s)")
+                                                      "duration against the plan, lateness per period, tracking")
+    b.add_argument("--trajectory", help="trajectory file to stream (e.g. pbd_demo_out/trajectory.json; default: "
+                                        "random joint moves of --duration-s)")
+    b.add_argument("--duration-s", type=float, default=30.0, help="trajectory length without --trajectory (default 30 s)")
     b.add_argument("--robot", default="ur5e", help="robot description (default ur5e)")
     b.add_argument("--host", default="127.0.0.1", help="loopback address for the stand-in (default 127.0.0.1)")
     b.add_argument("--via", choices=("urrobot", "rtde"), default="urrobot",
@@ -39,4 +41,5 @@ def _serve(args) -> int:
 
 def _bench(args) -> int:
     from ..bench.controller import run
-    return run(duration_s=args.duration_s, robot=args.robot, host=args.host, output=args.output, via=args.via)
+    return run(duration_s=args.duration_s, robot=args.robot, host=args.host, output=args.output, via=args.via,
+               trajectory=args.trajectory)

@@ -8,14 +8,47 @@ Commands never raise for a robot fault (protective stop, emergency stop, lost
 connection): the controller simply stops obeying, and :meth:`Robot.state` /
 :meth:`Robot.fault` say what happened. Callers check the state after every command
 (:func:`pbd_robot.robot.stream.stream` does, once per control period).
+
+Pacing: :meth:`Robot.servo` only sends a target; the caller keeps the schedule with
+:meth:`Robot.wait_until` on the robot's clock (:meth:`Robot.time_s`), so everything it does
+in a period (state checks, readings, progress output) lies inside that period.
 """
 
 from __future__ import annotations
 
 import enum
+import time
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+# sleep_until: time.sleep wakes up to ~0.1 ms late, so the last SPIN_S are spun
+SPIN_S = 2e-4
+
+
+def sleep_until(t_s: float, clock=time.monotonic) -> None:
+    """Block until ``clock()`` >= ``t_s`` [s]: sleep to within SPIN_S of it, then spin.
+    Returns at once when that time has passed."""
+    while True:
+        d = t_s - clock()
+        if d <= 0:
+            return
+        if d > SPIN_S:
+            time.sleep(d - SPIN_S)
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """One reading of the arm, all from the same controller state.
+
+    timestamp_s : when the controller took it, on the controller's clock [s] (UR: the RTDE
+        ``timestamp``, time since the controller started)
+    q : (6,) measured joints [rad]; qd : (6,) measured joint speeds [rad/s] (UR: ``actual_qd``)
+    """
+    timestamp_s: float
+    q: np.ndarray
+    qd: np.ndarray
 
 
 class RobotState(str, enum.Enum):
@@ -54,8 +87,15 @@ class Robot(Protocol):
         [rad/s] and ``acceleration`` [rad/s^2]; blocks until there or stopped by a fault.
         Ends any servo stream first."""
 
+    def measure(self) -> Measurement:
+        """The joints, their speeds and when the controller measured them."""
+
     def servo(self, q: np.ndarray) -> None:
-        """One control period of streaming: target q (6,) [rad]; returns when the period is over."""
+        """Send one streaming target q (6,) [rad] for the coming control period; returns at
+        once (a simulated arm advances its clock by that period)."""
+
+    def wait_until(self, t_s: float) -> None:
+        """Block until :meth:`time_s` reads ``t_s`` [s] (returns at once if it has passed)."""
 
     def stop(self) -> None:
         """Stop moving now (ends a servo stream; decelerates). Safe to call in any state."""
@@ -67,7 +107,7 @@ class Robot(Protocol):
         """Why the state is not OK ('' when it is)."""
 
     def time_s(self) -> float:
-        """The clock the stream is paced by [s] (monotonic)."""
+        """The clock the stream is paced by [s] (monotonic; this computer's for a real arm)."""
 
     def close(self) -> None:
         """Stop and disconnect (idempotent)."""

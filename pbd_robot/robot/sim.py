@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..sim.arm import Box, Cell, PyBulletArm
-from .base import RobotBase, RobotState
+from .base import Measurement, RobotBase, RobotState
 
 
 @dataclass(frozen=True)
@@ -86,8 +86,17 @@ class SimRobot(RobotBase):
     def joint_positions(self) -> np.ndarray:
         return self.arm.q()
 
+    def measure(self) -> Measurement:
+        return Measurement(self.arm.time_s, self.arm.q(), self.arm.qd())
+
     def tcp_pose(self) -> np.ndarray:
         return self.arm.T_base_tcp()
+
+    def wait_until(self, t_s: float) -> None:
+        """The simulated clock advances by a period per :meth:`servo`; a wait for a later
+        time lets the arm hold its target until then."""
+        while self.time_s() < t_s - 1e-9:
+            self._period()
 
     def state(self) -> RobotState:
         return self._state

@@ -9,13 +9,17 @@ slow-down, resumption after a stop).
    passing dry run of exactly this trajectory (its hash);
 2. approaches the first sample softly with ``move_joint`` at low speed when the arm is
    elsewhere (never a jump);
-3. sends the samples with ``servo`` once per period; after every period it reads the
-   robot's state, the measured joints and TCP, and the tracking error; a fault (robot
-   state not OK, a stalled stream, Ctrl-C, an exception) makes it call ``stop`` in that
-   same period;
+3. sends the samples with ``servo`` on an absolute schedule, one per period: period n
+   starts at t0 + n * period on the robot's clock (``wait_until``), its target is sent at
+   once, and everything else of that period - reading the robot's state, the measured
+   joints (with the controller's timestamp and speeds) and TCP, the tracking error, the
+   ``on_period`` callback - happens inside it. A late period does not push the rest back:
+   the next one starts on its own time (at once, when that has passed). How late each
+   target was sent is recorded. A fault (robot state not OK, a stalled stream, Ctrl-C, an
+   exception) makes it call ``stop`` in that same period;
 4. for a backend whose servo lags its target (it has a ``settle`` attribute, a
    :class:`Settle`; URRobot: servoJ's lookahead), holds the last sample - sends it every
-   period, with the same checks - until the arm has caught up with it;
+   period, on the same schedule and with the same checks - until the arm has caught up;
 5. always ends with ``stop`` (servo stop), and returns an :class:`ExecutionReport` that
    names the sample, the time and the cause where it stopped.
 """
@@ -58,13 +62,19 @@ class ExecutionReport:
 
     sample : (K,) trajectory sample index sent in each executed period
     t_s : (K,) its planned time [s]
-    q : (K, 6) measured joints at the end of the period [rad]
+    sent_s : (K,) when its target was sent, on the robot's clock from the stream's first
+        target [s] (on schedule: t_s - t_s[0])
+    lateness_s : (K,) how late it was sent against the stream's absolute schedule [s]
+    measured_s : (K,) when the measurement of that period was taken, on the controller's
+        clock [s] (UR: the RTDE ``timestamp``)
+    q : (K, 6) measured joints in that period [rad]; qd : (K, 6) measured joint speeds [rad/s]
     T_base_tcp : (K, 4, 4) measured TCP [m]
     deviation_m : (K,) distance of the measured TCP from the planned TCP of that sample [m]
         (a servo that lags its targets shows here as its lag times the speed)
     path_deviation_m : (K,) distance of the measured TCP from the planned TCP path (the
         polyline through the planned samples up to the last one sent), whenever it got
         there: how well the path itself is followed [m]
+    period_s : the control period [s]
     stopped_sample, stopped_t_s : the last sample sent and its planned time when the
         stream did not complete (None if it did)
     cause : why it stopped ('' if completed); state : the robot state at the end
@@ -81,10 +91,15 @@ class ExecutionReport:
     n_samples: int
     sample: np.ndarray
     t_s: np.ndarray
+    sent_s: np.ndarray
+    lateness_s: np.ndarray
+    measured_s: np.ndarray
     q: np.ndarray
+    qd: np.ndarray
     T_base_tcp: np.ndarray
     deviation_m: np.ndarray
     path_deviation_m: np.ndarray
+    period_s: float
     stopped_sample: int | None
     stopped_t_s: float | None
     cause: str
@@ -104,10 +119,35 @@ class ExecutionReport:
     def max_path_deviation_m(self) -> float:
         return float(self.path_deviation_m.max(initial=0.0))
 
+    @property
+    def streamed_s(self) -> float:
+        """From the first target sent to the last [s]."""
+        return float(self.sent_s[-1] - self.sent_s[0]) if len(self.sent_s) else 0.0
+
+    @property
+    def planned_s(self) -> float:
+        """The planned time between the first and the last sample sent [s]."""
+        return float(self.t_s[-1] - self.t_s[0]) if len(self.t_s) else 0.0
+
+    def lateness(self) -> dict:
+        """Lateness per period [s]: p50, p99, max, and how many periods were late by more
+        than half a period."""
+        x = np.asarray(self.lateness_s, dtype=float)
+        if not len(x):
+            return {"p50_s": 0.0, "p99_s": 0.0, "max_s": 0.0, "late_periods": 0, "periods": 0}
+        return {"p50_s": float(np.percentile(x, 50)), "p99_s": float(np.percentile(x, 99)), "max_s": float(x.max()),
+                "late_periods": int(np.sum(x > 0.5 * self.period_s)), "periods": int(len(x))}
+
     def summary(self) -> str:
         head = (f"replay on {self.address}: {len(self.sample)} of {self.n_samples} samples, "
                 f"worst TCP deviation from the planned path {self.max_path_deviation_m * 1e3:.3f} mm "
                 f"(from the sample planned for that moment {self.max_deviation_m * 1e3:.3f} mm)")
+        if self.planned_s > 0:
+            lat = self.lateness()
+            head += (f"; streamed in {self.streamed_s:.3f} s of {self.planned_s:.3f} s planned "
+                     f"(x{self.streamed_s / self.planned_s:.4f}), lateness per period p50 {lat['p50_s'] * 1e3:.3f} / "
+                     f"p99 {lat['p99_s'] * 1e3:.3f} / max {lat['max_s'] * 1e3:.1f} ms, "
+                     f"{lat['late_periods']} of {lat['periods']} periods late by over half a period")
         if self.completed:
             tail = " - completed"
             if self.final_error_rad is not None:
@@ -129,7 +169,8 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
     approval : the passing DryRunReport of this trajectory (required if robot.moves_hardware)
     stall_timeout_s : a gap between two targets longer than one period plus this [s] stops
         the stream (default 10 periods); the first target has no gap before it
-    on_period : called after every period with (sample index, planned time [s], TCP deviation [m])
+    on_period : called in every period, after its target was sent and the arm measured, with
+        (sample index, planned time [s], TCP deviation [m]); its time counts to the period
     Raises PlanError / DryRunFailed / InputError before anything moves; faults while moving
     are reported in the ExecutionReport, never raised.
     """
@@ -137,18 +178,30 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
     period = robot.period_s
     stall = 10 * period if stall_timeout_s is None else float(stall_timeout_s)
     M = len(traj)
-    samples, qs, Ts, devs = [], [], [], []
+    samples, sent, late, meas_t, qs, qds, Ts, devs = [], [], [], [], [], [], [], []
     cause, seen, issued = "", None, None
     last = -1
     approach = 0.0
     settle = getattr(robot, "settle", None)
     settle_s, settled, final_err = 0.0, True, None
+    t0 = None               # the schedule: period n starts at t0 + n * period (robot clock)
+    n = 0                   # periods on the schedule so far
 
     def fault_now() -> str:
         st = robot.state()
         if st is RobotState.OK:
             return ""
         return robot.fault() or st.value
+
+    def send(q) -> tuple[float, float]:
+        """Period n: wait for its start, send q; (sent time, lateness) [s]."""
+        nonlocal n
+        start = t0 + n * period
+        robot.wait_until(start)
+        now = robot.time_s()
+        robot.servo(q)
+        n += 1
+        return now, now - start
 
     def stalled(gap_s: float) -> str:
         if gap_s > period + stall:
@@ -169,31 +222,31 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
                         cause = f"approach to the first sample ended {left:.4f} rad short"
                 if cause:
                     cause = "during the approach to the first sample: " + cause
-        t_prev = robot.time_s()
+        t0 = robot.time_s()
+        t_prev = t0
         for k in range(M):
             if cause:
                 break
-            robot.servo(traj.q[k])
+            now, lateness = send(traj.q[k])
             last = k
-            now = robot.time_s()
             cause = fault_now()
             if not cause and k > 0:
                 cause = stalled(now - t_prev)
             t_prev = now
-            q = robot.joint_positions()
+            m = robot.measure()
             T = robot.tcp_pose()
             d = float(np.linalg.norm(T[:3, 3] - traj.T_base_tcp[k, :3, 3]))
-            samples.append(k); qs.append(q); Ts.append(T); devs.append(d)
+            samples.append(k); sent.append(now - t0); late.append(lateness); meas_t.append(m.timestamp_s)
+            qs.append(m.q); qds.append(m.qd); Ts.append(T); devs.append(d)
             if on_period is not None:
                 on_period(k, float(traj.t[k]), d)
         if not cause and last == M - 1 and settle is not None:
             # servo lags its target: hold the last sample until the arm has caught up
-            # (held time counted in periods: each servo call lasts one)
+            # (held time counted in periods: each lasts one)
             n_held = 0
             while True:
-                robot.servo(traj.q[-1])
+                now, _ = send(traj.q[-1])
                 n_held += 1
-                now = robot.time_s()
                 cause = fault_now() or stalled(now - t_prev)
                 t_prev = now
                 settle_s = n_held * period
@@ -226,13 +279,17 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         except Exception as e:
             completed, cause = False, f"cannot read the joints after the stop: {e}"
     stopped = None if completed else max(last, 0)
+    K = len(samples)
     P_measured = np.asarray(Ts).reshape(-1, 4, 4)[:, :3, 3]
     path_dev = closest_on_polyline(P_measured, traj.T_base_tcp[:max(last, 0) + 1, :3, 3])[0]
+    idx = np.asarray(samples, dtype=int)
     return ExecutionReport(
         trajectory_hash=traj.trajectory_hash, address=robot.address, completed=completed, n_samples=M,
-        sample=np.asarray(samples, dtype=int), t_s=np.asarray(traj.t)[np.asarray(samples, dtype=int)],
-        q=np.asarray(qs).reshape(-1, 6), T_base_tcp=np.asarray(Ts).reshape(-1, 4, 4),
-        deviation_m=np.asarray(devs, dtype=float), path_deviation_m=path_dev, stopped_sample=stopped,
+        sample=idx, t_s=np.asarray(traj.t)[idx], sent_s=np.asarray(sent, dtype=float),
+        lateness_s=np.asarray(late, dtype=float), measured_s=np.asarray(meas_t, dtype=float),
+        q=np.asarray(qs, dtype=float).reshape(K, 6), qd=np.asarray(qds, dtype=float).reshape(K, 6),
+        T_base_tcp=np.asarray(Ts).reshape(-1, 4, 4), deviation_m=np.asarray(devs, dtype=float),
+        path_deviation_m=path_dev, period_s=period, stopped_sample=stopped,
         stopped_t_s=None if completed else float(traj.t[stopped]), cause=cause,
         state=_state_text(robot), fault_seen_s=seen, stop_issued_s=issued, approach_rad=approach,
         settle_s=settle_s, settled=settled, final_error_rad=final_err)
@@ -273,17 +330,25 @@ def _check_streamable(robot, traj: Trajectory, approval) -> None:
 # --- executed samples as CSV ---------------------------------------------------------------
 
 def execution_csv(report: ExecutionReport, traj: Trajectory) -> str:
-    """CSV text: per executed period the sample, planned time [s], planned and measured
-    joints [rad], planned and measured TCP (x y z [m], rx ry rz UR rotation vector [rad])
-    and the TCP deviations [m] (from the sample's planned TCP, and from the planned path)."""
+    """CSV text, one row per executed period: the sample, its planned time ``t_s`` [s],
+    when its target was sent ``sent_s`` (robot clock from the first target) and how late
+    ``lateness_s`` [s], when the measurement of that period was taken ``measured_s`` (the
+    controller's clock) [s]; planned and measured joints [rad] and joint speeds [rad/s];
+    planned and measured TCP (x y z [m], rx ry rz UR rotation vector [rad]) and the TCP
+    deviations [m] (from the sample's planned TCP, and from the planned path)."""
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
-    w.writerow(["sample", "t_s"] + [f"q{j}_plan_rad" for j in range(1, 7)] + [f"q{j}_rad" for j in range(1, 7)]
+    w.writerow(["sample", "t_s", "sent_s", "lateness_s", "measured_s"]
+               + [f"q{j}_plan_rad" for j in range(1, 7)] + [f"q{j}_rad" for j in range(1, 7)]
+               + [f"qd{j}_plan_rad_s" for j in range(1, 7)] + [f"qd{j}_rad_s" for j in range(1, 7)]
                + [f"{c}_plan" for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")]
                + [c for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")] + ["deviation_m", "path_deviation_m"])
     for i, k in enumerate(report.sample):
         Tp, Tm = traj.T_base_tcp[k], report.T_base_tcp[i]
-        row = [int(k), f"{traj.t[k]:.6f}"] + [f"{x:.9f}" for x in traj.q[k]] + [f"{x:.9f}" for x in report.q[i]]
+        row = [int(k), f"{traj.t[k]:.6f}", f"{report.sent_s[i]:.6f}", f"{report.lateness_s[i]:.6f}",
+               f"{report.measured_s[i]:.6f}"]
+        row += [f"{x:.9f}" for x in traj.q[k]] + [f"{x:.9f}" for x in report.q[i]]
+        row += [f"{x:.9f}" for x in traj.qd[k]] + [f"{x:.9f}" for x in report.qd[i]]
         row += [f"{x:.9f}" for x in np.r_[Tp[:3, 3], rotvec_from_matrix(Tp[:3, :3])]]
         row += [f"{x:.9f}" for x in np.r_[Tm[:3, 3], rotvec_from_matrix(Tm[:3, :3])]]
         row += [f"{report.deviation_m[i]:.9f}", f"{report.path_deviation_m[i]:.9f}"]

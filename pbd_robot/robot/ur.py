@@ -3,7 +3,7 @@ RTDEReceiveInterface), behind the Robot protocol.
 
 - watchdog (the controller's ``rtde_set_watchdog(..., "stop")``, through ``setWatchdog``):
   armed with ``1 / watchdog_s`` only when a motion starts (the first ``servo`` of a stream,
-  or ``move_joint``), kicked every period while it runs, and relaxed (set to a period of
+  or ``move_joint``), fed every period while it runs, and relaxed (set to a period of
   ``IDLE_WATCHDOG_S``) once the arm is at rest again (``stop``, or the end of
   ``move_joint``). So while the arm moves, a process that stalls or dies makes the
   controller's script stop the arm; while it is at rest nothing has to reach the
@@ -12,8 +12,18 @@ RTDEReceiveInterface), behind the Robot protocol.
 - ``move_joint``: ``servoStop`` if a stream is running, then an asynchronous ``moveJ``
   whose progress is watched (state checked, watchdog kicked) once per period; a fault
   stops it with ``stopJ``.
-- ``servo``: ``initPeriod`` / ``servoJ(q, 0, 0, period, lookahead_time, gain)`` /
-  ``kickWatchdog`` / ``waitPeriod``, so one call lasts one period.
+- ``servo``: ``servoJ(q, 0, 0, period, lookahead_time, gain)`` only, no waiting. The
+  watchdog watches ``input_int_register_0``, the command register, which every servoJ
+  package writes; a ``kickWatchdog`` after it would write the same register with its own
+  command id, and when both reach the controller within one of its cycles the control
+  script sees the kick, not the servoJ (the arm then holds the previous target: a stream
+  whose periods run in step with the controller's lost every other target and lagged
+  0.1 rad). The stream keeps an absolute schedule with :meth:`URRobot.wait_until` on this
+  computer's monotonic clock (ur_rtde's ``initPeriod`` / ``waitPeriod`` time each period
+  from its own start, so whatever the caller does after ``waitPeriod`` would add to every
+  period and a late period would push all the rest back).
+- ``measure``: the receive interface's ``timestamp``, ``actual_q`` and ``actual_qd`` of one
+  controller package (read again when a new package arrived in between).
 - ``settle``: servoJ lags its target by about the lookahead time, so
   :func:`~pbd_robot.robot.stream.stream` holds the last sample for at least
   ``lookahead_time_s`` and then until the joints are within ``settle_tolerance_rad`` of it
@@ -40,7 +50,7 @@ import numpy as np
 
 from ..errors import InputError, RobotFault
 from ..geometry import make_T, matrix_from_rotvec
-from .base import RobotBase, RobotState
+from .base import Measurement, RobotBase, RobotState, sleep_until
 from .stream import Settle
 
 # watchdog period while the arm is at rest between motions [s]: the documented way to
@@ -179,6 +189,19 @@ class URRobot(RobotBase):
             self._lose(f"connection lost ({e})")
             raise RobotFault(f"{self.address}: cannot read the joints: {e}") from None
 
+    def measure(self) -> Measurement:
+        recv = self._receive()
+        try:
+            for _ in range(3):            # one package: the timestamp did not change meanwhile
+                t = recv.getTimestamp()
+                q, qd = recv.getActualQ(), recv.getActualQd()
+                if recv.getTimestamp() == t:
+                    break
+        except Exception as e:
+            self._lose(f"connection lost ({e})")
+            raise RobotFault(f"{self.address}: cannot read the joints: {e}") from None
+        return Measurement(float(t), np.asarray(q, dtype=float), np.asarray(qd, dtype=float))
+
     def tcp_pose(self) -> np.ndarray:
         """T_base_tcp (4, 4) of the measured joints with the *plan's* TCP (the model's
         T_flange_tcp), so it compares with the planned poses whatever TCP offset is set on
@@ -277,17 +300,17 @@ class URRobot(RobotBase):
             return
         c, s = self._ctrl, self.settings
         try:
-            t0 = c.initPeriod()
             ok = c.servoJ(q.tolist(), 0.0, 0.0, self.period_s, s.lookahead_time_s, s.gain)
             self._servoing = True
-            c.kickWatchdog()
-            c.waitPeriod(t0)
         except Exception as e:
             self._lose(f"connection lost during servoJ ({e})")
             return
         if not ok and self.state() is RobotState.OK:
             self._fault = "servoJ was refused by the controller"
             self._lost = True
+
+    def wait_until(self, t_s: float) -> None:
+        sleep_until(t_s, time.monotonic)
 
     def stop(self) -> None:
         if self._closed:
