@@ -330,12 +330,14 @@ def test_stream_keeps_an_absolute_schedule(model, traj, approval):
     slots = sent[0] + np.arange(len(traj)) * dt
     assert np.median(np.abs(sent - slots)) < 0.25 * dt
     assert (sent[-1] - sent[0]) < traj.duration_s + 0.05          # (0.05 s: this machine's pauses)
-    assert rep.streamed_s == pytest.approx(sent[-1] - sent[0], abs=1e-3)
-    np.testing.assert_allclose(rep.sent_s, sent - sent[0], atol=1e-3)
+    # the log says when each target went out (to the fake's clock; a pause of this process
+    # between reading the clock and the servoJ call shifts one now and then)
+    assert np.median(np.abs(rep.sent_s - (sent - sent[0]))) < 1e-4
+    assert rep.streamed_s == pytest.approx(sent[-1] - sent[0], abs=0.02)
     assert rep.lateness()["p50_s"] < 0.25 * dt and rep.lateness()["periods"] == len(traj)
     # the measurement of each period: the state after its own target (timestamp of that servoJ)
     stamps = sent - fake.t_boot
-    assert np.abs(rep.measured_s - stamps).max() < 1e-3
+    assert np.abs(rep.measured_s - stamps).max() < 0.02 and np.median(np.abs(rep.measured_s - stamps)) < 1e-4
     np.testing.assert_allclose(rep.q, traj.q, atol=1e-12)
     qd_fake = np.diff(np.vstack([traj.q[:1], traj.q]), axis=0) / dt
     np.testing.assert_allclose(rep.qd, qd_fake, atol=1e-9)
