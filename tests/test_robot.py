@@ -19,10 +19,13 @@ from pbd_robot.trajectory import check_limits
 class FakeRTDE:
     """Both interfaces in one: actual q follows moveJ targets at once and covers ``follow``
     of the remaining distance to a servoJ target per call (1: at once), the target of
-    ``delay`` calls before (0: this call's). Timed as the real ones: ``initPeriod`` is the
-    monotonic clock, ``waitPeriod(t0)`` sleeps until t0 + one period; each reading of the
-    joints costs ``read_s`` [s] (a network round trip, a loaded machine); the timestamp
-    is when the state last changed, on a clock that started with the fake."""
+    ``delay`` calls before (0: this call's).
+
+    Timed as the real ones, on a clock of its own (``clock``, ``sleep``: given to URRobot),
+    so that a test neither waits nor depends on how loaded this machine is: every reading
+    of the clock takes 1 us, every reading of the joints ``read_s`` [s] (a network round
+    trip, a loaded machine); ``initPeriod`` is the clock, ``waitPeriod(t0)`` sleeps until
+    t0 + one period. The timestamp is when the state last changed."""
 
     def __init__(self, model, q0, pstop_at_servo=None, lose_at_servo=None, follow=1.0, delay=0, read_s=0.0):
         self.model, self.q = model, np.asarray(q0, float).copy()
@@ -33,9 +36,16 @@ class FakeRTDE:
         self.protective = False
         self.progress = -1
         self.dt, self.read_s = model.period_s, read_s
-        self.t_boot = time.monotonic()
+        self.now = 1000.0
         self.stamp = 0.0
         self.servo_times = []
+
+    def clock(self):
+        self.now += 1e-6
+        return self.now
+
+    def sleep(self, s):
+        self.now += max(s, 0.0)
 
     def _log(self, name, *a):
         self.calls.append((name,) + a)
@@ -43,12 +53,10 @@ class FakeRTDE:
     # control
     def setWatchdog(self, f): self._log("setWatchdog", f); return True
     def kickWatchdog(self): self._log("kick"); return True
-    def initPeriod(self): return datetime.timedelta(seconds=time.monotonic())
+    def initPeriod(self): return datetime.timedelta(seconds=self.clock())
 
     def waitPeriod(self, t0):
-        left = t0.total_seconds() + self.dt - time.monotonic()
-        if left > 0:
-            time.sleep(left)
+        self.sleep(t0.total_seconds() + self.dt - self.clock())
 
     def isConnected(self): return True
     def isProgramRunning(self): return True
@@ -70,12 +78,12 @@ class FakeRTDE:
         if self.pstop_at is not None and self.servos >= self.pstop_at:
             self.protective = True
         self.targets.append(np.asarray(q, float))
-        self.servo_times.append(time.monotonic())
+        self.servo_times.append(self.clock())
         if not self.protective:
             target = self.targets[max(len(self.targets) - 1 - self.delay, 0)]
             q_new = self.q + self.follow * (target - self.q)
             self.qd, self.q = (q_new - self.q) / self.dt, q_new
-            self.stamp = time.monotonic() - self.t_boot
+            self.stamp = self.servo_times[-1]
         return True
 
     def servoStop(self, a): self._log("servoStop", a); return True
@@ -85,8 +93,7 @@ class FakeRTDE:
 
     # receive
     def getActualQ(self):
-        if self.read_s:
-            time.sleep(self.read_s)
+        self.sleep(self.read_s)
         return self.q.tolist()
 
     def getActualQd(self): return self.qd.tolist()
@@ -119,13 +126,13 @@ def approval(model, traj):
     return rep
 
 
-# the stream's clock is the wall clock: a scheduling pause of this process between two calls
-# is no stall of a real arm
+# no stall limit (the stall checks have tests of their own)
 NO_STALL_S = 60.0
 
 
 def _ur(model, fake, **kw):
-    return URRobot("10.0.0.5", model, period_s=model.period_s, connect=lambda host: (fake, fake), **kw)
+    return URRobot("10.0.0.5", model, period_s=model.period_s, connect=lambda host: (fake, fake),
+                   clock=fake.clock, sleep=fake.sleep, **kw)
 
 
 def test_replay_reports_lag_apart_from_path_deviation(model, traj, approval):
@@ -315,29 +322,35 @@ def test_resume_starts_at_rest_on_the_path(model, traj, k):
 
 def test_stream_keeps_an_absolute_schedule(model, traj, approval):
     """Reading the arm costs 0.6 ms per period here (of a 2 ms period): on an absolute
-    schedule it stays inside the period, so the stream takes its planned time and no
-    period is late because an earlier one was; the log holds the controller's timestamps
-    and measured speeds."""
+    schedule it stays inside the period, so the stream takes its planned time; one late
+    period (a 30 ms pause) does not push the rest back. The log holds when each target was
+    sent, how late, and the controller's timestamps and measured speeds."""
     fake = FakeRTDE(model, traj.q[0], read_s=0.6e-3)
-    with _ur(model, fake) as ur:
-        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S)
-    assert rep.completed
     dt = traj.period_s
+
+    def pause(k, t, dev):
+        if k == 100:
+            fake.sleep(0.03)
+    with _ur(model, fake) as ur:
+        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S, on_period=pause)
+    assert rep.completed
     sent = np.asarray(fake.servo_times[:len(traj)])
-    # on schedule: most targets within a quarter period of their slot, none pushed back by
-    # an earlier late one (a loop that waits a whole period after its work drifts 0.6 ms
-    # per period: 275 ms after 459 periods)
     slots = sent[0] + np.arange(len(traj)) * dt
-    assert np.median(np.abs(sent - slots)) < 0.25 * dt
-    assert (sent[-1] - sent[0]) < traj.duration_s + 0.05          # (0.05 s: this machine's pauses)
-    # the log says when each target went out (to the fake's clock; a pause of this process
-    # between reading the clock and the servoJ call shifts one now and then)
-    assert np.median(np.abs(rep.sent_s - (sent - sent[0]))) < 1e-4
-    assert rep.streamed_s == pytest.approx(sent[-1] - sent[0], abs=0.02)
-    assert rep.lateness()["p50_s"] < 0.25 * dt and rep.lateness()["periods"] == len(traj)
+    late = sent - slots
+    # on schedule before the pause; after it, late by the pause, caught up by the spare time
+    # of each period (a loop that waits a whole period after its work drifts by the work
+    # each period: 0.6 ms, 275 ms after 459 periods)
+    assert np.abs(late[:101]).max() < 1e-4
+    assert 0.028 < late[101] < 0.0305 and np.all(np.diff(late[101:130]) < 0)
+    assert np.abs(late[200:]).max() < 1e-4
+    assert sent[-1] - sent[0] == pytest.approx(traj.duration_s, abs=1e-4)
+    assert rep.streamed_s == pytest.approx(sent[-1] - sent[0], abs=2e-5)
+    np.testing.assert_allclose(rep.lateness_s, late, atol=2e-5)
+    lat = rep.lateness()
+    assert lat["p50_s"] < 1e-4 and lat["max_s"] == pytest.approx(late.max(), abs=2e-5)
+    assert 14 <= lat["late_periods"] <= 80
     # the measurement of each period: the state after its own target (timestamp of that servoJ)
-    stamps = sent - fake.t_boot
-    assert np.abs(rep.measured_s - stamps).max() < 0.02 and np.median(np.abs(rep.measured_s - stamps)) < 1e-4
+    np.testing.assert_allclose(rep.measured_s, sent, atol=1e-12)
     np.testing.assert_allclose(rep.q, traj.q, atol=1e-12)
     qd_fake = np.diff(np.vstack([traj.q[:1], traj.q]), axis=0) / dt
     np.testing.assert_allclose(rep.qd, qd_fake, atol=1e-9)

@@ -27,15 +27,15 @@ import numpy as np
 SPIN_S = 2e-4
 
 
-def sleep_until(t_s: float, clock=time.monotonic) -> None:
-    """Block until ``clock()`` >= ``t_s`` [s]: sleep to within SPIN_S of it, then spin.
+def sleep_until(t_s: float, clock=time.monotonic, sleep=time.sleep) -> None:
+    """Block until ``clock()`` >= ``t_s`` [s]: ``sleep`` to within SPIN_S of it, then spin.
     Returns at once when that time has passed."""
     while True:
         d = t_s - clock()
         if d <= 0:
             return
         if d > SPIN_S:
-            time.sleep(d - SPIN_S)
+            sleep(d - SPIN_S)
 
 
 @dataclass(frozen=True, eq=False)

@@ -117,12 +117,16 @@ class URRobot(RobotBase):
     model : the robot description (RobotModel) the trajectory was planned with (name, limits)
     period_s : streaming period [s] (the trajectory's)
     connect : (host) -> (control, receive) interfaces; default ur_rtde's
+    clock, sleep : the clock the stream is paced by [s] and how to wait on it (default this
+        computer's monotonic clock, which ur_rtde's initPeriod also reads, and time.sleep)
     """
     moves_hardware = True
 
     def __init__(self, host: str, model, period_s: float | None = None, settings: URSettings = URSettings(),
-                 connect: Callable[[str], tuple[Any, Any]] = _rtde_interfaces):
+                 connect: Callable[[str], tuple[Any, Any]] = _rtde_interfaces,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
         self.host = host
+        self._clock, self._sleep = clock, sleep
         self.address = f"ur://{host}"
         self.model = model
         self.name = model.name
@@ -173,7 +177,7 @@ class URRobot(RobotBase):
         return RobotState.DISCONNECTED
 
     def time_s(self) -> float:
-        return time.monotonic()
+        return self._clock()
 
     # -- readings
     def _receive(self):
@@ -276,7 +280,7 @@ class URRobot(RobotBase):
             self._lost = True
             return
         # watch the asynchronous move: progress < 0 once it is done
-        deadline = time.monotonic() + 600.0
+        deadline = self._clock() + 600.0
         while True:
             t0 = c.initPeriod()
             c.kickWatchdog()
@@ -285,7 +289,7 @@ class URRobot(RobotBase):
                 return
             if c.getAsyncOperationProgress() < 0:
                 return
-            if time.monotonic() > deadline:
+            if self._clock() > deadline:
                 c.stopJ(self.settings.stop_deceleration * 2, False)
                 self._fault = "moveJ did not finish within 600 s"
                 self._lost = True
@@ -310,7 +314,7 @@ class URRobot(RobotBase):
             self._lost = True
 
     def wait_until(self, t_s: float) -> None:
-        sleep_until(t_s, time.monotonic)
+        sleep_until(t_s, self._clock, self._sleep)
 
     def stop(self) -> None:
         if self._closed:
