@@ -3,7 +3,7 @@ RTDEReceiveInterface), behind the Robot protocol.
 
 - watchdog (the controller's ``rtde_set_watchdog(..., "stop")``, through ``setWatchdog``):
   armed with ``1 / watchdog_s`` only when a motion starts (the first ``servo`` of a stream,
-  or ``move_joint``), kicked every period while it runs, and relaxed (set to a period of
+  or ``move_joint``), fed every period while it runs, and relaxed (set to a period of
   ``IDLE_WATCHDOG_S``) once the arm is at rest again (``stop``, or the end of
   ``move_joint``). So while the arm moves, a process that stalls or dies makes the
   controller's script stop the arm; while it is at rest nothing has to reach the
@@ -12,8 +12,18 @@ RTDEReceiveInterface), behind the Robot protocol.
 - ``move_joint``: ``servoStop`` if a stream is running, then an asynchronous ``moveJ``
   whose progress is watched (state checked, watchdog kicked) once per period; a fault
   stops it with ``stopJ``.
-- ``servo``: ``initPeriod`` / ``servoJ(q, 0, 0, period, lookahead_time, gain)`` /
-  ``kickWatchdog`` / ``waitPeriod``, so one call lasts one period.
+- ``servo``: ``servoJ(q, 0, 0, period, lookahead_time, gain)`` only, no waiting. The
+  watchdog watches ``input_int_register_0``, the command register, which every servoJ
+  package writes; a ``kickWatchdog`` after it would write the same register with its own
+  command id, and when both reach the controller within one of its cycles the control
+  script sees the kick, not the servoJ (the arm then holds the previous target: a stream
+  whose periods run in step with the controller's lost every other target and lagged
+  0.1 rad). The stream keeps an absolute schedule with :meth:`URRobot.wait_until` on this
+  computer's monotonic clock (ur_rtde's ``initPeriod`` / ``waitPeriod`` time each period
+  from its own start, so whatever the caller does after ``waitPeriod`` would add to every
+  period and a late period would push all the rest back).
+- ``measure``: the receive interface's ``timestamp``, ``actual_q`` and ``actual_qd`` of one
+  controller package (read again when a new package arrived in between).
 - ``settle``: servoJ lags its target by about the lookahead time, so
   :func:`~pbd_robot.robot.stream.stream` holds the last sample for at least
   ``lookahead_time_s`` and then until the joints are within ``settle_tolerance_rad`` of it
@@ -40,7 +50,7 @@ import numpy as np
 
 from ..errors import InputError, RobotFault
 from ..geometry import make_T, matrix_from_rotvec
-from .base import RobotBase, RobotState
+from .base import Measurement, RobotBase, RobotState, sleep_until
 from .stream import Settle
 
 # watchdog period while the arm is at rest between motions [s]: the documented way to
@@ -107,12 +117,16 @@ class URRobot(RobotBase):
     model : the robot description (RobotModel) the trajectory was planned with (name, limits)
     period_s : streaming period [s] (the trajectory's)
     connect : (host) -> (control, receive) interfaces; default ur_rtde's
+    clock, sleep : the clock the stream is paced by [s] and how to wait on it (default this
+        computer's monotonic clock, which ur_rtde's initPeriod also reads, and time.sleep)
     """
     moves_hardware = True
 
     def __init__(self, host: str, model, period_s: float | None = None, settings: URSettings = URSettings(),
-                 connect: Callable[[str], tuple[Any, Any]] = _rtde_interfaces):
+                 connect: Callable[[str], tuple[Any, Any]] = _rtde_interfaces,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
         self.host = host
+        self._clock, self._sleep = clock, sleep
         self.address = f"ur://{host}"
         self.model = model
         self.name = model.name
@@ -163,7 +177,7 @@ class URRobot(RobotBase):
         return RobotState.DISCONNECTED
 
     def time_s(self) -> float:
-        return time.monotonic()
+        return self._clock()
 
     # -- readings
     def _receive(self):
@@ -178,6 +192,19 @@ class URRobot(RobotBase):
         except Exception as e:
             self._lose(f"connection lost ({e})")
             raise RobotFault(f"{self.address}: cannot read the joints: {e}") from None
+
+    def measure(self) -> Measurement:
+        recv = self._receive()
+        try:
+            for _ in range(3):            # one package: the timestamp did not change meanwhile
+                t = recv.getTimestamp()
+                q, qd = recv.getActualQ(), recv.getActualQd()
+                if recv.getTimestamp() == t:
+                    break
+        except Exception as e:
+            self._lose(f"connection lost ({e})")
+            raise RobotFault(f"{self.address}: cannot read the joints: {e}") from None
+        return Measurement(float(t), np.asarray(q, dtype=float), np.asarray(qd, dtype=float))
 
     def tcp_pose(self) -> np.ndarray:
         """T_base_tcp (4, 4) of the measured joints with the *plan's* TCP (the model's
@@ -253,7 +280,7 @@ class URRobot(RobotBase):
             self._lost = True
             return
         # watch the asynchronous move: progress < 0 once it is done
-        deadline = time.monotonic() + 600.0
+        deadline = self._clock() + 600.0
         while True:
             t0 = c.initPeriod()
             c.kickWatchdog()
@@ -262,7 +289,7 @@ class URRobot(RobotBase):
                 return
             if c.getAsyncOperationProgress() < 0:
                 return
-            if time.monotonic() > deadline:
+            if self._clock() > deadline:
                 c.stopJ(self.settings.stop_deceleration * 2, False)
                 self._fault = "moveJ did not finish within 600 s"
                 self._lost = True
@@ -277,17 +304,17 @@ class URRobot(RobotBase):
             return
         c, s = self._ctrl, self.settings
         try:
-            t0 = c.initPeriod()
             ok = c.servoJ(q.tolist(), 0.0, 0.0, self.period_s, s.lookahead_time_s, s.gain)
             self._servoing = True
-            c.kickWatchdog()
-            c.waitPeriod(t0)
         except Exception as e:
             self._lose(f"connection lost during servoJ ({e})")
             return
         if not ok and self.state() is RobotState.OK:
             self._fault = "servoJ was refused by the controller"
             self._lost = True
+
+    def wait_until(self, t_s: float) -> None:
+        sleep_until(t_s, self._clock, self._sleep)
 
     def stop(self) -> None:
         if self._closed:
