@@ -177,3 +177,81 @@ def test_exports_switch_each_output_at_its_sample_and_agree(plans, tmp_path):
         assert call["pin"] == {"digital_out": 0, "tool_digital_out": 16, "analog_out": 0}[o.kind] + o.index
         assert call["state"] == float(e.value) and f[1] == e.output
         assert float(f[7]) == pytest.approx(e.path_s)
+
+
+# -- replay: outputs at their samples, the safe state on a stop ------------------------------
+
+# the synthetic demonstration's work centre is not the stand-in cell's: no table to hit
+from pbd_robot.sim.arm import Cell  # noqa: E402
+NO_TABLE = Cell(table_z_m=None)
+
+def test_sim_replay_sets_each_output_at_its_sample_and_ends_safe(plans, robot):
+    from pbd_robot.robot import stream
+    from pbd_robot.robot.sim import SimRobot
+    tr = plans[1.0].trajectory
+    safe = {o.name: v for o, v in process_map_from(PROCESS, "cell").safe.items()}
+    with SimRobot(robot, period_s=tr.period_s, q0=tr.q[0], cell=NO_TABLE) as sim:
+        rep = stream(sim, tr, safe_outputs=safe)
+        assert rep.completed
+        log = sim.output_log
+    switches = [o for o in rep.outputs if not o.why.startswith("safe")]
+    assert [(o.why, o.output, o.value) for o in switches] == [(e.name, e.output, e.value) for e in tr.events]
+    for o, e in zip(switches, tr.events):
+        assert o.sample == e.sample
+    # the robot clock when each was set: the period of its sample (sim: t0 + k * period exactly)
+    assert len(log) == len(tr.events) + 3            # the events, then the three outputs' safe states
+    start = rep.stream_start_s
+    for (t, output, value), e in zip(log, tr.events):
+        assert (output, value) == (e.output, e.value)
+        assert t - start == pytest.approx(e.sample * tr.period_s, abs=1e-9)
+    assert sim.outputs == {"digital_out[0]": False, "analog_out[1]": 0.0, "tool_digital_out[1]": False}
+    assert "outputs in their safe state" in rep.summary()
+
+
+def test_protective_stop_mid_bead_puts_outputs_safe_in_that_period(plans, robot):
+    """A protective stop between process_on and process_off: the dispenser output is off in
+    the period the stop is seen, and the report says where the TCP was."""
+    from pbd_robot.robot import stream
+    from pbd_robot.robot.sim import SimFaults, SimRobot
+    tr = plans[1.0].trajectory
+    on, off = tr.events[0], tr.events[-1]
+    t_stop = 0.5 * (on.t + off.t)
+    with SimRobot(robot, period_s=tr.period_s, q0=tr.q[0], cell=NO_TABLE,
+                  faults=SimFaults(protective_stop_at_s=t_stop)) as sim:
+        rep = stream(sim, tr)
+        log = list(sim.output_log)
+        state = dict(sim.outputs)
+    assert not rep.completed and "protective stop" in rep.cause
+    assert state["digital_out[0]"] is False
+    t_off = [t for t, o, v in log if o == "digital_out[0]" and v is False][-1]
+    assert 0 <= t_off - rep.fault_seen_s <= tr.period_s          # within one period of the fault
+    assert rep.safe_state_s - rep.fault_seen_s <= tr.period_s
+    assert rep.safe_state_xyz_m is not None
+    assert np.linalg.norm(np.array(rep.safe_state_xyz_m) - rep.T_base_tcp[-1, :3, 3]) < 1e-9
+    text = rep.summary()
+    assert "STOPPED" in text and "outputs in their safe state (" in text and "digital_out[0] off" in text
+    assert "TCP at (" in text
+
+
+def test_live_speed_override_switches_outputs_at_their_place(plans, robot):
+    """With the override at 0.5 the stream runs at half the progress rate: each output is set
+    in the period whose target, plus the lead travelled at that rate, is at the event's
+    place (within half a period's travel)."""
+    from pbd_robot.robot import stream
+    from pbd_robot.robot.sim import SimRobot
+    tr = plans[1.0].trajectory
+    rate = 0.5
+    with SimRobot(robot, period_s=tr.period_s, q0=tr.q[0], cell=NO_TABLE) as sim:
+        rep = stream(sim, tr, speed_scale=lambda: rate)
+        log = list(sim.output_log)
+    assert rep.completed
+    P = tr.T_base_tcp[:, :3, 3]
+    for (t_set, output, value), e in zip(log, tr.events):
+        assert (output, value) == (e.output, e.value)
+        n = round((t_set - rep.stream_start_s) / tr.period_s)      # the period it was set in
+        s_target = rate * n                                         # that period's target [samples]
+        s_place = (e.t - rate * e.lead_s) / tr.period_s             # where the lead must start
+        assert abs(s_target - s_place) <= 0.5 * rate + 1e-9
+        # the place reached lead_s later at this rate: within 0.5 mm of the event's place
+        reached = at_time(P, tr.period_s, (s_target * tr.period_s) + rate * e.lead_s)
+        assert np.linalg.norm(reached - at_time(P, tr.period_s, e.t)) < 0.5e-3

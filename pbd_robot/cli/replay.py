@@ -153,8 +153,9 @@ def _replay(args) -> int:
         options["cell"] = settings.cell
         options["q0"] = _sim_start(traj, streamed, args.resume, state_path)
     robot_model = model.with_tcp(_tcp(model, streamed))
+    safe = _safe_outputs(args)
     with connect_robot(args.address, robot_model, streamed.period_s, **options) as robot:
-        result = _stream_with_progress(robot, streamed, report, stall_s)
+        result = _stream_with_progress(robot, streamed, report, stall_s, safe)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
     save_execution(result, streamed, csv_path)
     stopped_at = None
@@ -180,12 +181,15 @@ def _plan_demo(path: Path, args):
     from ..errors import InputError
     from ..handeye import load_handeye
     from ..kinematics import load_robot
+    from ..process import load_process_map
+    from ..resources import default_file
     from ..trajectory import PlanRequest, plan
     if not args.handeye:
         raise InputError(f"{path}: replaying a demonstration plans it first, which needs --handeye (T_base_cam)")
     read = read_demo(path)
     req = PlanRequest(demo=read.demo, robot=load_robot(args.plan_robot), T_base_cam=load_handeye(args.handeye).T_base_cam,
-                      speed=0.5 if args.speed is None else args.speed)
+                      speed=0.5 if args.speed is None else args.speed,
+                      process=load_process_map(args.cell or default_file("calib", "cell.yaml")))
     result = plan(req)
     print(result.summary())
     return result.trajectory
@@ -204,7 +208,15 @@ def _confirm(args, traj) -> None:
         raise DryRunFailed("not confirmed; the arm was not moved")
 
 
-def _stream_with_progress(robot, traj, approval, stall_s=None):
+def _safe_outputs(args) -> dict:
+    """The safe state of every process output, from the cell file's process section."""
+    from ..process import load_process_map
+    from ..resources import default_file
+    pm = load_process_map(args.cell or default_file("calib", "cell.yaml"))
+    return {o.name: v for o, v in pm.safe.items()}
+
+
+def _stream_with_progress(robot, traj, approval, stall_s=None, safe_outputs=None):
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn
     from ..robot import stream
@@ -220,7 +232,8 @@ def _stream_with_progress(robot, traj, approval, stall_s=None):
             if k % every == 0 or k == len(traj) - 1:
                 bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
                                                        f"worst tracking {worst[0] * 1e3:.3f} mm")
-        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s)
+        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s,
+                      safe_outputs=safe_outputs)
 
 
 def _sim_start(traj, streamed, resume: bool, state_path: Path):

@@ -81,6 +81,8 @@ class SimRobot(RobotBase):
         self._servoing = False
         self.stops: list[StopEvent] = []
         self.servo_calls = 0
+        self.outputs: dict[str, float | bool] = {}              # process outputs now
+        self.output_log: list[tuple[float, str, float | bool]] = []   # (robot clock [s], output, value)
 
     # -- Robot protocol
     def joint_positions(self) -> np.ndarray:
@@ -151,6 +153,18 @@ class SimRobot(RobotBase):
             self._period()
             if self._state is not RobotState.OK:
                 return
+
+    def set_output(self, output: str, value) -> None:
+        """Set a process output (``digital_out[0]`` ...); recorded with the robot clock in
+        ``output_log``. Refused once the connection is lost, as a real controller would be."""
+        from ..errors import RobotFault
+        from ..process import Output
+        o = Output.parse(output)
+        if self._state is RobotState.DISCONNECTED:
+            raise RobotFault(f"sim: cannot set {output}: connection lost")
+        value = bool(value) if o.digital else float(value)
+        self.outputs[o.name] = value
+        self.output_log.append((self.time_s(), o.name, value))
 
     def stop(self) -> None:
         """Hold the measured position (one period to come to rest); the stream ends."""

@@ -23,6 +23,14 @@ slow-down, resumption after a stop).
 5. always ends with ``stop`` (servo stop), and returns an :class:`ExecutionReport` that
    names the sample, the time and the cause where it stopped.
 
+Process outputs (a trajectory with ``events``; the robot has ``set_output``): each event's
+output is set in the period that sends its ``sample`` (with a speed override: the period
+whose target is within half a period's travel of the event's place less its lead, the lead
+counted in real time at the current progress rate). The stream always ends with every
+process output in its safe state (``safe_outputs``; default off): on a fault, in the period
+the fault is seen, before the arm is stopped (each output is one short write; a valve must
+not keep dispensing while the arm decelerates); the report says when and where.
+
 Two hooks let a caller in another thread steer a running stream (the operator's station):
 ``should_stop()`` is asked once per period, after the period's checks; a non-empty answer
 is a cause, and the arm is stopped in that same period. ``speed_scale()`` is an override
@@ -38,7 +46,7 @@ import csv
 import io
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
@@ -96,6 +104,11 @@ class ExecutionReport:
     settled : False if the hold ended at its time limit, not within its tolerance
     final_error_rad : largest joint distance of the arm from the last sample after the
         final stop [rad] (None if the stream did not complete)
+    stream_start_s : the robot clock when the first target was sent [s] (the schedule's t0)
+    outputs : every process output set, in order (:class:`OutputSwitch`), the safe state last
+    safe_state_s : robot clock when the outputs were put in their safe state [s] (None: the
+        trajectory has no process outputs); safe_state_error : why that failed ('' if it did not)
+    safe_state_xyz_m : (3,) the measured TCP then, base frame [m] (None if never measured)
     """
     trajectory_hash: str
     address: str
@@ -122,6 +135,11 @@ class ExecutionReport:
     settle_s: float = 0.0
     settled: bool = True
     final_error_rad: float | None = None
+    stream_start_s: float | None = None
+    outputs: tuple = ()
+    safe_state_s: float | None = None
+    safe_state_error: str = ""
+    safe_state_xyz_m: tuple | None = None
 
     @property
     def max_deviation_m(self) -> float:
@@ -168,16 +186,32 @@ class ExecutionReport:
                 tail += f" after holding the last sample {self.settle_s:.2f} s"
                 if not self.settled:
                     tail += " (did not settle within its time limit)"
-            return head + tail
+            return head + tail + self._outputs_text()
         return (head + f"; STOPPED at sample {self.stopped_sample} (t = {self.stopped_t_s:.3f} s): {self.cause}"
-                f" (robot state: {self.state})")
+                f" (robot state: {self.state})" + self._outputs_text())
+
+    def _outputs_text(self) -> str:
+        if self.safe_state_s is None:
+            return ""
+        switched = sum(1 for o in self.outputs if not o.why.startswith("safe state"))
+        safe = ", ".join(f"{o.output} {_value_text(o.value)}" for o in self.outputs if o.why.startswith("safe state"))
+        where = ("" if self.safe_state_xyz_m is None else
+                 " with the TCP at (" + ", ".join(f"{x * 1e3:.1f}" for x in self.safe_state_xyz_m) + ") mm")
+        if self.safe_state_error:
+            return (f"; {switched} process output switch(es); SAFE STATE NOT CONFIRMED: {self.safe_state_error}: "
+                    "check the process outputs on the controller")
+        after = ""
+        if self.fault_seen_s is not None:
+            after = f" {(self.safe_state_s - self.fault_seen_s) * 1e3:.2f} ms after the fault was seen,"
+        return f"; {switched} process output switch(es); outputs in their safe state ({safe}){after}{where}"
 
 
 def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: float | None = None,
            approach_speed: float = APPROACH_SPEED_RAD_S, approach_acceleration: float = APPROACH_ACCELERATION_RAD_S2,
            on_period: Callable[[int, float, float], None] | None = None,
            should_stop: Callable[[], str] | None = None,
-           speed_scale: Callable[[], float] | None = None) -> ExecutionReport:
+           speed_scale: Callable[[], float] | None = None,
+           safe_outputs: Mapping[str, float | bool] | None = None) -> ExecutionReport:
     """Stream ``traj`` to ``robot`` (see the module docstring).
 
     approval : the passing DryRunReport of this trajectory (required if robot.moves_hardware)
@@ -189,10 +223,13 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         the arm in that period and is the report's cause
     speed_scale : the speed override in (0, 1], read once per period (None: the trajectory's
         own timing, one sample per period)
+    safe_outputs : output name -> its safe state (the cell's ``ProcessMap.safe``); default off
+        for every output the trajectory's events use
     Raises PlanError / DryRunFailed / InputError before anything moves; faults while moving
     are reported in the ExecutionReport, never raised.
     """
     _check_streamable(robot, traj, approval)
+    outputs = _ProcessOutputs(robot, traj, safe_outputs)
     period = robot.period_s
     stall = 10 * period if stall_timeout_s is None else float(stall_timeout_s)
     M = len(traj)
@@ -211,12 +248,15 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
             return (should_stop() or "") if should_stop is not None else ""
         return robot.fault() or st.value
 
-    def send(q) -> tuple[float, float]:
-        """Period n: wait for its start, send q; (sent time, lateness) [s]."""
+    def send(q, due=None) -> tuple[float, float]:
+        """Period n: wait for its start, set the outputs due (``due(now)``), send q;
+        (sent time, lateness) [s]."""
         nonlocal n
         start = t0 + n * period
         robot.wait_until(start)
         now = robot.time_s()
+        if due is not None:
+            due(now - t0)
         robot.servo(q)
         n += 1
         return now, now - start
@@ -245,7 +285,7 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         t_prev = t0
         while not cause and not progress.done:
             k, q_target, p_plan = progress.next()
-            now, lateness = send(q_target)
+            now, lateness = send(q_target, lambda sent_s: outputs.due(progress.sent_s, progress.sent_r, sent_s))
             first = last < 0
             last = k
             cause = fault_now()
@@ -285,12 +325,14 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
     finally:
         if cause:
             seen = robot.time_s()
+        outputs.safe(cause or "end of the trajectory", samples[-1] if samples else 0,
+                     None if t0 is None else robot.time_s() - t0, Ts[-1][:3, 3] if Ts else None)
+        if cause:
+            issued = robot.time_s()   # the first thing done once the fault is seen, after the outputs
         try:
             robot.stop()
         except Exception as e:
             cause = cause or f"stop failed: {e}"
-        if cause:
-            issued = seen   # stop() is the first thing done once the fault is seen
     completed = not cause and last == M - 1
     if completed:
         try:
@@ -311,7 +353,71 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         path_deviation_m=path_dev, period_s=period, stopped_sample=stopped,
         stopped_t_s=None if completed else float(traj.t[stopped]), cause=cause,
         state=_state_text(robot), fault_seen_s=seen, stop_issued_s=issued, approach_rad=approach,
-        settle_s=settle_s, settled=settled, final_error_rad=final_err)
+        settle_s=settle_s, settled=settled, final_error_rad=final_err, stream_start_s=t0,
+        outputs=tuple(outputs.log), safe_state_s=outputs.safe_s, safe_state_error=outputs.safe_error,
+        safe_state_xyz_m=outputs.safe_xyz)
+
+
+@dataclass(frozen=True)
+class OutputSwitch:
+    """A process output set during a stream: in the period that sent ``sample``, ``sent_s``
+    after the stream's first target [s] (robot clock), ``output`` to ``value``; ``why``: the
+    event's name, or ``safe state: CAUSE``."""
+    sample: int
+    sent_s: float | None
+    output: str
+    value: float | bool
+    why: str
+
+
+def _value_text(v) -> str:
+    return ("on" if v else "off") if isinstance(v, bool) else f"{float(v):g}"
+
+
+class _ProcessOutputs:
+    """The process outputs of one stream: the events still to come, what was set, the safe state."""
+
+    def __init__(self, robot, traj: Trajectory, safe_outputs):
+        from ..process import Output
+        self.robot, self.period = robot, float(traj.period_s)
+        self.pending = sorted(traj.events, key=lambda e: (e.sample, e.t))
+        used = {e.output for e in traj.events}
+        safe = {} if safe_outputs is None else {Output.parse(k).name: v for k, v in dict(safe_outputs).items()}
+        self.safe_values = {o: safe.get(o, Output.parse(o).off) for o in sorted(used | set(safe))}
+        self.log: list[OutputSwitch] = []
+        self.safe_s, self.safe_error, self.safe_xyz = None, "", None
+        if self.safe_values and not hasattr(robot, "set_output"):
+            raise InputError(f"the trajectory switches process outputs ({', '.join(sorted(used))}) but the robot at "
+                             f"{robot.address} cannot set outputs")
+        if self.safe_values and hasattr(robot, "prepare_outputs"):
+            robot.prepare_outputs()
+
+    def due(self, s_samples: float, rate: float, sent_s: float) -> None:
+        """Set the outputs of the events due in the period whose target is at progress
+        ``s_samples`` (fractional sample) moving ``rate`` samples per period."""
+        while self.pending:
+            e = self.pending[0]
+            if rate >= 1.0 - 1e-12:
+                if e.sample > round(s_samples):
+                    return
+            elif (e.t - rate * e.lead_s) / self.period > s_samples + 0.5 * rate:
+                return
+            self.pending.pop(0)
+            self.robot.set_output(e.output, e.value)
+            self.log.append(OutputSwitch(int(round(s_samples)), sent_s, e.output, e.value, e.name))
+
+    def safe(self, why: str, sample: int, sent_s: float | None, xyz) -> None:
+        """Every process output to its safe state (never raises: a failure is reported)."""
+        if not self.safe_values:
+            return
+        self.safe_xyz = None if xyz is None else tuple(float(x) for x in xyz)
+        for o, v in self.safe_values.items():
+            try:
+                self.robot.set_output(o, v)
+                self.log.append(OutputSwitch(int(sample), sent_s, o, v, f"safe state: {why}"))
+            except Exception as e:
+                self.safe_error = self.safe_error or f"{o}: {e}"
+        self.safe_s = self.robot.time_s()
 
 
 class _Progress:
@@ -345,6 +451,7 @@ class _Progress:
             k = self.k
             self.k += 1
             self.done = self.k >= self.M
+            self.sent_s, self.sent_r = float(k), 1.0
             return k, tr.q[k], tr.T_base_tcp[k, :3, 3]
         s = min(self.s, self.M - 1.0)
         i = min(int(s), self.M - 2) if self.M > 1 else 0
@@ -359,8 +466,10 @@ class _Progress:
             qd = (1 - u) * tr.qd[i] + u * tr.qd[i + 1]
             qdd = (1 - u) * tr.qdd[i] + u * tr.qdd[i + 1]
         k = int(round(s))
+        self.sent_s, self.sent_r = s, self.r
         if s >= self.M - 1 - 1e-9:
             self.done = True
+            self.sent_s = self.M - 1.0
             return self.M - 1, tr.q[-1], tr.T_base_tcp[-1, :3, 3]
         self._advance(qd, qdd)
         return k, q, p

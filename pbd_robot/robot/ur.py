@@ -111,6 +111,11 @@ def _rtde_interfaces(host: str):
     return ctrl, recv
 
 
+def _rtde_io(host: str):
+    import rtde_io
+    return rtde_io.RTDEIOInterface(host)
+
+
 class URRobot(RobotBase):
     """A UR arm at ``host``.
 
@@ -119,13 +124,20 @@ class URRobot(RobotBase):
     connect : (host) -> (control, receive) interfaces; default ur_rtde's
     clock, sleep : the clock the stream is paced by [s] and how to wait on it (default this
         computer's monotonic clock, which ur_rtde's initPeriod also reads, and time.sleep)
+    io_connect : (host) -> the IO interface (default ur_rtde's ``RTDEIOInterface``), made by
+        :meth:`prepare_outputs` before a stream that switches process outputs. Outputs go
+        through this second RTDE connection (RTDE inputs ``standard_digital_output_mask`` /
+        ``standard_digital_output`` ...), which does not disturb the servoJ stream; each call
+        only writes one package (about 0.1 ms)
     """
     moves_hardware = True
 
     def __init__(self, host: str, model, period_s: float | None = None, settings: URSettings = URSettings(),
                  connect: Callable[[str], tuple[Any, Any]] = _rtde_interfaces,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                 io_connect: Callable[[str], Any] = _rtde_io):
         self.host = host
+        self._io_connect, self._io = io_connect, None
         self._clock, self._sleep = clock, sleep
         self.address = f"ur://{host}"
         self.model = model
@@ -316,6 +328,34 @@ class URRobot(RobotBase):
     def wait_until(self, t_s: float) -> None:
         sleep_until(t_s, self._clock, self._sleep)
 
+    # -- process outputs
+    def prepare_outputs(self) -> None:
+        """Connect the IO interface (before the arm moves: it takes ~0.1 s)."""
+        if self._io is None:
+            try:
+                self._io = self._io_connect(self.host)
+            except Exception as e:
+                raise RobotFault(f"cannot connect the IO interface of {self.address}: {e}") from None
+
+    def set_output(self, output: str, value) -> None:
+        """Set a process output (``digital_out[0]``, ``tool_digital_out[1]``, ``analog_out[0]``:
+        a fraction 0..1 of its voltage range) through the IO interface. Raises RobotFault when
+        the controller refuses or the link is gone."""
+        from ..process import Output
+        o = Output.parse(output)
+        self.prepare_outputs()
+        try:
+            if o.kind == "digital_out":
+                ok = self._io.setStandardDigitalOut(o.index, bool(value))
+            elif o.kind == "tool_digital_out":
+                ok = self._io.setToolDigitalOut(o.index, bool(value))
+            else:
+                ok = self._io.setAnalogOutputVoltage(o.index, float(value))
+        except Exception as e:
+            raise RobotFault(f"{self.address}: cannot set {output}: {e}") from None
+        if ok is False:
+            raise RobotFault(f"{self.address}: the controller refused to set {output} to {value}")
+
     def stop(self) -> None:
         if self._closed:
             return
@@ -336,14 +376,16 @@ class URRobot(RobotBase):
             return
         self._closed = True
         self._armed = self._servoing = False
-        ctrl, recv = self._ctrl, self._recv
-        self._ctrl = self._recv = None
-        for obj, method in ((ctrl, "stopScript"), (ctrl, "disconnect"), (recv, "disconnect")):
+        ctrl, recv, io = self._ctrl, self._recv, self._io
+        self._ctrl = self._recv = self._io = None
+        for obj, method in ((ctrl, "stopScript"), (ctrl, "disconnect"), (recv, "disconnect"), (io, "disconnect")):
+            if obj is None:
+                continue
             try:
                 getattr(obj, method)()
             except Exception:   # closing a link that is already gone
                 pass
-        del obj, ctrl, recv     # the last references: ur_rtde's destructors run now
+        del obj, ctrl, recv, io     # the last references: ur_rtde's destructors run now
 
     def __repr__(self) -> str:
         return f"URRobot({self.address!r}, {self.name!r})"

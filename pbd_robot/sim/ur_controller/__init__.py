@@ -13,7 +13,14 @@ Served on one loopback address (never another: :func:`check_loopback`):
 - 30004 RTDE (:mod:`pbd_robot.sim.rtde_server`), streamed at the control period.
 - 29990 test control (this stand-in only, not on a real controller): text lines
   ``protective_stop`` (inject a protective stop), ``state`` (one JSON line),
-  ``shutdown``. ``SIGUSR1`` to the process also injects a protective stop.
+  ``outputs`` (one JSON line: ``bits`` = ``actual_digital_output_bits``, ``analog`` = the two
+  standard analog outputs, ``changes`` = ``[t_s, bits, analog0, analog1]`` for every change,
+  ``t_s`` on this machine's monotonic clock when the RTDE input was applied), ``shutdown``. ``SIGUSR1`` to the process also injects a protective stop.
+
+Outputs: the RTDE inputs ``standard_digital_output_mask`` / ``standard_digital_output`` (and
+the configurable and tool pairs, and ``standard_analog_output_mask`` / ``_0`` / ``_1``), which
+``RTDEIOInterface`` writes, set the outputs; ``actual_digital_output_bits`` (bits 0-7
+standard, 8-15 configurable, 16-17 tool) and ``standard_analog_output0/1`` report them.
 
 Watchdog: ``setWatchdog(f)`` makes the stand-in stop the program (arm decelerated to rest)
 when no RTDE package from the client updates the command register for 1/f seconds, as the

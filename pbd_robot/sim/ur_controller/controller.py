@@ -73,6 +73,12 @@ class URController(ControllerServers):
         self._conns: list[socket.socket] = []
         self._rtde: list[rtde_server.RTDEConnection] = []
         self._threads: list[threading.Thread] = []
+        # outputs: actual_digital_output_bits (0-7 standard, 8-15 configurable, 16-17 tool),
+        # the two standard analog outputs (fraction of their range), and every change with
+        # the time it was applied (time.monotonic() of this machine)
+        self.digital_output_bits = 0
+        self.analog_outputs = [0.0, 0.0]
+        self.output_changes: list[tuple[float, int, float, float]] = []   # (t_s, bits, analog0, analog1)
 
     def log(self, text: str) -> None:
         self._log(text)
@@ -217,10 +223,14 @@ class URController(ControllerServers):
         if cmd == "state":
             with self.lock:
                 return json.dumps(self.state())
+        if cmd == "outputs":
+            with self.lock:
+                return json.dumps({"bits": self.digital_output_bits, "analog": self.analog_outputs,
+                                   "changes": [list(c) for c in self.output_changes]})
         if cmd == "shutdown":
             self._stop.set()
             return "ok shutting down"
-        return f"error: unknown command {cmd!r} (protective_stop, state, shutdown)"
+        return f"error: unknown command {cmd!r} (protective_stop, state, outputs, shutdown)"
 
     def state(self) -> dict:
         """Plain summary: joints, modes, timing figures of the control loop."""
@@ -250,6 +260,8 @@ class URController(ControllerServers):
             "joint_mode": [JOINT_MODE_RUNNING] * 6, "runtime_state": self.runtime_state,
             "robot_status_bits": status, "safety_status_bits": safety_bits,
             "speed_scaling": 1.0, "target_speed_fraction": 1.0, "actual_execution_time": 0.1,
+            "actual_digital_output_bits": self.digital_output_bits,
+            "standard_analog_output0": self.analog_outputs[0], "standard_analog_output1": self.analog_outputs[1],
             "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0, "joint_temperatures": [30.0] * 6,
             "actual_joint_voltage": [48.0] * 6, "tool_temperature": 30.0, "elbow_position": [0.0] * 3,
         }
@@ -274,6 +286,33 @@ class URController(ControllerServers):
                     r.in_int[int(name.rsplit("_", 1)[1])] = int(v)
                 elif name.startswith("input_double_register_"):
                     r.in_double[int(name.rsplit("_", 1)[1])] = float(v)
+            self._apply_outputs(values)
+
+    # RTDE inputs that set outputs: (mask, value) -> bit offset in actual_digital_output_bits
+    _DIGITAL_INPUTS = (("standard_digital_output_mask", "standard_digital_output", 0),
+                       ("configurable_digital_output_mask", "configurable_digital_output", 8),
+                       ("tool_digital_output_mask", "tool_digital_output", 16))
+
+    def _apply_outputs(self, values: dict) -> None:
+        """Outputs set through RTDE inputs (what ``RTDEIOInterface`` writes): the bits under a
+        mask take the value's bits; analog outputs under ``standard_analog_output_mask``.
+        Every change is recorded with its time (called with the lock held)."""
+        bits = self.digital_output_bits
+        for mask_name, value_name, shift in self._DIGITAL_INPUTS:
+            if mask_name in values:
+                width = 2 if shift == 16 else 8
+                mask = int(values[mask_name]) & ((1 << width) - 1)
+                value = int(values.get(value_name, 0))
+                bits = (bits & ~(mask << shift)) | ((value & mask) << shift)
+        analog = list(self.analog_outputs)
+        if "standard_analog_output_mask" in values:
+            mask = int(values["standard_analog_output_mask"])
+            for i in (0, 1):
+                if mask & (1 << i) and f"standard_analog_output_{i}" in values:
+                    analog[i] = min(max(float(values[f"standard_analog_output_{i}"]), 0.0), 1.0)
+        if bits != self.digital_output_bits or analog != self.analog_outputs:
+            self.digital_output_bits, self.analog_outputs = bits, analog
+            self.output_changes.append((time.monotonic(), bits, analog[0], analog[1]))
 
     # -- control loop --------------------------------------------------------------------
     def _loop(self) -> None:
