@@ -52,6 +52,8 @@ METHOD_ROBOT_HELD = "robot-held-tool"
 METHOD_TOUCH = "touch-points"
 METHOD_SYNTHETIC = "synthetic-truth"     # the synthetic cell's true camera pose (calib/handeye.yaml shipped)
 METHODS = (METHOD_ROBOT_HELD, METHOD_TOUCH, METHOD_SYNTHETIC)
+SAMPLES_FORMAT = "pbd-robot.handeye-samples"   # header line of a recorded samples.jsonl (optional)
+POINTS_FORMAT = "pbd-robot.touch-points"        # header line of a recorded points.jsonl (optional)
 
 MIN_PAIRS = 5            # robot-held: 3 determine the unknowns; 5 leave room to find a bad one
 MIN_POINTS = 4           # touch points
@@ -546,8 +548,11 @@ def generate_calibration_poses(center_base: np.ndarray, n: int = 15, *,
 # files
 
 
-def _read_jsonl(path: str | os.PathLike, what: str) -> list[tuple[int, dict]]:
-    """(line number, mapping) for each non-blank line of a JSON Lines file."""
+def _read_jsonl(path: str | os.PathLike, what: str, header_format: str | None = None) -> list[tuple[int, dict]]:
+    """(line number, mapping) for each non-blank, non-``#`` line of a JSON Lines file. A
+    first record with a ``format`` field is the file's header (written by the recorders of
+    :mod:`pbd_robot.handeye_record`): it must name ``header_format``, version 1, and is not
+    returned."""
     text = read_text(path, what)
     lines = text.split("\n")
     out = []
@@ -564,6 +569,12 @@ def _read_jsonl(path: str | os.PathLike, what: str) -> list[tuple[int, dict]]:
             raise InputError(f"{path} line {k}: not valid JSON ({e.msg} at column {e.colno})") from None
         if not isinstance(obj, dict):
             raise InputError(f"{path} line {k}: expected a JSON object, got {type(obj).__name__}")
+        if not out and "format" in obj and header_format is not None:
+            if obj["format"] != header_format or obj.get("version") != 1:
+                raise InputError(f"{path} line {k}: the header names format {obj['format']!r} version "
+                                 f"{obj.get('version')!r}; a {what} has format {header_format!r} version 1")
+            header_format = None
+            continue
         out.append((k, obj))
     if not out:
         raise InputError(f"{path}: no samples in the {what}")
@@ -571,13 +582,14 @@ def _read_jsonl(path: str | os.PathLike, what: str) -> list[tuple[int, dict]]:
 
 
 def load_pose_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Read a samples file: JSON Lines, each ``{"T_base_flange": [[4x4]], "T_cam_tool": [[4x4]]}`` [m].
+    """Read a samples file: JSON Lines, each ``{"T_base_flange": [[4x4]], "T_cam_tool": [[4x4]]}`` [m]
+    (other fields are ignored), optionally after a header line (format SAMPLES_FORMAT).
 
     Returns (T_base_flange (N, 4, 4), T_cam_tool (N, 4, 4), labels ``PATH line K``).
     Rigidity is checked by :func:`calibrate_robot_held`, which names the same labels.
     """
     A, B, labels = [], [], []
-    for k, obj in _read_jsonl(path, "samples file"):
+    for k, obj in _read_jsonl(path, "samples file", SAMPLES_FORMAT):
         where = f"{path} line {k}"
         for name in ("T_base_flange", "T_cam_tool"):
             if name not in obj:
@@ -589,11 +601,12 @@ def load_pose_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, li
 
 
 def load_touch_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Read a points file: JSON Lines, each ``{"p_base": [x, y, z], "p_cam": [x, y, z]}`` [m].
+    """Read a points file: JSON Lines, each ``{"p_base": [x, y, z], "p_cam": [x, y, z]}`` [m]
+    (other fields are ignored), optionally after a header line (format POINTS_FORMAT).
 
     Returns (P_base (N, 3), P_cam (N, 3), labels ``PATH line K``)."""
     Pb, Pc, labels = [], [], []
-    for k, obj in _read_jsonl(path, "points file"):
+    for k, obj in _read_jsonl(path, "points file", POINTS_FORMAT):
         where = f"{path} line {k}"
         for name in ("p_base", "p_cam"):
             if name not in obj:

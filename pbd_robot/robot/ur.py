@@ -327,3 +327,79 @@ def _joints(q) -> np.ndarray:
     if arr.shape != (6,) or not np.all(np.isfinite(arr)):
         raise InputError(f"joint target must be 6 finite numbers [rad], got {np.asarray(q).shape}")
     return arr
+
+
+class URMonitor:
+    """A read-only view of a UR arm: the RTDE receive interface only, no control script,
+    so the pendant keeps control (jogging, freedrive) while poses are read. Used to record
+    calibration samples from jogged poses. A context manager; ``close`` disconnects.
+
+    model : the RobotModel (forward kinematics of the flange from ``joint_positions``)
+    tcp_pose : the controller's TCP pose (``getActualTCPPose``, with the pendant's TCP)
+    """
+    moves_hardware = False
+
+    def __init__(self, host: str, model, connect: Callable[[str], Any] | None = None):
+        self.host, self.address, self.model, self.name = host, f"ur://{host}", model, model.name
+        self._fault = ""
+        try:
+            if connect is None:
+                import rtde_receive
+                connect = rtde_receive.RTDEReceiveInterface
+            self._recv = connect(host)
+        except Exception as e:
+            raise RobotFault(f"cannot connect to {self.address} (RTDE receive): {e}") from None
+
+    def __enter__(self) -> "URMonitor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _read(self, what: str, getter: str) -> np.ndarray:
+        if self._recv is None:
+            raise RobotFault(f"{self.address}: the connection was closed")
+        try:
+            return np.asarray(getattr(self._recv, getter)(), dtype=float)
+        except Exception as e:
+            self._fault = self._fault or f"connection lost ({e})"
+            raise RobotFault(f"{self.address}: cannot read {what}: {e}") from None
+
+    def joint_positions(self) -> np.ndarray:
+        return _joints(self._read("the joints", "getActualQ"))
+
+    def tcp_pose(self) -> np.ndarray:
+        x = self._read("the TCP pose", "getActualTCPPose")
+        return make_T(matrix_from_rotvec(x[3:6]), x[:3])
+
+    def state(self) -> RobotState:
+        if self._recv is None:
+            return RobotState.DISCONNECTED
+        try:
+            if self._recv.isEmergencyStopped():
+                self._fault = self._fault or "emergency stop"
+                return RobotState.EMERGENCY_STOP
+            if self._recv.isProtectiveStopped():
+                self._fault = self._fault or "protective stop"
+                return RobotState.PROTECTIVE_STOP
+            if not self._recv.isConnected():
+                self._fault = self._fault or "connection lost"
+                return RobotState.DISCONNECTED
+        except Exception as e:
+            self._fault = self._fault or f"connection lost ({e})"
+            return RobotState.DISCONNECTED
+        return RobotState.OK
+
+    def fault(self) -> str:
+        return self._fault
+
+    def stop(self) -> None:
+        """Nothing to stop: this view never moves the arm."""
+
+    def close(self) -> None:
+        recv, self._recv = self._recv, None
+        if recv is not None:
+            try:
+                recv.disconnect()
+            except Exception:
+                pass
