@@ -200,6 +200,9 @@ def test_record_options_are_checked(tmp_path, capsys):
     assert main(["calibrate", "handeye", "--record", "--robot", "sim", "--source", "cameras", "0,1",
                  "--out", str(tmp_path / "s.jsonl")]) == 1
     assert "needs --source sim" in capsys.readouterr().err
+    # the synthetic rig with a real arm would record a calibration of the synthetic cell: refused
+    assert main(["calibrate", "handeye", "--record", "--robot", "ur://192.168.0.10", "--out", str(tmp_path / "s.jsonl")]) == 1
+    assert "give the cameras (--source cameras 0,1)" in capsys.readouterr().err
     assert main(["calibrate", "touch"]) == 1
     assert "needs --points FILE" in capsys.readouterr().err
     assert not (tmp_path / "s.jsonl").exists()

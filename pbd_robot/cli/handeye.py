@@ -156,6 +156,17 @@ def _record(args, touch: bool) -> int:
         raise InputError(f"--source must be sim or cameras for recording, got {source_kind!r}")
     if kind == "sim" and source_kind != "sim":
         raise InputError("--robot sim films the simulated arm: it needs --source sim")
+    if kind == "ur" and source_kind == "sim":
+        from ..sim.ur_controller import check_loopback
+        try:
+            check_loopback(host)
+        except InputError:
+            raise InputError(f"--source sim renders the synthetic cell, not the cell of the arm at {args.address}: give "
+                             "the cameras (--source cameras 0,1); --source sim goes with the controller stand-in on "
+                             "127.0.0.1 only") from None
+        if touch:
+            raise InputError("touch points on the synthetic rig are recorded with --robot sim (a scripted operator "
+                             "touches the synthetic cell's points)")
     settings = RecordSettings(frames=args.frames, settle_s=args.settle_s,
                               discard=args.discard if args.discard is not None else (8 if source_kind == "cameras" else 0))
     stereo_path = args.calib or default_file("calib", "stereo.yaml")
