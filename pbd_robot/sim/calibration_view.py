@@ -60,7 +60,7 @@ class LiveSyntheticSource:
 
 def true_flange_tool() -> np.ndarray:
     """(4, 4) the teaching tool on the flange in the synthetic cell (TRUE)."""
-    from ..workflow import true_flange_tool as truth
+    from ..standin_demo import true_flange_tool as truth
     return truth()
 
 
