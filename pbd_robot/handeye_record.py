@@ -594,7 +594,7 @@ def record_jogged(robot, camera: ToolCamera, out, header: Mapping[str, Any], rea
     """
     say = on_message or (lambda text: None)
     flange = robot_model_flange(robot)
-    skipped, stopped = [], ""
+    skipped, stopped, taken = [], "", []
     with JsonlRecorder(out, {"format": SAMPLES_FORMAT, "version": VERSION, **header}, overwrite) as rec:
         attempt = 0
         while ready(rec.records):
@@ -613,7 +613,11 @@ def record_jogged(robot, camera: ToolCamera, out, header: Mapping[str, Any], rea
                 say(f"no sample: {m.reason}")
                 continue
             rec.add(_flange_sample(flange, q, m, {"attempt": attempt}))
-            say(f"sample {rec.records}: {m.markers} markers, spread {m.spread_m * 1e3:.2f} mm")
+            taken.append(flange.fk(q))
+            rng, spread = pose_diversity(np.array(taken))
+            say(f"sample {rec.records}: {m.markers} markers, spread {m.spread_m * 1e3:.2f} mm; so far the flange turned "
+                f"{math.degrees(rng):.0f} deg, rotation axes spread {math.degrees(spread):.0f} deg (aim for 30-60 deg "
+                "and over 10 deg, with 15 samples or more)")
         samples = rec.records
     return RecordResult(Path(out), samples, tuple(skipped), stopped)
 

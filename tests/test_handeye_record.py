@@ -131,8 +131,12 @@ def test_jogged_samples_recover_T_base_cam(flange, tmp_path):
     path = tmp_path / "jogged.jsonl"
     with SimRobot(flange, q0=q0) as robot:
         camera = TruthCamera(tool_on_arm(robot, flange, T_BASE_CAM, true_flange_tool()), seed=4)
-        result = record_jogged(robot, camera, path, {"robot": "sim"}, SimulatedJogger(robot, flange, tour.T_base_flange))
+        said = []
+        result = record_jogged(robot, camera, path, {"robot": "sim"}, SimulatedJogger(robot, flange, tour.T_base_flange),
+                               on_message=said.append)
     assert result.samples == 12 and not result.stopped
+    assert said[0].startswith("sample 1:") and "so far the flange turned 0 deg" in said[0]
+    assert f"turned {math.degrees(tour.rotation_range_rad):.0f} deg" in said[-1]     # the operator sees the spread grow
     A, B, labels = load_pose_pairs(path)
     assert np.abs(A - tour.T_base_flange).max() < 1e-4       # the flange where the arm was jogged to
     res = calibrate_robot_held(A, B, labels=labels)
