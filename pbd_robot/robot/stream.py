@@ -9,15 +9,27 @@ slow-down, resumption after a stop).
    passing dry run of exactly this trajectory (its hash);
 2. approaches the first sample softly with ``move_joint`` at low speed when the arm is
    elsewhere (never a jump);
-3. sends the samples with ``servo`` once per period; after every period it reads the
-   robot's state, the measured joints and TCP, and the tracking error; a fault (robot
-   state not OK, a stalled stream, Ctrl-C, an exception) makes it call ``stop`` in that
-   same period;
+3. sends the samples with ``servo`` on an absolute schedule, one per period: period n
+   starts at t0 + n * period on the robot's clock (``wait_until``), its target is sent at
+   once, and everything else of that period - reading the robot's state, the measured
+   joints (with the controller's timestamp and speeds) and TCP, the tracking error, the
+   ``on_period`` callback - happens inside it. A late period does not push the rest back:
+   the next one starts on its own time (at once, when that has passed). How late each
+   target was sent is recorded. A fault (robot state not OK, a stalled stream, Ctrl-C, an
+   exception) makes it call ``stop`` in that same period;
 4. for a backend whose servo lags its target (it has a ``settle`` attribute, a
    :class:`~.base.Settle`; URRobot: servoJ's lookahead), holds the last sample - sends it every
-   period, with the same checks - until the arm has caught up with it;
+   period, on the same schedule and with the same checks - until the arm has caught up;
 5. always ends with ``stop`` (servo stop), and returns an :class:`ExecutionReport` that
    names the sample, the time and the cause where it stopped.
+
+Process outputs (a trajectory with ``events``; the robot has ``set_output``): each event's
+output is set in the period that sends its ``sample`` (with a speed override: the period
+whose target is within half a period's travel of the event's place less its lead, the lead
+counted in real time at the current progress rate). The stream always ends with every
+process output in its safe state (``safe_outputs``; default off): on a fault, in the period
+the fault is seen, before the arm is stopped (each output is one short write; a valve must
+not keep dispensing while the arm decelerates); the report says when and where.
 
 Two hooks let a caller in another thread steer a running stream (the operator's station):
 ``should_stop()`` is asked once per period, after the period's checks; a non-empty answer
@@ -34,7 +46,7 @@ import csv
 import io
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
@@ -42,6 +54,7 @@ from scipy.interpolate import CubicHermiteSpline
 from ..errors import DryRunFailed, InputError, PlanError
 from ..files import atomic_write_text
 from ..geometry import closest_on_polyline, rotvec_from_matrix
+from ..trajectory.events import retime_events
 from ..trajectory.model import Trajectory, check_limits
 from .base import Robot, RobotState
 
@@ -59,13 +72,19 @@ class ExecutionReport:
 
     sample : (K,) trajectory sample index sent in each executed period
     t_s : (K,) its planned time [s]
-    q : (K, 6) measured joints at the end of the period [rad]
+    sent_s : (K,) when its target was sent, on the robot's clock from the stream's first
+        target [s] (on schedule: t_s - t_s[0])
+    lateness_s : (K,) how late it was sent against the stream's absolute schedule [s]
+    measured_s : (K,) when the measurement of that period was taken, on the controller's
+        clock [s] (UR: the RTDE ``timestamp``)
+    q : (K, 6) measured joints in that period [rad]; qd : (K, 6) measured joint speeds [rad/s]
     T_base_tcp : (K, 4, 4) measured TCP [m]
     deviation_m : (K,) distance of the measured TCP from the planned TCP of that sample [m]
         (a servo that lags its targets shows here as its lag times the speed)
     path_deviation_m : (K,) distance of the measured TCP from the planned TCP path (the
         polyline through the planned samples up to the last one sent), whenever it got
         there: how well the path itself is followed [m]
+    period_s : the control period [s]
     stopped_sample, stopped_t_s : the last sample sent and its planned time when the
         stream did not complete (None if it did)
     cause : why it stopped ('' if completed); state : the robot state at the end
@@ -75,6 +94,11 @@ class ExecutionReport:
     settled : False if the hold ended at its time limit, not within its tolerance
     final_error_rad : largest joint distance of the arm from the last sample after the
         final stop [rad] (None if the stream did not complete)
+    stream_start_s : the robot clock when the first target was sent [s] (the schedule's t0)
+    outputs : every process output set, in order (:class:`OutputSwitch`), the safe state last
+    safe_state_s : robot clock when the outputs were put in their safe state [s] (None: the
+        trajectory has no process outputs); safe_state_error : why that failed ('' if it did not)
+    safe_state_xyz_m : (3,) the measured TCP then, base frame [m] (None if never measured)
     """
     trajectory_hash: str
     address: str
@@ -82,10 +106,15 @@ class ExecutionReport:
     n_samples: int
     sample: np.ndarray
     t_s: np.ndarray
+    sent_s: np.ndarray
+    lateness_s: np.ndarray
+    measured_s: np.ndarray
     q: np.ndarray
+    qd: np.ndarray
     T_base_tcp: np.ndarray
     deviation_m: np.ndarray
     path_deviation_m: np.ndarray
+    period_s: float
     stopped_sample: int | None
     stopped_t_s: float | None
     cause: str
@@ -96,6 +125,11 @@ class ExecutionReport:
     settle_s: float = 0.0
     settled: bool = True
     final_error_rad: float | None = None
+    stream_start_s: float | None = None
+    outputs: tuple = ()
+    safe_state_s: float | None = None
+    safe_state_error: str = ""
+    safe_state_xyz_m: tuple | None = None
 
     @property
     def max_deviation_m(self) -> float:
@@ -105,10 +139,35 @@ class ExecutionReport:
     def max_path_deviation_m(self) -> float:
         return float(self.path_deviation_m.max(initial=0.0))
 
+    @property
+    def streamed_s(self) -> float:
+        """From the first target sent to the last [s]."""
+        return float(self.sent_s[-1] - self.sent_s[0]) if len(self.sent_s) else 0.0
+
+    @property
+    def planned_s(self) -> float:
+        """The planned time between the first and the last sample sent [s]."""
+        return float(self.t_s[-1] - self.t_s[0]) if len(self.t_s) else 0.0
+
+    def lateness(self) -> dict:
+        """Lateness per period [s]: p50, p99, max, and how many periods were late by more
+        than half a period."""
+        x = np.asarray(self.lateness_s, dtype=float)
+        if not len(x):
+            return {"p50_s": 0.0, "p99_s": 0.0, "max_s": 0.0, "late_periods": 0, "periods": 0}
+        return {"p50_s": float(np.percentile(x, 50)), "p99_s": float(np.percentile(x, 99)), "max_s": float(x.max()),
+                "late_periods": int(np.sum(x > 0.5 * self.period_s)), "periods": int(len(x))}
+
     def summary(self) -> str:
         head = (f"replay on {self.address}: {len(self.sample)} of {self.n_samples} samples, "
                 f"worst TCP deviation from the planned path {self.max_path_deviation_m * 1e3:.3f} mm "
                 f"(from the sample planned for that moment {self.max_deviation_m * 1e3:.3f} mm)")
+        if self.planned_s > 0:
+            lat = self.lateness()
+            head += (f"; streamed in {self.streamed_s:.3f} s of {self.planned_s:.3f} s planned "
+                     f"(x{self.streamed_s / self.planned_s:.4f}), lateness per period p50 {lat['p50_s'] * 1e3:.3f} / "
+                     f"p99 {lat['p99_s'] * 1e3:.3f} / max {lat['max_s'] * 1e3:.1f} ms, "
+                     f"{lat['late_periods']} of {lat['periods']} periods late by over half a period")
         if self.completed:
             tail = " - completed"
             if self.final_error_rad is not None:
@@ -117,45 +176,80 @@ class ExecutionReport:
                 tail += f" after holding the last sample {self.settle_s:.2f} s"
                 if not self.settled:
                     tail += " (did not settle within its time limit)"
-            return head + tail
+            return head + tail + self._outputs_text()
         return (head + f"; STOPPED at sample {self.stopped_sample} (t = {self.stopped_t_s:.3f} s): {self.cause}"
-                f" (robot state: {self.state})")
+                f" (robot state: {self.state})" + self._outputs_text())
+
+    def _outputs_text(self) -> str:
+        if self.safe_state_s is None:
+            return ""
+        switched = sum(1 for o in self.outputs if not o.why.startswith("safe state"))
+        safe = ", ".join(f"{o.output} {_value_text(o.value)}" for o in self.outputs if o.why.startswith("safe state"))
+        where = ("" if self.safe_state_xyz_m is None else
+                 " with the TCP at (" + ", ".join(f"{x * 1e3:.1f}" for x in self.safe_state_xyz_m) + ") mm")
+        if self.safe_state_error:
+            return (f"; {switched} process output switch(es); SAFE STATE NOT CONFIRMED: {self.safe_state_error}: "
+                    "check the process outputs on the controller")
+        after = ""
+        if self.fault_seen_s is not None:
+            after = f" {(self.safe_state_s - self.fault_seen_s) * 1e3:.2f} ms after the fault was seen,"
+        return f"; {switched} process output switch(es); outputs in their safe state ({safe}){after}{where}"
 
 
 def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: float | None = None,
            approach_speed: float = APPROACH_SPEED_RAD_S, approach_acceleration: float = APPROACH_ACCELERATION_RAD_S2,
            on_period: Callable[[int, float, float], None] | None = None,
            should_stop: Callable[[], str] | None = None,
-           speed_scale: Callable[[], float] | None = None) -> ExecutionReport:
+           speed_scale: Callable[[], float] | None = None,
+           safe_outputs: Mapping[str, float | bool] | None = None) -> ExecutionReport:
     """Stream ``traj`` to ``robot`` (see the module docstring).
 
     approval : the passing DryRunReport of this trajectory (required if robot.moves_hardware)
     stall_timeout_s : a gap between two targets longer than one period plus this [s] stops
         the stream (default 10 periods); the first target has no gap before it
-    on_period : called after every period with (sample index, planned time [s], TCP deviation [m])
+    on_period : called in every period, after its target was sent and the arm measured, with
+        (sample index, planned time [s], TCP deviation [m]); its time counts to the period
     should_stop : asked once per period (and before the approach); a non-empty string stops
         the arm in that period and is the report's cause
     speed_scale : the speed override in (0, 1], read once per period (None: the trajectory's
         own timing, one sample per period)
+    safe_outputs : output name -> its safe state (the cell's ``ProcessMap.safe``); default off
+        for every output the trajectory's events use
     Raises PlanError / DryRunFailed / InputError before anything moves; faults while moving
     are reported in the ExecutionReport, never raised.
     """
     _check_streamable(robot, traj, approval)
+    outputs = _ProcessOutputs(robot, traj, safe_outputs)
     period = robot.period_s
     stall = 10 * period if stall_timeout_s is None else float(stall_timeout_s)
     M = len(traj)
-    samples, qs, Ts, devs = [], [], [], []
+    samples, sent, late, meas_t, qs, qds, Ts, devs = [], [], [], [], [], [], [], []
     cause, seen, issued = "", None, None
     last = -1
     approach = 0.0
     settle = getattr(robot, "settle", None)
     settle_s, settled, final_err = 0.0, True, None
+    t0 = None               # the schedule: period n starts at t0 + n * period (robot clock)
+    n = 0                   # periods on the schedule so far
 
     def fault_now() -> str:
         st = robot.state()
         if st is RobotState.OK:
             return (should_stop() or "") if should_stop is not None else ""
         return robot.fault() or st.value
+
+    def send(q, due=None) -> tuple[float, float]:
+        """Period n: wait for its start, set the outputs due (``due(now)``), send q;
+        (sent time, lateness) [s]."""
+        nonlocal n
+        start = t0 + n * period
+        robot.wait_until(start)
+        now = robot.time_s()
+        if due is not None:
+            due(now - t0)
+        robot.servo(q)
+        n += 1
+        return now, now - start
 
     def stalled(gap_s: float) -> str:
         if gap_s > period + stall:
@@ -177,31 +271,31 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
                 if cause:
                     cause = "during the approach to the first sample: " + cause
         progress = _Progress(traj, period, speed_scale)
-        t_prev = robot.time_s()
+        t0 = robot.time_s()
+        t_prev = t0
         while not cause and not progress.done:
             k, q_target, p_plan = progress.next()
-            robot.servo(q_target)
+            now, lateness = send(q_target, lambda sent_s: outputs.due(progress.sent_s, progress.sent_r, sent_s))
             first = last < 0
             last = k
-            now = robot.time_s()
             cause = fault_now()
             if not cause and not first:
                 cause = stalled(now - t_prev)
             t_prev = now
-            q = robot.joint_positions()
+            m = robot.measure()
             T = robot.tcp_pose()
             d = float(np.linalg.norm(T[:3, 3] - p_plan))
-            samples.append(k); qs.append(q); Ts.append(T); devs.append(d)
+            samples.append(k); sent.append(now - t0); late.append(lateness); meas_t.append(m.timestamp_s)
+            qs.append(m.q); qds.append(m.qd); Ts.append(T); devs.append(d)
             if on_period is not None:
                 on_period(k, float(traj.t[k]), d)
         if not cause and last == M - 1 and settle is not None:
             # servo lags its target: hold the last sample until the arm has caught up
-            # (held time counted in periods: each servo call lasts one)
+            # (held time counted in periods: each lasts one)
             n_held = 0
             while True:
-                robot.servo(traj.q[-1])
+                now, _ = send(traj.q[-1])
                 n_held += 1
-                now = robot.time_s()
                 cause = fault_now() or stalled(now - t_prev)
                 t_prev = now
                 settle_s = n_held * period
@@ -221,12 +315,14 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
     finally:
         if cause:
             seen = robot.time_s()
+        outputs.safe(cause or "end of the trajectory", samples[-1] if samples else 0,
+                     None if t0 is None else robot.time_s() - t0, Ts[-1][:3, 3] if Ts else None)
+        if cause:
+            issued = robot.time_s()   # the first thing done once the fault is seen, after the outputs
         try:
             robot.stop()
         except Exception as e:
             cause = cause or f"stop failed: {e}"
-        if cause:
-            issued = seen   # stop() is the first thing done once the fault is seen
     completed = not cause and last == M - 1
     if completed:
         try:
@@ -234,16 +330,84 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         except Exception as e:
             completed, cause = False, f"cannot read the joints after the stop: {e}"
     stopped = None if completed else max(last, 0)
+    K = len(samples)
     P_measured = np.asarray(Ts).reshape(-1, 4, 4)[:, :3, 3]
     path_dev = closest_on_polyline(P_measured, traj.T_base_tcp[:max(last, 0) + 1, :3, 3])[0]
+    idx = np.asarray(samples, dtype=int)
     return ExecutionReport(
         trajectory_hash=traj.trajectory_hash, address=robot.address, completed=completed, n_samples=M,
-        sample=np.asarray(samples, dtype=int), t_s=np.asarray(traj.t)[np.asarray(samples, dtype=int)],
-        q=np.asarray(qs).reshape(-1, 6), T_base_tcp=np.asarray(Ts).reshape(-1, 4, 4),
-        deviation_m=np.asarray(devs, dtype=float), path_deviation_m=path_dev, stopped_sample=stopped,
+        sample=idx, t_s=np.asarray(traj.t)[idx], sent_s=np.asarray(sent, dtype=float),
+        lateness_s=np.asarray(late, dtype=float), measured_s=np.asarray(meas_t, dtype=float),
+        q=np.asarray(qs, dtype=float).reshape(K, 6), qd=np.asarray(qds, dtype=float).reshape(K, 6),
+        T_base_tcp=np.asarray(Ts).reshape(-1, 4, 4), deviation_m=np.asarray(devs, dtype=float),
+        path_deviation_m=path_dev, period_s=period, stopped_sample=stopped,
         stopped_t_s=None if completed else float(traj.t[stopped]), cause=cause,
         state=_state_text(robot), fault_seen_s=seen, stop_issued_s=issued, approach_rad=approach,
-        settle_s=settle_s, settled=settled, final_error_rad=final_err)
+        settle_s=settle_s, settled=settled, final_error_rad=final_err, stream_start_s=t0,
+        outputs=tuple(outputs.log), safe_state_s=outputs.safe_s, safe_state_error=outputs.safe_error,
+        safe_state_xyz_m=outputs.safe_xyz)
+
+
+@dataclass(frozen=True)
+class OutputSwitch:
+    """A process output set during a stream: in the period that sent ``sample``, ``sent_s``
+    after the stream's first target [s] (robot clock), ``output`` to ``value``; ``why``: the
+    event's name, or ``safe state: CAUSE``."""
+    sample: int
+    sent_s: float | None
+    output: str
+    value: float | bool
+    why: str
+
+
+def _value_text(v) -> str:
+    return ("on" if v else "off") if isinstance(v, bool) else f"{float(v):g}"
+
+
+class _ProcessOutputs:
+    """The process outputs of one stream: the events still to come, what was set, the safe state."""
+
+    def __init__(self, robot, traj: Trajectory, safe_outputs):
+        from ..process import Output
+        self.robot, self.period = robot, float(traj.period_s)
+        self.pending = sorted(traj.events, key=lambda e: (e.sample, e.t))
+        used = {e.output for e in traj.events}
+        safe = {} if safe_outputs is None else {Output.parse(k).name: v for k, v in dict(safe_outputs).items()}
+        self.safe_values = {o: safe.get(o, Output.parse(o).off) for o in sorted(used | set(safe))}
+        self.log: list[OutputSwitch] = []
+        self.safe_s, self.safe_error, self.safe_xyz = None, "", None
+        if self.safe_values and not hasattr(robot, "set_output"):
+            raise InputError(f"the trajectory switches process outputs ({', '.join(sorted(used))}) but the robot at "
+                             f"{robot.address} cannot set outputs")
+        if self.safe_values and hasattr(robot, "prepare_outputs"):
+            robot.prepare_outputs()
+
+    def due(self, s_samples: float, rate: float, sent_s: float) -> None:
+        """Set the outputs of the events due in the period whose target is at progress
+        ``s_samples`` (fractional sample) moving ``rate`` samples per period."""
+        while self.pending:
+            e = self.pending[0]
+            if rate >= 1.0 - 1e-12:
+                if e.sample > round(s_samples):
+                    return
+            elif (e.t - rate * e.lead_s) / self.period > s_samples + 0.5 * rate:
+                return
+            self.pending.pop(0)
+            self.robot.set_output(e.output, e.value)
+            self.log.append(OutputSwitch(int(round(s_samples)), sent_s, e.output, e.value, e.name))
+
+    def safe(self, why: str, sample: int, sent_s: float | None, xyz) -> None:
+        """Every process output to its safe state (never raises: a failure is reported)."""
+        if not self.safe_values:
+            return
+        self.safe_xyz = None if xyz is None else tuple(float(x) for x in xyz)
+        for o, v in self.safe_values.items():
+            try:
+                self.robot.set_output(o, v)
+                self.log.append(OutputSwitch(int(sample), sent_s, o, v, f"safe state: {why}"))
+            except Exception as e:
+                self.safe_error = self.safe_error or f"{o}: {e}"
+        self.safe_s = self.robot.time_s()
 
 
 class _Progress:
@@ -277,6 +441,7 @@ class _Progress:
             k = self.k
             self.k += 1
             self.done = self.k >= self.M
+            self.sent_s, self.sent_r = float(k), 1.0
             return k, tr.q[k], tr.T_base_tcp[k, :3, 3]
         s = min(self.s, self.M - 1.0)
         i = min(int(s), self.M - 2) if self.M > 1 else 0
@@ -291,8 +456,10 @@ class _Progress:
             qd = (1 - u) * tr.qd[i] + u * tr.qd[i + 1]
             qdd = (1 - u) * tr.qdd[i] + u * tr.qdd[i + 1]
         k = int(round(s))
+        self.sent_s, self.sent_r = s, self.r
         if s >= self.M - 1 - 1e-9:
             self.done = True
+            self.sent_s = self.M - 1.0
             return self.M - 1, tr.q[-1], tr.T_base_tcp[-1, :3, 3]
         self._advance(qd, qdd)
         return k, q, p
@@ -361,17 +528,25 @@ def _check_streamable(robot, traj: Trajectory, approval) -> None:
 # --- executed samples as CSV ---------------------------------------------------------------
 
 def execution_csv(report: ExecutionReport, traj: Trajectory) -> str:
-    """CSV text: per executed period the sample, planned time [s], planned and measured
-    joints [rad], planned and measured TCP (x y z [m], rx ry rz UR rotation vector [rad])
-    and the TCP deviations [m] (from the sample's planned TCP, and from the planned path)."""
+    """CSV text, one row per executed period: the sample, its planned time ``t_s`` [s],
+    when its target was sent ``sent_s`` (robot clock from the first target) and how late
+    ``lateness_s`` [s], when the measurement of that period was taken ``measured_s`` (the
+    controller's clock) [s]; planned and measured joints [rad] and joint speeds [rad/s];
+    planned and measured TCP (x y z [m], rx ry rz UR rotation vector [rad]) and the TCP
+    deviations [m] (from the sample's planned TCP, and from the planned path)."""
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
-    w.writerow(["sample", "t_s"] + [f"q{j}_plan_rad" for j in range(1, 7)] + [f"q{j}_rad" for j in range(1, 7)]
+    w.writerow(["sample", "t_s", "sent_s", "lateness_s", "measured_s"]
+               + [f"q{j}_plan_rad" for j in range(1, 7)] + [f"q{j}_rad" for j in range(1, 7)]
+               + [f"qd{j}_plan_rad_s" for j in range(1, 7)] + [f"qd{j}_rad_s" for j in range(1, 7)]
                + [f"{c}_plan" for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")]
                + [c for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")] + ["deviation_m", "path_deviation_m"])
     for i, k in enumerate(report.sample):
         Tp, Tm = traj.T_base_tcp[k], report.T_base_tcp[i]
-        row = [int(k), f"{traj.t[k]:.6f}"] + [f"{x:.9f}" for x in traj.q[k]] + [f"{x:.9f}" for x in report.q[i]]
+        row = [int(k), f"{traj.t[k]:.6f}", f"{report.sent_s[i]:.6f}", f"{report.lateness_s[i]:.6f}",
+               f"{report.measured_s[i]:.6f}"]
+        row += [f"{x:.9f}" for x in traj.q[k]] + [f"{x:.9f}" for x in report.q[i]]
+        row += [f"{x:.9f}" for x in traj.qd[k]] + [f"{x:.9f}" for x in report.qd[i]]
         row += [f"{x:.9f}" for x in np.r_[Tp[:3, 3], rotvec_from_matrix(Tp[:3, :3])]]
         row += [f"{x:.9f}" for x in np.r_[Tm[:3, 3], rotvec_from_matrix(Tm[:3, :3])]]
         row += [f"{report.deviation_m[i]:.9f}", f"{report.path_deviation_m[i]:.9f}"]
@@ -404,7 +579,8 @@ def _resample(robot_model, traj: Trajectory, sigma: np.ndarray, sigma_d: np.ndar
     segs = tuple(traj.segments[:len(knots) - 1]) if len(traj.segments) >= len(knots) - 1 else ("path",) * (len(knots) - 1)
     return Trajectory(robot=traj.robot, period_s=traj.period_s, t=np.arange(n) * traj.period_s, q=q, qd=qd, qdd=qdd,
                       T_base_tcp=T, limits=traj.limits, speed=speed, mode=traj.mode,
-                      demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs)
+                      demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs,
+                      events=retime_events(traj.events, sigma, T[:, :3, 3], traj.period_s))
 
 
 def slow_down(robot_model, traj: Trajectory, factor: float) -> Trajectory:
@@ -473,8 +649,24 @@ def resume_from(robot_model, traj: Trajectory, from_sample: int, speed: float = 
         done = sigma >= traj.duration_s
         s_d, s_dd = np.where(done, 0.0, s_d), np.where(done, 0.0, s_dd)
         out = _resample(robot_model, traj, sigma, s_d, s_dd, traj.speed * speed, f"resumed from sample {from_sample}")
+        out = _restore_outputs(out, traj, t0)
         bad = check_limits(out)
         if not bad:
             return Resumption(out, sigma, from_sample, T_r, speed)
         last_err = str(bad[0])
     raise PlanError(f"cannot ramp up from standstill at sample {from_sample} within the limits ({last_err})")
+
+
+def _restore_outputs(resumed: Trajectory, traj: Trajectory, t0: float) -> Trajectory:
+    """A resumed trajectory starts with the process outputs as the original had set them by
+    its source time t0 [s] (a stop put them in their safe state): an event at sample 0 for
+    each output that was switched on (true or above 0)."""
+    from dataclasses import replace
+    from ..trajectory.events import TrajectoryEvent, output_states
+    p0 = tuple(float(x) for x in resumed.T_base_tcp[0, :3, 3])
+    last = {e.output: e for e in traj.events if e.t < t0}
+    restore = [TrajectoryEvent(f"{last[o].name} (restored)", 0.0, 0, o, v, 0.0, 0.0, p0)
+               for o, v in sorted(output_states(traj.events, t0).items()) if v]
+    if not restore:
+        return resumed
+    return replace(resumed, events=tuple(restore) + tuple(resumed.events), trajectory_hash="")

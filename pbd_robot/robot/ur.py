@@ -3,7 +3,7 @@ RTDEReceiveInterface), behind the Robot protocol.
 
 - watchdog (the controller's ``rtde_set_watchdog(..., "stop")``, through ``setWatchdog``):
   armed with ``1 / watchdog_s`` only when a motion starts (the first ``servo`` of a stream,
-  or ``move_joint``), kicked every period while it runs, and relaxed (set to a period of
+  or ``move_joint``), fed every period while it runs, and relaxed (set to a period of
   ``IDLE_WATCHDOG_S``) once the arm is at rest again (``stop``, or the end of
   ``move_joint``). So while the arm moves, a process that stalls or dies makes the
   controller's script stop the arm; while it is at rest nothing has to reach the
@@ -12,8 +12,18 @@ RTDEReceiveInterface), behind the Robot protocol.
 - ``move_joint``: ``servoStop`` if a stream is running, then an asynchronous ``moveJ``
   whose progress is watched (state checked, watchdog kicked) once per period; a fault
   stops it with ``stopJ``.
-- ``servo``: ``initPeriod`` / ``servoJ(q, 0, 0, period, lookahead_time, gain)`` /
-  ``kickWatchdog`` / ``waitPeriod``, so one call lasts one period.
+- ``servo``: ``servoJ(q, 0, 0, period, lookahead_time, gain)`` only, no waiting. The
+  watchdog watches ``input_int_register_0``, the command register, which every servoJ
+  package writes; a ``kickWatchdog`` after it would write the same register with its own
+  command id, and when both reach the controller within one of its cycles the control
+  script sees the kick, not the servoJ (the arm then holds the previous target: a stream
+  whose periods run in step with the controller's lost every other target and lagged
+  0.1 rad). The stream keeps an absolute schedule with :meth:`URRobot.wait_until` on this
+  computer's monotonic clock (ur_rtde's ``initPeriod`` / ``waitPeriod`` time each period
+  from its own start, so whatever the caller does after ``waitPeriod`` would add to every
+  period and a late period would push all the rest back).
+- ``measure``: the receive interface's ``timestamp``, ``actual_q`` and ``actual_qd`` of one
+  controller package (read again when a new package arrived in between).
 - ``settle``: servoJ lags its target by about the lookahead time, so
   :func:`~pbd_robot.robot.stream.stream` holds the last sample for at least
   ``lookahead_time_s`` and then until the joints are within ``settle_tolerance_rad`` of it
@@ -40,7 +50,7 @@ import numpy as np
 
 from ..errors import InputError, RobotFault
 from ..geometry import make_T, matrix_from_rotvec
-from .base import RobotBase, RobotState, Settle
+from .base import Measurement, RobotBase, RobotState, Settle, sleep_until
 from .servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 
 # watchdog period while the arm is at rest between motions [s]: the documented way to
@@ -95,18 +105,34 @@ def _rtde_interfaces(host: str):
     return ctrl, recv
 
 
+def _rtde_io(host: str):
+    import rtde_io
+    return rtde_io.RTDEIOInterface(host)
+
+
 class URRobot(RobotBase):
     """A UR arm at ``host``.
 
     model : the robot description (RobotModel) the trajectory was planned with (name, limits)
     period_s : streaming period [s] (the trajectory's)
     connect : (host) -> (control, receive) interfaces; default ur_rtde's
+    clock, sleep : the clock the stream is paced by [s] and how to wait on it (default this
+        computer's monotonic clock, which ur_rtde's initPeriod also reads, and time.sleep)
+    io_connect : (host) -> the IO interface (default ur_rtde's ``RTDEIOInterface``), made by
+        :meth:`prepare_outputs` before a stream that switches process outputs. Outputs go
+        through this second RTDE connection (RTDE inputs ``standard_digital_output_mask`` /
+        ``standard_digital_output`` ...), which does not disturb the servoJ stream; each call
+        only writes one package (about 0.1 ms)
     """
     moves_hardware = True
 
     def __init__(self, host: str, model, period_s: float | None = None, settings: URSettings = URSettings(),
-                 connect: Callable[[str], tuple[Any, Any]] = _rtde_interfaces):
+                 connect: Callable[[str], tuple[Any, Any]] = _rtde_interfaces,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                 io_connect: Callable[[str], Any] = _rtde_io):
         self.host = host
+        self._io_connect, self._io = io_connect, None
+        self._clock, self._sleep = clock, sleep
         self.address = f"ur://{host}"
         self.model = model
         self.name = model.name
@@ -157,7 +183,7 @@ class URRobot(RobotBase):
         return RobotState.DISCONNECTED
 
     def time_s(self) -> float:
-        return time.monotonic()
+        return self._clock()
 
     # -- readings
     def _receive(self):
@@ -172,6 +198,19 @@ class URRobot(RobotBase):
         except Exception as e:
             self._lose(f"connection lost ({e})")
             raise RobotFault(f"{self.address}: cannot read the joints: {e}") from None
+
+    def measure(self) -> Measurement:
+        recv = self._receive()
+        try:
+            for _ in range(3):            # one package: the timestamp did not change meanwhile
+                t = recv.getTimestamp()
+                q, qd = recv.getActualQ(), recv.getActualQd()
+                if recv.getTimestamp() == t:
+                    break
+        except Exception as e:
+            self._lose(f"connection lost ({e})")
+            raise RobotFault(f"{self.address}: cannot read the joints: {e}") from None
+        return Measurement(float(t), np.asarray(q, dtype=float), np.asarray(qd, dtype=float))
 
     def tcp_pose(self) -> np.ndarray:
         """T_base_tcp (4, 4) of the measured joints with the *plan's* TCP (the model's
@@ -247,7 +286,7 @@ class URRobot(RobotBase):
             self._lost = True
             return
         # watch the asynchronous move: progress < 0 once it is done
-        deadline = time.monotonic() + 600.0
+        deadline = self._clock() + 600.0
         while True:
             t0 = c.initPeriod()
             c.kickWatchdog()
@@ -256,7 +295,7 @@ class URRobot(RobotBase):
                 return
             if c.getAsyncOperationProgress() < 0:
                 return
-            if time.monotonic() > deadline:
+            if self._clock() > deadline:
                 c.stopJ(self.settings.stop_deceleration * 2, False)
                 self._fault = "moveJ did not finish within 600 s"
                 self._lost = True
@@ -271,17 +310,45 @@ class URRobot(RobotBase):
             return
         c, s = self._ctrl, self.settings
         try:
-            t0 = c.initPeriod()
             ok = c.servoJ(q.tolist(), 0.0, 0.0, self.period_s, s.lookahead_time_s, s.gain)
             self._servoing = True
-            c.kickWatchdog()
-            c.waitPeriod(t0)
         except Exception as e:
             self._lose(f"connection lost during servoJ ({e})")
             return
         if not ok and self.state() is RobotState.OK:
             self._fault = "servoJ was refused by the controller"
             self._lost = True
+
+    def wait_until(self, t_s: float) -> None:
+        sleep_until(t_s, self._clock, self._sleep)
+
+    # -- process outputs
+    def prepare_outputs(self) -> None:
+        """Connect the IO interface (before the arm moves: it takes ~0.1 s)."""
+        if self._io is None:
+            try:
+                self._io = self._io_connect(self.host)
+            except Exception as e:
+                raise RobotFault(f"cannot connect the IO interface of {self.address}: {e}") from None
+
+    def set_output(self, output: str, value) -> None:
+        """Set a process output (``digital_out[0]``, ``tool_digital_out[1]``, ``analog_out[0]``:
+        a fraction 0..1 of its voltage range) through the IO interface. Raises RobotFault when
+        the controller refuses or the link is gone."""
+        from ..process import Output
+        o = Output.parse(output)
+        self.prepare_outputs()
+        try:
+            if o.kind == "digital_out":
+                ok = self._io.setStandardDigitalOut(o.index, bool(value))
+            elif o.kind == "tool_digital_out":
+                ok = self._io.setToolDigitalOut(o.index, bool(value))
+            else:
+                ok = self._io.setAnalogOutputVoltage(o.index, float(value))
+        except Exception as e:
+            raise RobotFault(f"{self.address}: cannot set {output}: {e}") from None
+        if ok is False:
+            raise RobotFault(f"{self.address}: the controller refused to set {output} to {value}")
 
     def stop(self) -> None:
         if self._closed:
@@ -303,14 +370,16 @@ class URRobot(RobotBase):
             return
         self._closed = True
         self._armed = self._servoing = False
-        ctrl, recv = self._ctrl, self._recv
-        self._ctrl = self._recv = None
-        for obj, method in ((ctrl, "stopScript"), (ctrl, "disconnect"), (recv, "disconnect")):
+        ctrl, recv, io = self._ctrl, self._recv, self._io
+        self._ctrl = self._recv = self._io = None
+        for obj, method in ((ctrl, "stopScript"), (ctrl, "disconnect"), (recv, "disconnect"), (io, "disconnect")):
+            if obj is None:
+                continue
             try:
                 getattr(obj, method)()
             except Exception:   # closing a link that is already gone
                 pass
-        del obj, ctrl, recv     # the last references: ur_rtde's destructors run now
+        del obj, ctrl, recv, io     # the last references: ur_rtde's destructors run now
 
     def __repr__(self) -> str:
         return f"URRobot({self.address!r}, {self.name!r})"
@@ -321,3 +390,79 @@ def _joints(q) -> np.ndarray:
     if arr.shape != (6,) or not np.all(np.isfinite(arr)):
         raise InputError(f"joint target must be 6 finite numbers [rad], got {np.asarray(q).shape}")
     return arr
+
+
+class URMonitor:
+    """A read-only view of a UR arm: the RTDE receive interface only, no control script,
+    so the pendant keeps control (jogging, freedrive) while poses are read. Used to record
+    calibration samples from jogged poses. A context manager; ``close`` disconnects.
+
+    model : the RobotModel (forward kinematics of the flange from ``joint_positions``)
+    tcp_pose : the controller's TCP pose (``getActualTCPPose``, with the pendant's TCP)
+    """
+    moves_hardware = False
+
+    def __init__(self, host: str, model, connect: Callable[[str], Any] | None = None):
+        self.host, self.address, self.model, self.name = host, f"ur://{host}", model, model.name
+        self._fault = ""
+        try:
+            if connect is None:
+                import rtde_receive
+                connect = rtde_receive.RTDEReceiveInterface
+            self._recv = connect(host)
+        except Exception as e:
+            raise RobotFault(f"cannot connect to {self.address} (RTDE receive): {e}") from None
+
+    def __enter__(self) -> "URMonitor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _read(self, what: str, getter: str) -> np.ndarray:
+        if self._recv is None:
+            raise RobotFault(f"{self.address}: the connection was closed")
+        try:
+            return np.asarray(getattr(self._recv, getter)(), dtype=float)
+        except Exception as e:
+            self._fault = self._fault or f"connection lost ({e})"
+            raise RobotFault(f"{self.address}: cannot read {what}: {e}") from None
+
+    def joint_positions(self) -> np.ndarray:
+        return _joints(self._read("the joints", "getActualQ"))
+
+    def tcp_pose(self) -> np.ndarray:
+        x = self._read("the TCP pose", "getActualTCPPose")
+        return make_T(matrix_from_rotvec(x[3:6]), x[:3])
+
+    def state(self) -> RobotState:
+        if self._recv is None:
+            return RobotState.DISCONNECTED
+        try:
+            if self._recv.isEmergencyStopped():
+                self._fault = self._fault or "emergency stop"
+                return RobotState.EMERGENCY_STOP
+            if self._recv.isProtectiveStopped():
+                self._fault = self._fault or "protective stop"
+                return RobotState.PROTECTIVE_STOP
+            if not self._recv.isConnected():
+                self._fault = self._fault or "connection lost"
+                return RobotState.DISCONNECTED
+        except Exception as e:
+            self._fault = self._fault or f"connection lost ({e})"
+            return RobotState.DISCONNECTED
+        return RobotState.OK
+
+    def fault(self) -> str:
+        return self._fault
+
+    def stop(self) -> None:
+        """Nothing to stop: this view never moves the arm."""
+
+    def close(self) -> None:
+        recv, self._recv = self._recv, None
+        if recv is not None:
+            try:
+                recv.disconnect()
+            except Exception:
+                pass
