@@ -232,10 +232,15 @@ class RayLookup:
         u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
         xy = camera.normalized(np.column_stack([u.ravel(), v.ravel()]))
         self._map = xy.reshape(camera.height, camera.width, 2)
+        self._map.setflags(write=False)
 
     @property
     def f_px(self) -> float:
         return self.camera.f_px
+
+    def grid(self) -> np.ndarray:
+        """(H, W, 2) undistorted normalized coordinates of every pixel centre (read-only)."""
+        return self._map
 
     def project(self, P_cam: np.ndarray) -> np.ndarray:
         return self.camera.project(P_cam)
