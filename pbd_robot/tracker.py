@@ -62,6 +62,10 @@ class TrackerConfig:
     max_residual_m: float = 1.5e-3       # a pose whose 3-D fit is worse is rejected
     max_reproj_px: float = 1.5           # an observation further off than this is dropped
     min_sigma_px: float = 0.03           # floor of a centre's uncertainty in the pose fit [px]
+    # Each sphere is carried by a rod pointing at the centre of the tool's imaginary
+    # sphere (the design of calib/tool.yaml); the outline fit leaves out a strip of this
+    # half-width along it [m] (0: the tool has no such rods)
+    rod_strip_m: float = 2.5e-3
     min_markers: int = 3
     depth_range_m: tuple[float, float] = (0.3, 3.0)
 
@@ -110,9 +114,11 @@ class Tracker:
         images = (left, right)
         noise = tuple(estimate_noise(img) for img in images)
         if previous is not None and previous.valid:
-            pose = self._track_from(images, noise, previous.T_cam_tool, local=True)
-            if pose.valid:
-                return pose
+            # near the prediction; then wider around it (a fast move, a poor prediction)
+            for coarse in (False, True):
+                pose = self._track_from(images, noise, previous.T_cam_tool, local=True, coarse=coarse)
+                if pose.valid:
+                    return pose
         return self._track_from_scratch(images, noise)
 
     def expected_outlines(self, T_cam_tool: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -150,13 +156,24 @@ class Tracker:
     def _measure(self, images, noise, T_cam_tool, coarse: bool = False) -> dict[tuple[int, int], MarkerFit]:
         """Every marker that T_cam_tool puts in view, fitted in both images (one batch)."""
         jobs, which = [], []
+        hub_tool = self.tool.sphere()[0]
         for c, (axes, alphas) in enumerate(self.expected_outlines(T_cam_tool)):
             cam = self.rig.camera(c)
             uv = cam.project(axes / axes[:, 2:3])
             r = alphas * self._f[c]
             seen = np.nonzero((axes[:, 2] > 0) & (uv[:, 0] > -r) & (uv[:, 0] < cam.width + r)
                               & (uv[:, 1] > -r) & (uv[:, 1] < cam.height + r))[0]
-            jobs.append((images[c], self._lookup[c], axes[seen], alphas[seen], noise[c]))
+            strips = np.zeros((len(axes), 3))
+            if self.config.rod_strip_m > 0:
+                T = self._T_cams_cam[c] @ T_cam_tool
+                hub = transform_points(T, hub_tool[None])
+                if hub[0, 2] > 0:
+                    towards = cam.project(hub)[0] - uv
+                    dist = np.linalg.norm(towards, axis=1)
+                    depth = np.linalg.norm(transform_points(T, self.tool.P_tool), axis=1)
+                    strips = np.column_stack([towards / np.maximum(dist, 1e-9)[:, None],
+                                              np.where(dist > 1.0, self._f[c] * self.config.rod_strip_m / depth, 0.0)])
+            jobs.append((images[c], self._lookup[c], axes[seen], alphas[seen], noise[c], strips[seen]))
             which.append(seen)
         fits: dict[tuple[int, int], MarkerFit] = {}
         for c, (seen, found) in enumerate(zip(which, measure_markers_many(jobs, self._detector, coarse=coarse))):
@@ -164,11 +181,11 @@ class Tracker:
                 fits[(c, int(k))] = fit
         return fits
 
-    def _track_from(self, images, noise, T_init: np.ndarray, local: bool,
+    def _track_from(self, images, noise, T_init: np.ndarray, local: bool, coarse: bool = True,
                     matches: list[StereoPoint] | None = None, candidates=None) -> ToolPose:
         cfg = self.config
         tool_P = self.tool.P_tool
-        fits = self._measure(images, noise, T_init, coarse=not local)
+        fits = self._measure(images, noise, T_init, coarse=coarse)
         obs = {key: f.circle for key, f in fits.items() if f.circle is not None}
         circles = tuple([obs[key] for key in sorted(obs) if key[0] == c] + list((candidates or ([], []))[c])
                         for c in range(2))

@@ -409,7 +409,7 @@ def test_backlit_sphere_is_mostly_dark():
 
 
 def test_lighting_conditions():
-    assert len(LIGHTING_CONDITIONS) == 10 and "office" in LIGHTING_CONDITIONS
+    assert len(LIGHTING_CONDITIONS) == 13 and "office" in LIGHTING_CONDITIONS
     for name, L in LIGHTING_CONDITIONS.items():
         assert np.linalg.norm(L.direction_cam) == pytest.approx(1.0), name
     sigmas = [L.noise_sigma for L in LIGHTING_CONDITIONS.values()]

@@ -6,10 +6,12 @@ import pytest
 from pbd_robot.cli import main
 from pbd_robot.errors import TrackingError
 from pbd_robot.geometry import pose_error
-from pbd_robot.sim.stereo_rig import (Scene, default_rig, random_distractors,
+from scipy.spatial.transform import Rotation
+
+from pbd_robot.sim.stereo_rig import (LIGHTING_CONDITIONS, Scene, default_rig, random_distractors,
                                       random_tool_pose, render_stereo)
 from pbd_robot.tool import load_tool
-from pbd_robot.tracker import Tracker
+from pbd_robot.tracker import ToolPose, Tracker
 from pbd_robot.vision.camera import save_stereo
 
 
@@ -35,7 +37,8 @@ def test_accuracy_on_random_poses(setup):
             pos.append(pose.T_cam_tool[:3, 3] - T[:3, 3])
             rot.append(pose_error(pose.T_cam_tool, T)[1])
             assert pose.residual_m < 1.5e-3 and pose.reproj_px < 1.5 and len(pose.markers) >= 3
-    assert len(pos) >= 0.75 * n, f"pose in {len(pos)} of {n} frames"
+    # bench tracking: a pose in 99.7 % of 300 frames; here at most one of 16 may miss
+    assert len(pos) >= n - 1, f"pose in {len(pos)} of {n} frames"
     rmse = np.sqrt(np.mean(np.square(pos), axis=0))
     assert np.all(rmse < 0.8e-3), f"tip RMSE per axis {rmse * 1e3} mm"
     assert np.max(np.linalg.norm(pos, axis=1)) < 2e-3
@@ -47,11 +50,35 @@ def test_local_search_from_previous_pose_agrees(setup):
     rng = np.random.default_rng(8)
     for T, (left, right) in _frames(rig, tool, rng, 4):
         cold = tracker.track(left, right)
-        if not cold.valid:
-            continue
+        assert cold.valid, cold.reason
         warm = tracker.track(left, right, previous=cold)
-        assert warm.valid
+        assert warm.valid, warm.reason
+        assert tracker.last_details.local
         assert pose_error(warm.T_cam_tool, T)[0] < 2e-3
+        # from a prediction 3 mm and 1 degree off, as at hand speed between frames
+        T_pred = T.copy()
+        T_pred[:3, 3] += [2e-3, -2e-3, 1e-3]
+        T_pred[:3, :3] = T_pred[:3, :3] @ Rotation.from_rotvec([0.0, 0.0175, 0.0]).as_matrix()
+        warm = tracker.track(left, right, previous=ToolPose(T_pred))
+        assert warm.valid and tracker.last_details.local, warm.reason
+        assert pose_error(warm.T_cam_tool, T)[0] < 2e-3
+
+
+@pytest.mark.parametrize("name", ["dim_contrast1.5", "dim_contrast2", "frontal_bright_background"])
+def test_pose_in_hard_light(setup, name):
+    """Dim markers at 1.5x and 2x the noise, a dark limb on a bright background:
+    a pose from scratch and from the previous one, within 2 mm (bench tracking has the
+    bias and spread over many frames)."""
+    rig, tool, tracker = setup
+    rng = np.random.default_rng(12)
+    T = random_tool_pose(rng, 20.0, rig)
+    previous = None
+    for i in range(2):
+        left, right = render_stereo(rig, Scene(T, tool, lighting=LIGHTING_CONDITIONS[name], background_seed=i), rng)
+        pose = tracker.track(left, right, previous)
+        assert pose.valid, pose.reason
+        assert pose_error(pose.T_cam_tool, T)[0] < 2e-3
+        previous = pose
 
 
 def test_ghost_reflections_never_make_a_wrong_pose(setup):
@@ -62,8 +89,8 @@ def test_ghost_reflections_never_make_a_wrong_pose(setup):
         ghosts = random_distractors(rng, 4, T, rig, tool)
         left, right = render_stereo(rig, Scene(T, tool, distractors=ghosts, background_seed=i), rng)
         pose = tracker.track(left, right)
-        if pose.valid:
-            assert pose_error(pose.T_cam_tool, T)[0] < 5e-3
+        assert pose.valid, pose.reason           # bench tracking: 100 % of frames with 1-4 distractors
+        assert pose_error(pose.T_cam_tool, T)[0] < 5e-3
 
 
 def test_no_tool_no_pose(setup):

@@ -37,14 +37,22 @@ def register(commands, groups) -> None:
     p = groups["bench"].add_parser("tracking", help="tracker accuracy, robustness and speed on the synthetic rig")
     p.add_argument("--quick", action="store_true", help="fewer frames (a few minutes)")
     p.add_argument("--poses", type=int, help="number of random poses (default 300)")
+    p.add_argument("--lighting-frames", type=int, help="frames per lighting condition (default 30)")
+    p.add_argument("--only", help="comma-separated sections: accuracy, lighting, ghosts, occlusion, speed (default all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON file (default bench_results/tracking.json)")
     p.set_defaults(run=_bench_tracking)
 
 
 def _bench_tracking(args) -> int:
-    from ..bench.tracking import main   # renders hundreds of frames; imported only when run
-    return main(args.quick, args.seed, args.out, args.poses)
+    from ..bench.tracking import SECTIONS, main   # renders hundreds of frames; imported only when run
+    only = None
+    if args.only:
+        only = tuple(x.strip() for x in args.only.split(",") if x.strip())
+        unknown = [x for x in only if x not in SECTIONS]
+        if unknown:
+            raise InputError(f"--only {args.only!r}: unknown section {unknown[0]!r}; sections are {', '.join(SECTIONS)}")
+    return main(args.quick, args.seed, args.out, args.poses, only, args.lighting_frames)
 
 
 def _tool_show(args) -> int:

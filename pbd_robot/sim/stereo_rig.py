@@ -151,10 +151,20 @@ def _conditions() -> dict[str, Lighting]:
                        noise_sigma=5.0, shot_noise=0.3, blur_sigma=0.7, background=0.45),
         "dim": L(direction=(0.1, -0.4, -0.9), intensity=0.65, ambient=0.12, specular=0.15, gain=0.5,
                  noise_sigma=3.0, blur_sigma=0.65, background=0.45),
+        # far ceiling light, gain up: the discs stand only 2x / 1.5x the noise above the
+        # background on average (some markers less), the limbs hardly at all
+        "dim_contrast2": L(direction=(0.15, -0.7, -0.7), intensity=0.5, ambient=0.1, specular=0.05, gain=0.45,
+                           noise_sigma=5.0, shot_noise=0.3, blur_sigma=0.8, background=0.53),
+        "dim_contrast1.5": L(direction=(0.15, -0.7, -0.7), intensity=0.5, ambient=0.1, specular=0.05, gain=0.45,
+                             noise_sigma=5.0, shot_noise=0.3, blur_sigma=0.8, background=0.57),
         "office": L(),
         # light from the cameras' side: evenly lit discs, dark rim all round
         "frontal": L(direction=(0.0, 0.0, -1.0), intensity=0.8, ambient=0.2, specular=0.35, shininess=40.0,
                      noise_sigma=1.5, blur_sigma=0.6),
+        # a lamp beside the cameras and a bright background: the limb, lit at a grazing
+        # angle, is darker than the background: a dark ring around a bright disc
+        "frontal_bright_background": L(direction=(0.0, 0.0, -1.0), intensity=0.75, ambient=0.08, specular=0.3,
+                                       shininess=40.0, noise_sigma=1.5, blur_sigma=0.6, background=1.0),
         # ceiling light straight above: lower halves dark
         "overhead": L(direction=(0.0, -1.0, -0.05), intensity=0.9, ambient=0.18, specular=0.3, shininess=30.0,
                       noise_sigma=2.0, blur_sigma=0.6),
@@ -176,7 +186,7 @@ def _conditions() -> dict[str, Lighting]:
     }
 
 
-#: name -> Lighting, ten conditions from very dim and noisy to bright and back-lit.
+#: name -> Lighting, thirteen conditions from very dim and noisy to bright and back-lit.
 LIGHTING_CONDITIONS: dict[str, Lighting] = _conditions()
 DEFAULT_LIGHTING = "office"
 

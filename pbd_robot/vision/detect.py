@@ -74,7 +74,7 @@ class DetectorConfig:
     fit_inside_rel: float = 0.7       # ... or this share of its radius, whichever is more
     fit_sparse_radius_px: float = 14.0   # larger outlines: every other pixel (a checkerboard) is enough
     fit_coarse_blur_px: float = 1.2   # extra blur of the first pass when starting coarse [px]
-    fit_iterations: int = 6           # passes at the sharp scale, at most
+    fit_iterations: int = 8           # passes at the sharp scale, at most
     fit_tol_px: float = 0.02          # converged when no step exceeds this [px]
     min_snr: float = 8.0              # a marker must explain the crop this much better than background [noise]
 
@@ -377,63 +377,6 @@ def _refine_one(image: np.ndarray, camera: Camera, u: float, v: float, r: float,
                   rms_px=rms, coverage=float(coverage), n_edges=n)
 
 
-def refine_known_size(image: np.ndarray, camera: Camera, axis: np.ndarray, alpha: float,
-                      config: DetectorConfig = DetectorConfig()) -> Circle | None:
-    """Re-measure a sphere's centre ray when its outline's angular radius ``alpha`` [rad]
-    is known (radius and distance of an identified marker): only the centre (2 degrees
-    of freedom) is fitted, to the edge points that lie on a cone of that size.
-
-    Where a dark limb hides part of the outline, the free fit settles on a smaller,
-    shifted ring of shading; with the size fixed, those edges do not fit and the part of
-    the outline that is seen decides. None if too little of the outline supports it.
-    axis : (3,) current estimate of the centre ray, camera frame
-    """
-    f = camera.f_px
-    axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    uv = camera.project(axis[None, :] / axis[2])[0]
-    r = alpha * f
-    reach = r + max(5.0, 0.4 * r)
-    img, x0, y0 = _smoothed_crop(image, uv[0], uv[1], reach + 2.0, config.pre_blur_sigma)
-    n_angles = int(np.clip(np.round(2 * np.pi * r / 1.2), 24, 128))
-    lo, hi = r - max(3.0, 0.3 * r), r + max(2.5, 0.2 * r)
-    p1, k1, floor = _edge_points(img, uv[0] - x0, uv[1] - y0, lo, hi, n_angles, None, per_ray=1, outermost=True)
-    p2, k2, _ = _edge_points(img, uv[0] - x0, uv[1] - y0, lo, hi, n_angles, floor, per_ray=2)
-    pts, k = np.vstack([p1, p2]) + (x0, y0), np.concatenate([k1, k2])
-    if len(np.unique(k)) < 8:
-        return None
-    U = camera.rays(pts)
-    inl = None
-    for tol in (2.0, 1.2, 0.7, 0.45, 0.45):
-        res = (np.arccos(np.clip(U @ axis, -1.0, 1.0)) - alpha) * f
-        inl = _best_per_ray(res, k, tol)
-        if inl.sum() < 6:
-            return None
-        # Gauss-Newton on the axis (tangent-plane step), size fixed
-        Ui = U[inl]
-        c = np.clip(Ui @ axis, -1.0, 1.0)
-        e = np.arccos(c) - alpha                                  # (n,) angle residuals
-        # d(angle)/d(axis) = -(u - c axis) / sin(angle), in the plane orthogonal to axis
-        s = np.sqrt(np.maximum(1.0 - c ** 2, 1e-12))
-        G = -(Ui - c[:, None] * axis[None, :]) / s[:, None]        # (n, 3)
-        a = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        b1 = np.cross(axis, a)
-        b1 /= np.linalg.norm(b1)
-        b2 = np.cross(axis, b1)
-        J = np.column_stack([G @ b1, G @ b2])
-        step = np.linalg.lstsq(J, -e, rcond=None)[0]
-        axis = axis + step[0] * b1 + step[1] * b2
-        axis /= np.linalg.norm(axis)
-    res = (np.arccos(np.clip(U[inl] @ axis, -1.0, 1.0)) - alpha) * f
-    coverage = len(np.unique(k[inl])) / n_angles
-    rms = float(np.sqrt(np.mean(res ** 2)))
-    if coverage < 0.3 or rms > config.max_rms_px:
-        return None
-    n = int(inl.sum())
-    sigma = max(rms, 0.05) * np.sqrt(2.0 / n) / max(coverage, 0.3)
-    return Circle(uv=camera.project(axis[None, :] / axis[2])[0], radius_px=float(r), axis=axis, alpha=float(alpha),
-                  sigma_px=float(sigma), rms_px=rms, coverage=float(coverage), n_edges=n)
-
-
 
 
 # ------------------------------------------------------------------ the outline model fit
@@ -442,7 +385,8 @@ def refine_known_size(image: np.ndarray, camera: Camera, axis: np.ndarray, alpha
 # silhouette (the cone of rays at angle alpha from the centre ray, whatever the
 # perspective and the lens distortion) a smooth shading profile in the sphere's surface
 # normal (Lambert under any directional light is linear in the normal; quadratic terms
-# take the terminator, the ambient fall-off and broad highlights); outside, a background
+# take the ambient fall-off and broad highlights, one more the terminator, Lambert's clamp
+# at the light's direction found on the previous pass); outside, a background
 # plane; the whole blurred by the optics and the pixel's area. Nothing constrains the sign
 # of any contrast, so a bright disc on a dark background, a dark limb on a bright one and
 # a back-lit crescent are the same fit. The blur is analytic: across the outline the
@@ -536,9 +480,9 @@ class _Crops:
 
     def __init__(self, jobs: list, extra_blur: float):
         rows = []
-        for image, grid, uv, reach, inner, sparse in jobs:
+        for image, grid, uv, reach, inner, sparse, strips in jobs:
             H, W = image.shape
-            for (u, v), m, m0, sp in zip(uv, reach, inner, sparse):
+            for (u, v), m, m0, sp, strip in zip(uv, reach, inner, sparse, strips):
                 x0, x1 = max(int(np.floor(u - m)), 0), min(int(np.ceil(u + m)) + 1, W)
                 y0, y1 = max(int(np.floor(v - m)), 0), min(int(np.ceil(v + m)) + 1, H)
                 if x1 - x0 < 3 or y1 - y0 < 3:
@@ -552,7 +496,11 @@ class _Crops:
                     sel &= (xx + yy) % 2 == 0
                 blurred = (cv2.GaussianBlur(crop.astype(np.float32), (0, 0), extra_blur, borderType=cv2.BORDER_REPLICATE)[sel]
                            if extra_blur > 0 else None)
-                rows.append((crop[sel], blurred, xx[sel], yy[sel], grid[y0:y1, x0:x1][sel]))
+                keep = np.ones(int(sel.sum()), bool)
+                if strip[2] > 0:               # a strip to leave out: the rod that carries the sphere
+                    ox, oy = xx[sel] - u, yy[sel] - v
+                    keep = ~((ox * strip[0] + oy * strip[1] > 0) & (np.abs(ox * strip[1] - oy * strip[0]) < strip[2]))
+                rows.append((crop[sel], blurred, xx[sel], yy[sel], grid[y0:y1, x0:x1][sel], keep))
         K = len(rows)
         n = max([len(q[0]) for q in rows if q is not None] + [1])
         self.d = np.zeros((K, n), np.float32)
@@ -576,12 +524,16 @@ class _Crops:
         self.U = _unit(np.concatenate([xy, np.ones((K, n, 1))], axis=2))
         self.U[~self.present] = (0.0, 0.0, 1.0)
         self.saturated = self.present & (self.d >= 254.5)
-        self.valid = (self.present & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
+        keep = np.zeros((K, n), bool)
+        for k, q in enumerate(rows):
+            if q is not None:
+                keep[k, :len(q[5])] = q[5]
+        self.valid = (self.present & keep & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
 
 
 def measure_markers(image: np.ndarray, camera, axes: np.ndarray, alphas: np.ndarray, noise: float,
                     config: DetectorConfig = DetectorConfig(), fit_size: bool = False, coarse: bool = False,
-                    gate_px: float | None = None) -> list[MarkerFit]:
+                    gate_px: float | None = None, strips: np.ndarray | None = None) -> list[MarkerFit]:
     """Fit the outline model (see above) to each expected marker of a grey uint8 image:
     the per-image measurement of the tracker, from expected outlines to measured ones.
 
@@ -594,20 +546,25 @@ def measure_markers(image: np.ndarray, camera, axes: np.ndarray, alphas: np.ndar
         read twice as far around them and start with a blurred pass
     gate_px : a fit ending further than this from where it started is rejected [px]
         (default: the margin read around the outline)
+    strips : (K, 3) optional per marker (unit image direction dx, dy, half-width [px]):
+        pixels from the centre along that direction within the half-width are left out
+        (the rod that carries the sphere; half-width 0: none)
     camera : a :class:`~pbd_robot.vision.camera.RayLookup` (``f_px``, ``project``, ``grid()``)
     Only the pixels within a ring around each expected outline are read.
     """
-    return measure_markers_many([(image, camera, axes, alphas, noise)], config, fit_size, coarse, gate_px)[0]
+    return measure_markers_many([(image, camera, axes, alphas, noise, strips)], config, fit_size, coarse, gate_px)[0]
 
 
 def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), fit_size: bool = False,
                          coarse: bool = False, gate_px: float | None = None) -> list[list[MarkerFit]]:
     """:func:`measure_markers` of several images at once (one set of array operations for
-    all their markers): ``jobs`` = [(image, camera, axes, alphas, noise), ...]; a list of
-    fits per job."""
+    all their markers): ``jobs`` = [(image, camera, axes, alphas, noise[, strips]), ...];
+    a list of fits per job."""
     prepared, f_all, ax_all, al_all, uv_all, noise_all, sizes = [], [], [], [], [], [], []
     widen = 2.0 if coarse else 1.0
-    for image, camera, axes, alphas, noise in jobs:
+    for job in jobs:
+        image, camera, axes, alphas, noise = job[:5]
+        strips = job[5] if len(job) > 5 and job[5] is not None else np.zeros((len(axes), 3))
         axes = _unit(np.asarray(axes, np.float64).reshape(-1, 3))
         alphas = np.asarray(alphas, np.float64).reshape(-1)
         f = camera.f_px
@@ -615,7 +572,8 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
         r = alphas * f
         margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * r)
         inner = np.maximum(0.0, r - widen * np.maximum(config.fit_inside_px, config.fit_inside_rel * r))
-        prepared.append((image, camera.grid(), uv, r + margin, inner, r > config.fit_sparse_radius_px))
+        prepared.append((image, camera.grid(), uv, r + margin, inner, r > config.fit_sparse_radius_px,
+                         np.asarray(strips, float).reshape(-1, 3)))
         f_all.append(np.full(len(axes), f))
         ax_all.append(axes)
         al_all.append(alphas)
@@ -657,7 +615,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
     wts = crops.valid.copy()
     done = crops.count < 12
     nparam = 3 if fit_size else 2
-    NB = _N_SHADE + _N_BG
+    NB = _N_SHADE + _N_BG + 1
     NJ = np.tile(np.eye(nparam), (K, 1, 1))
     coef = np.zeros((K, NB))
     scale = noise.copy()
@@ -694,8 +652,14 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         nz = rootr * root1 * h
         dx, dy = (X - uv[:, :1]) / rk, (Y - uv[:, 1:]) / rk
         out = 1.0 - C
+        # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), with the light's
+        # direction l from the linear terms of the previous pass
+        if it <= max(reweight):          # then held, like the weights: the model must stay put to converge
+            lam = coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)
+        g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
+        shadow = np.minimum(g, 0.0)
         A = np.stack([C, C * q1, C * q2, nz, C * rho * rho, C * (q1 * q1 - q2 * q2), C * q1 * q2,
-                      nz * q1, nz * q2, out, out * dx, out * dy], axis=2).astype(np.float32)   # (K, n, 12)
+                      nz * q1, nz * q2, out, out * dx, out * dy, C * shadow], axis=2).astype(np.float32)   # (K, n, 13)
         Aw = A * wts[..., None]
         AwT = Aw.transpose(0, 2, 1)
         Nm = (AwT @ A).astype(np.float64)
@@ -707,7 +671,8 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         # turn of the axis by delta_1, delta_2 (and alpha, when free)
         cc = [coef[:, j:j + 1] for j in range(NB)]
         cs = cc[0] + cc[1] * q1 + cc[2] * q2 + cc[4] * rho * rho + cc[5] * (q1 * q1 - q2 * q2) + cc[6] * q1 * q2 \
-            - cc[9] - cc[10] * dx - cc[11] * dy                       # times dC
+            - cc[9] - cc[10] * dx - cc[11] * dy + cc[12] * shadow     # times dC
+        in_shadow = (g < 0) * cc[12] * C                                # times dg
         cn = cc[3] + cc[7] * q1 + cc[8] * q2                          # times d nz
         sin_safe = np.maximum(sin_t, 1e-9)
         dnz_ds = rootr * root1 * dh / sigma
@@ -719,18 +684,22 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
             dq = -p3 / sa * mask
             drho = -pi * p3 / (sin_safe * sa) * mask
             dq1, dq2 = (dq, 0.0) if first else (0.0, dq)
-            cols.append((cs * dC + cn * dnz_ds) * ds_i + cn * dnz_drho * drho
+            dnz_i = dnz_ds * ds_i + dnz_drho * drho
+            cols.append(cs * dC * ds_i + cn * dnz_i
                         + C * (cc[1] * dq1 + cc[2] * dq2 + cc[4] * 2 * rho * drho
                                + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
-                        + nz * (cc[7] * dq1 + cc[8] * dq2))
+                        + nz * (cc[7] * dq1 + cc[8] * dq2)
+                        + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_i))
         if fit_size:
             ca = np.cos(al)
             dq1, dq2 = -q1 * ca / sa * mask, -q2 * ca / sa * mask
             drho = -rho * ca / sa * mask
-            cols.append(-(cs * dC + cn * dnz_ds) * fk + cn * (dnz_drho * drho - 0.5 * nz / al)
+            dnz_a = -dnz_ds * fk + dnz_drho * drho - 0.5 * nz / al
+            cols.append(-cs * dC * fk + cn * dnz_a
                         + C * (cc[1] * dq1 + cc[2] * dq2 + cc[4] * 2 * rho * drho
                                + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
-                        + nz * (cc[7] * dq1 + cc[8] * dq2))
+                        + nz * (cc[7] * dq1 + cc[8] * dq2)
+                        + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_a))
         J = np.stack(cols, axis=2).astype(np.float32)               # (K, n, nparam)
         # variable projection: only what the intensity coefficients cannot absorb moves the outline
         J = J - A @ np.linalg.solve(Nm, (AwT @ J).astype(np.float64)).astype(np.float32)

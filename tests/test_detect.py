@@ -1,0 +1,82 @@
+"""The outline model fit (vision.detect.measure_markers) against the renderer's ground truth."""
+
+import numpy as np
+import pytest
+
+from pbd_robot.geometry import transform_points
+from pbd_robot.sim.stereo_rig import LIGHTING_CONDITIONS, Lighting, Scene, default_rig, random_tool_pose, render_view
+from pbd_robot.tool import load_tool
+from pbd_robot.vision.camera import RayLookup
+from pbd_robot.vision.detect import estimate_noise, measure_markers
+
+
+@pytest.fixture(scope="module")
+def setup():
+    rig, tool = default_rig(), load_tool()
+    T = random_tool_pose(np.random.default_rng(1), 20.0, rig)
+    return rig, tool, T, RayLookup(rig.left)
+
+
+def _fit(setup, lighting, seed, offset_px=1.5, **kw):
+    """Left image of the tool in ``lighting``; every marker fitted from its true outline
+    moved by offset_px in a random direction. Returns (fits, true centres (K, 2) [px], noise)."""
+    rig, tool, T, lookup = setup
+    rng = np.random.default_rng(seed)
+    image = render_view(rig, Scene(T, tool, lighting=lighting, background_seed=0), 0, rng)
+    P = transform_points(T, tool.P_tool)
+    uv_true = rig.left.project(P)
+    angle = rng.uniform(0, 2 * np.pi, len(P))
+    start = uv_true + offset_px * np.column_stack([np.cos(angle), np.sin(angle)])
+    noise = estimate_noise(image)
+    alphas = np.arcsin(tool.radii_m / np.linalg.norm(P, axis=1))
+    return measure_markers(image, lookup, lookup.rays(start), alphas, noise, **kw), uv_true, noise
+
+
+@pytest.mark.parametrize("name, found, median_px, max_px", [("office", 5, 0.1, 0.2),
+                                                            ("frontal_bright_background", 5, 0.12, 0.25),
+                                                            ("backlit", 3, 0.6, 2.5)])
+def test_centres_from_an_offset_start(setup, name, found, median_px, max_px):
+    """Back light is the hardest: a thin lit crescent, the rest darker than the background
+    (the pose, on ten outlines, stays within 0.5 mm: bench tracking)."""
+    fits, uv_true, noise = _fit(setup, LIGHTING_CONDITIONS[name], seed=3)
+    assert noise == pytest.approx(LIGHTING_CONDITIONS[name].noise_sigma, rel=0.25)
+    err = [np.hypot(*(f.circle.uv - uv)) for f, uv in zip(fits, uv_true) if f.circle is not None]
+    assert len(err) >= found, [f.reason for f in fits]
+    assert np.median(err) < median_px and max(err) < max_px, err
+
+
+def test_limb_contrast_has_its_sign(setup):
+    dark_limb, _, _ = _fit(setup, LIGHTING_CONDITIONS["frontal_bright_background"], seed=4)
+    bright, _, _ = _fit(setup, LIGHTING_CONDITIONS["office"], seed=4)
+    back, _, _ = _fit(setup, LIGHTING_CONDITIONS["backlit"], seed=4)
+    assert all(f.limb_contrast < -5 for f in dark_limb), [f.limb_contrast for f in dark_limb]
+    assert all(f.limb_contrast > 10 and f.contrast > 10 for f in bright)
+    assert np.median([f.contrast for f in back]) < -2       # a dark disc on a brighter background
+
+
+def test_dim_markers_at_contrast_1_5(setup):
+    """At 1.5x the noise the centres scatter, but without bias: the mean of several frames
+    is within 0.5 px of the truth."""
+    errs = []
+    for seed in range(4):
+        fits, uv_true, _ = _fit(setup, LIGHTING_CONDITIONS["dim_contrast1.5"], seed=10 + seed, offset_px=1.0)
+        errs.append([f.circle.uv - uv if f.circle is not None else [np.nan, np.nan] for f, uv in zip(fits, uv_true)])
+    errs = np.array(errs)
+    assert np.mean(np.isfinite(errs[..., 0])) >= 0.8
+    assert np.all(np.abs(np.nanmean(errs, axis=0)) < 0.5), np.nanmean(errs, axis=0)
+    assert np.nanmax(np.hypot(errs[..., 0], errs[..., 1])) < 1.5
+
+
+def test_saturated_and_absent_markers(setup):
+    glare = Lighting(direction=(0.0, 0.0, -1.0), intensity=1.0, ambient=0.3, gain=2.5, noise_sigma=1.5)
+    fits, _, _ = _fit(setup, glare, seed=5, offset_px=0.5)
+    assert all(f.saturated > 0.3 for f in fits), [f.saturated for f in fits]
+    rig, tool, T, lookup = setup
+    rng = np.random.default_rng(6)
+    away = np.eye(4)
+    away[:3, 3] = (0.0, 0.0, 1000.0)
+    empty = render_view(rig, Scene(away, tool, body=False, background_seed=0), 0, rng)
+    P = transform_points(T, tool.P_tool)
+    fits = measure_markers(empty, lookup, P / np.linalg.norm(P, axis=1, keepdims=True),
+                           np.arcsin(tool.radii_m / np.linalg.norm(P, axis=1)), estimate_noise(empty))
+    assert all(f.circle is None for f in fits), [(f.snr, f.reason) for f in fits]
