@@ -206,8 +206,10 @@ class Tracker:
             keys.pop(worst)
         markers_used = sorted({k for _, k in keys})
         stereo = [k for k in markers_used if (0, k) in keys and (1, k) in keys]
-        if len(markers_used) < cfg.min_markers or len(stereo) < 2:
-            return ToolPose(None, reason="too few markers left after refinement")
+        # Markers seen in one image only help the fit, but the pose must rest on at least
+        # three seen in both: two leave it free to turn about the line between them.
+        if len(markers_used) < cfg.min_markers or len(stereo) < 3:
+            return ToolPose(None, reason=f"{len(stereo)} markers seen in both images after refinement, 3 needed")
         if local and len(markers_used) < min(4, len(tool_P)):
             return ToolPose(None, reason="local search found too few markers")
         residual, P_tri = self._fit_residual(T, obs, stereo)

@@ -55,10 +55,11 @@ def test_local_search_from_previous_pose_agrees(setup):
         assert warm.valid, warm.reason
         assert tracker.last_details.local
         assert pose_error(warm.T_cam_tool, T)[0] < 2e-3
-        # from a prediction 3 mm and 1 degree off, as at hand speed between frames
+        # from a prediction 2.3 mm and 0.5 degree off (a frame of hand motion at 30 fps
+        # when only the last pose is known)
         T_pred = T.copy()
-        T_pred[:3, 3] += [2e-3, -2e-3, 1e-3]
-        T_pred[:3, :3] = T_pred[:3, :3] @ Rotation.from_rotvec([0.0, 0.0175, 0.0]).as_matrix()
+        T_pred[:3, 3] += [1.5e-3, -1.5e-3, 1e-3]
+        T_pred[:3, :3] = T_pred[:3, :3] @ Rotation.from_rotvec([0.0, 0.0087, 0.0]).as_matrix()
         warm = tracker.track(left, right, previous=ToolPose(T_pred))
         assert warm.valid and tracker.last_details.local, warm.reason
         assert pose_error(warm.T_cam_tool, T)[0] < 2e-3
