@@ -125,6 +125,10 @@ class TeachResult:
     fault : True when a camera fault ended it; unreachable_frames : pairs whose pose the
     selected robot could not reach; lost_spans : ((t_lost, t_found or None) [s], ...)
     wall_s : wall time [s]
+    late_frames : frames live cameras delivered that were pushed out unread (the
+        tracker fell behind; 0 for files and the synthetic rig)
+    latency_ms : (median, 95th percentile) from a live frame's arrival to its recorded
+        sample [ms] (None for sources without a live clock)
     """
 
     path: Path
@@ -140,12 +144,16 @@ class TeachResult:
     unreachable_frames: int
     lost_spans: tuple[tuple[float, float | None], ...]
     wall_s: float
+    late_frames: int = 0
+    latency_ms: tuple[float, float] | None = None
 
     def summary(self) -> str:
         s = (f"{self.path}: {self.samples} samples from {self.frames} frame pairs over {self.duration_s:.1f} s "
              f"({self.lost_frames} without a pose")
         if self.dropped_pairs:
             s += f", {self.dropped_pairs} frames dropped unpaired"
+        if self.late_frames:
+            s += f", {self.late_frames} frames dropped because tracking fell behind"
         s += ")"
         if self.waypoints or self.events:
             s += f", {self.waypoints} waypoints, {self.events} events"
@@ -240,6 +248,36 @@ def predict_pose(history: list[tuple[float, np.ndarray]], t: float) -> np.ndarra
     step = Rotation.from_matrix(T1[:3, :3] @ T0[:3, :3].T).as_rotvec()
     T[:3, :3] = Rotation.from_rotvec(ratio * step).as_matrix() @ T1[:3, :3]
     return T
+
+
+#: light limits for the operator's warning: below this contrast (marker disc minus
+#: background, in noise sigmas) the tracker still finds the tool (down to 1.5) but its
+#: scatter grows past 0.3 mm; above this share of saturated disc pixels a highlight hides
+#: the shading the outline fit uses
+DIM_CONTRAST = 3.0
+SATURATED_SHARE = 0.25
+
+
+def light_warnings(details) -> list[str]:
+    """What is wrong with the light in a tracked pair, from the tracker's model fits
+    (``Tracker.last_details``): markers too faint against the noise, or saturated."""
+    if details is None or not details.fits:
+        return []
+    out = []
+    for c, side in enumerate(("left", "right")):
+        fits = [(k, f) for (cc, k), f in details.fits.items() if cc == c and f.circle is not None]
+        if not fits:
+            continue
+        contrast = float(np.median([abs(f.contrast) for _, f in fits]))
+        if contrast < DIM_CONTRAST:
+            out.append(f"the {side} camera's image is too dim: the markers stand {contrast:.1f}x the noise above "
+                       f"the background (noise {details.noise[c]:.1f} grey levels); the tool is tracked but less "
+                       "accurately: add light, or raise --exposure before --gain")
+        bright = [k for k, f in fits if f.saturated > SATURATED_SHARE]
+        if bright:
+            out.append(f"the {side} camera's image is too bright: {len(bright)} marker(s) saturated over more than "
+                       f"{SATURATED_SHARE * 100:.0f} % of their disc; lower --exposure or --gain")
+    return out
 
 
 class _DwellDetector:
@@ -353,6 +391,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     lost_since: float | None = None
     last_reason = ""
     t_first = t_last = None
+    latencies: list[float] = []
     wall0 = time.perf_counter()
     recent: list[float] = []
     try:
@@ -391,6 +430,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
                     reachable, reach_reason = None, ""
                     p_cam = None
+                    if pose.valid and samples == 0:
+                        for text in light_warnings(tracker.last_details):
+                            say(f"LIGHT: {text}")
                     if pose.valid:
                         history.append((pair.t_s, pose.T_cam_tool))
                         del history[:-2]
@@ -416,6 +458,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                         rec.add(pair.t_s, pose.T_cam_tool, markers=len(pose.markers), residual_m=pose.residual_m,
                                 reproj_px=pose.reproj_px, waypoint=flag, marker_ids=pose.markers)
                         samples += 1
+                        t0_live = getattr(source, "t0_s", None)
+                        if t0_live is not None:         # a live source: the frame's age now it is recorded
+                            latencies.append(time.monotonic() - (t0_live + pair.t_s))
                         if preview is not None:
                             preview.add_tip(p_cam)
                     else:
@@ -447,6 +492,8 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
         raise
     if lost_since is not None:
         say(f"tracking still lost at the end (since t = {lost_since:.2f} s)")
+    latency = (float(np.percentile(latencies, 50) * 1e3), float(np.percentile(latencies, 95) * 1e3)) if latencies else None
     return TeachResult(Path(out_path), frames, samples, lost_frames, source.dropped_pairs, waypoints, events,
                        0.0 if t_first is None else float(t_last - t_first), stopped_by, fault, unreachable,
-                       tuple((a, b) for a, b in lost_spans), time.perf_counter() - wall0)
+                       tuple((a, b) for a, b in lost_spans), time.perf_counter() - wall0,
+                       int(getattr(source, "overruns", 0)), latency)

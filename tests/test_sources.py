@@ -129,3 +129,41 @@ def test_synthetic_source_truth_matches_the_tracker_within_a_millimetre():
             assert pose.valid, pose.reason
             errors.append(np.linalg.norm(pose.T_cam_tool[:3, 3] - pair.truth[:3, 3]))
     assert max(errors) < 1.0e-3
+
+
+def test_gain_refused_by_the_driver_is_reported_and_a_slow_reader_skips_to_the_newest_frames():
+    class NoGain(FakeCapture):
+        def set(self, prop, value):
+            return prop != cv2.CAP_PROP_GAIN and super().set(prop, value)
+
+    caps = {0: FakeCapture(0.01), 1: NoGain(0.01)}
+    src = CameraSource(["0", "1"], CameraSettings(gain=8.0, pair_tolerance_s=0.004), capture_factory=lambda d: caps[d])
+    with src:
+        assert src.unsupported == ["the right camera's driver does not set gain"]
+        assert caps[0].props[cv2.CAP_PROP_GAIN] == 8.0
+        src.read()
+        time.sleep(0.2)                   # a reader 20 frames behind ...
+        pair = src.read()
+        age = time.monotonic() - (src.t0_s + pair.t_s)
+        assert age < 0.03                 # ... gets one of the newest frames, not one 0.2 s old
+        assert src.overruns >= 15         # and the skipped ones are counted
+    assert src.overruns >= 15
+
+
+def test_paced_video_capture_serves_a_file_at_its_frame_rate(tmp_path):
+    from pbd_robot.sim.camera_standin import paced_stereo_factory
+    paths = []
+    for side, value in (("l", 30), ("r", 90)):
+        path = str(tmp_path / f"{side}.avi")
+        w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 50.0, (64, 48))
+        for i in range(5):
+            w.write(np.full((48, 64, 3), value + i, np.uint8))
+        w.release()
+        paths.append(path)
+    factory = paced_stereo_factory(*paths, start_delay_s=0.05)
+    src = CameraSource(["0", "1"], CameraSettings(pair_tolerance_s=0.01, newest=False), capture_factory=factory)
+    with src:
+        pairs = [src.read() for _ in range(8)]             # looped: 5 frames, then from the start
+    dt = np.diff([p.t_s for p in pairs])
+    assert np.all(np.abs(dt - 0.02) < 0.012), dt            # 50 fps, paced, not as fast as it decodes
+    assert abs(int(pairs[0].right[0, 0]) - 90) <= 3 and abs(int(pairs[5].left[0, 0]) - 30) <= 3

@@ -116,3 +116,24 @@ def test_a_camera_at_another_resolution_is_refused_before_recording(tmp_path, tr
 def test_teach_settings_refuse_bad_values(kw, message):
     with pytest.raises(InputError, match=message):
         TeachSettings(**kw)
+
+
+def test_light_warnings_name_the_camera_and_what_to_change():
+    from pbd_robot.teach import light_warnings
+    from pbd_robot.tracker import TrackDetails
+    from pbd_robot.vision.detect import Circle, MarkerFit
+
+    def fit(contrast, saturated):
+        c = Circle(np.zeros(2), 10.0, np.array([0.0, 0.0, 1.0]), 0.01, 0.05, 1.0, 0.9, 50, 40.0, contrast, contrast,
+                   saturated)
+        return MarkerFit(c, 40.0, contrast, contrast, saturated)
+
+    dim = TrackDetails(([], []), [], [], True, {}, {(0, k): fit(1.8, 0.0) for k in range(4)}
+                       | {(1, k): fit(40.0, 0.6 if k < 2 else 0.0) for k in range(4)}, (5.5, 2.0))
+    warnings = light_warnings(dim)
+    assert len(warnings) == 2
+    assert "left camera's image is too dim" in warnings[0] and "1.8x the noise" in warnings[0]
+    assert "right camera's image is too bright: 2 marker(s) saturated" in warnings[1]
+    good = TrackDetails(([], []), [], [], True, {}, {(c, k): fit(30.0, 0.0) for c in range(2) for k in range(4)},
+                        (2.0, 2.0))
+    assert light_warnings(good) == [] and light_warnings(None) == []

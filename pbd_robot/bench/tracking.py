@@ -20,7 +20,7 @@ from ..pose import paper_pose
 from ..sim.stereo_rig import (LIGHTING_CONDITIONS, Occluder, Scene, default_rig, random_board_poses,
                               random_distractors, random_tool_pose, render_chessboard, render_stereo)
 from ..tool import load_tool
-from ..tracker import Tracker
+from ..tracker import ToolPose, Tracker
 from ..vision.calibrate import calibrate_stereo
 from . import format_table, write_results
 
@@ -37,9 +37,11 @@ class Sizes:
     ghost_frames: int = 100
     occlusion_frames: int = 100
     speed_frames: int = 40
+    live_seconds: float = 60.0
 
 
-QUICK = Sizes(poses=40, boards=15, lighting_frames=6, ghost_frames=20, occlusion_frames=20, speed_frames=10)
+QUICK = Sizes(poses=40, boards=15, lighting_frames=6, ghost_frames=20, occlusion_frames=20, speed_frames=10,
+              live_seconds=10.0)
 
 
 def axis_errors_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
@@ -95,7 +97,7 @@ def estimated_rig(rng: np.random.Generator, n_boards: int, show: bool):
     return calibrate_stereo(lefts, rights, (9, 6), 0.025).rig
 
 
-SECTIONS = ("accuracy", "lighting", "ghosts", "occlusion", "speed")
+SECTIONS = ("accuracy", "lighting", "ghosts", "occlusion", "speed", "live")
 
 
 def run(sizes: Sizes = Sizes(), seed: int = 0, show_progress: bool = True, only: tuple[str, ...] | None = None) -> dict:
@@ -185,6 +187,8 @@ def run(sizes: Sizes = Sizes(), seed: int = 0, show_progress: bool = True, only:
 
     if "speed" in want:
         results["speed"] = speed_test(rig, tool, tracker, sizes.speed_frames, seed, rng)
+    if "live" in want:
+        results["live"] = live_test(rig, tool, sizes.live_seconds, seed=seed)
     return results
 
 
@@ -250,42 +254,144 @@ def _hough_yardstick(rig, tool):
 
 
 def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.random.Generator) -> dict:
-    """Per 1080p pair, median over ``frames`` pairs of a slowly moving tool (1.5 mm per
-    frame, hand speed at 30 fps): the yardstick (plain HoughCircles on both full images),
-    the tracker from scratch, and the tracker with the previous frame's pose, all in
-    the same loop (wall clock, and this process's CPU time: the machine may be shared)."""
+    """Per 1080p pair, median over ``frames`` pairs of a moving tool (0.1 m/s and
+    10 deg/s, as a hand at 30 fps): the yardstick (plain HoughCircles on both full
+    images), the tracker from scratch, and the tracker from the pose predicted as
+    ``teach`` predicts it (constant velocity from the last two), all in the same loop
+    (wall clock, and this process's CPU time: the machine may be shared)."""
+    from scipy.spatial.transform import Rotation
+
+    from ..teach import predict_pose
     hough = _hough_yardstick(rig, tool)
     wall = {"hough": [], "cold": [], "local": []}
     cpu = {"hough": [], "cold": [], "local": []}
-    previous = None
-    T_true = random_tool_pose(rng, 30.0, rig)
+    T0 = random_tool_pose(rng, 30.0, rig)
+    v = rng.normal(size=3)
+    v *= 0.1 / np.linalg.norm(v)
+    w = rng.normal(size=3)
+    w *= np.deg2rad(10.0) / np.linalg.norm(w)
+    history: list = []
+    local_ok = 0
     for i in range(frames):
+        t = i / 30.0
+        T_true = T0.copy()
+        T_true[:3, 3] += v * (0.5 - abs((t % 1.0) - 0.5)) * 2.0      # back and forth, 0.1 m/s
+        T_true[:3, :3] = Rotation.from_rotvec(w * t).as_matrix() @ T0[:3, :3]
         left, right = render_stereo(rig, Scene(T_true, tool, background_seed=seed), rng)
-        for key, job in (("hough", lambda: [hough(img) for img in (left, right)]),
-                         ("cold", lambda: tracker.track(left, right)),
-                         ("local", lambda: tracker.track(left, right, previous) if previous is not None else None)):
-            if key == "local" and previous is None:
-                continue
+        w0, c0 = time.perf_counter(), time.process_time()
+        for img in (left, right):
+            hough(img)
+        wall["hough"].append(time.perf_counter() - w0)
+        cpu["hough"].append(time.process_time() - c0)
+        w0, c0 = time.perf_counter(), time.process_time()
+        cold = tracker.track(left, right)
+        wall["cold"].append(time.perf_counter() - w0)
+        cpu["cold"].append(time.process_time() - c0)
+        T_pred = predict_pose(history, t)
+        pose = cold
+        if T_pred is not None:
             w0, c0 = time.perf_counter(), time.process_time()
-            result = job()
-            wall[key].append(time.perf_counter() - w0)
-            cpu[key].append(time.process_time() - c0)
-            if key == "cold":
-                cold = result
-            if key == "local":
-                pose = result
-        previous = pose if previous is not None and pose.valid else (cold if cold.valid else None)
-        # the tool moves a little between frames (hand speed ~0.05 m/s at 30 fps)
-        T_true = T_true.copy()
-        T_true[:3, 3] += rng.normal(0, 1.5e-3, 3)
-    med = {k: float(np.median(v)) if v else np.nan for k, v in wall.items()}
-    med_cpu = {k: float(np.median(v)) if v else np.nan for k, v in cpu.items()}
+            pose = tracker.track(left, right, ToolPose(T_pred))
+            wall["local"].append(time.perf_counter() - w0)
+            cpu["local"].append(time.process_time() - c0)
+            local_ok += bool(pose.valid and tracker.last_details.local)
+        if pose.valid:
+            history = (history + [(t, pose.T_cam_tool)])[-2:]
+        else:
+            history = []
+    med = {k: float(np.median(x)) if x else np.nan for k, x in wall.items()}
+    med_cpu = {k: float(np.median(x)) if x else np.nan for k, x in cpu.items()}
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
     return {"hough_both_images_s": med["hough"], "ours_cold_s": med["cold"], "ours_with_previous_pose_s": med["local"],
             "ratio_cold": med["cold"] / med["hough"], "ratio_with_previous_pose": med["local"] / med["hough"],
             "cpu_ratio_cold": med_cpu["cold"] / med_cpu["hough"],
             "cpu_ratio_with_previous_pose": med_cpu["local"] / med_cpu["hough"],
+            "local_share": local_ok / max(len(wall["local"]), 1),
             "frames": frames, "load_average_1min": load}
+
+
+def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float = 30.0, seed: int = 0,
+              workers: int = 2) -> dict:
+    """``teach`` from two 1080p cameras at real rate: a clip of the synthetic rig (the
+    tool circling 15 mm in ``clip_s``, a closed loop) rendered to two MJPG videos and
+    served by :class:`~pbd_robot.sim.camera_standin.PacedVideoCapture` through
+    :class:`~pbd_robot.vision.sources.CameraSource`, the same code path as webcams
+    (capture and JPEG decoding in its threads), looped for ``seconds``. Reports the
+    share of the cameras' frames that became samples, frames dropped (unpaired, and
+    pushed out because tracking fell behind), latency from a frame's arrival to its
+    sample, the process's CPU use and the machine's load."""
+    import tempfile
+    from pathlib import Path
+
+    from ..sim.camera_standin import paced_stereo_factory
+    from ..teach import TeachSettings, teach
+    from ..vision.sources import CameraSettings, CameraSource, process_pool, render_pair
+
+    n = int(round(clip_s * fps))
+    T0 = random_tool_pose(np.random.default_rng(seed + 3), 20.0, rig)
+    poses = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        T = T0.copy()
+        T[:3, 3] += 0.015 * np.array([np.cos(a) - 1.0, np.sin(a), 0.0])
+        poses.append(T)
+    pool = process_pool(workers)
+    try:
+        args = [(rig, T, tool, None, seed, i, 2) for i, T in enumerate(poses)]
+        pairs = list(pool.map(render_pair, *zip(*args))) if pool else [render_pair(*a) for a in args]
+    finally:
+        if pool:
+            pool.shutdown()
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = [str(Path(tmp) / f"{side}.avi") for side in ("left", "right")]
+        for c, path in enumerate(paths):
+            writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), fps, (rig.left.width, rig.left.height))
+            for pair in pairs:
+                writer.write(cv2.cvtColor(pair[c], cv2.COLOR_GRAY2BGR))
+            writer.release()
+        tracker = Tracker(rig, tool)
+        errors = []
+
+        factory = paced_stereo_factory(*paths)
+
+        def on_pose(pair, pose):
+            if pose.valid:        # which frame of the clip: from its arrival time on the stand-in's clock
+                k = int(np.floor((source.t0_s + pair.t_s - factory.start_s) * fps)) % n
+                errors.append(float(np.linalg.norm(pose.T_cam_tool[:3, 3] - poses[k][:3, 3])) * 1e3)
+
+        source = CameraSource(["0", "1"], CameraSettings(pair_tolerance_s=0.010), capture_factory=factory)
+        load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        with source:
+            result = teach(source, tracker, Path(tmp) / "live.jsonl", TeachSettings(trigger="none", max_duration_s=seconds),
+                           on_pose=on_pose)
+        cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+        load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
+    delivered = int(round(result.duration_s * fps)) + 1
+    return {"seconds": result.duration_s, "camera_fps": fps, "frames_delivered_per_camera": delivered,
+            "pairs_tracked": result.frames, "samples": result.samples, "lost_frames": result.lost_frames,
+            "tracked_share": result.samples / delivered, "dropped_unpaired": result.dropped_pairs,
+            "dropped_behind": result.late_frames, "rate_pairs_per_s": result.samples / max(result.duration_s, 1e-9),
+            "latency_p50_ms": result.latency_ms[0] if result.latency_ms else np.nan,
+            "latency_p95_ms": result.latency_ms[1] if result.latency_ms else np.nan,
+            "cpu_cores_used": cpu / wall, "load_average_1min": [load0, load1], "cores": os.cpu_count(),
+            "tip_error_rms_mm": float(np.sqrt(np.mean(np.square(errors)))) if errors else np.nan,
+            "tip_error_max_mm": float(np.max(errors)) if errors else np.nan}
+
+
+def _report_live(v: dict) -> str:
+    return format_table(f"Live: teach from two 1080p cameras at {v['camera_fps']:g} fps for {v['seconds']:.0f} s "
+                        f"(camera stand-in: MJPG video served at real rate through CameraSource; load average "
+                        f"{v['load_average_1min'][0]:.1f} -> {v['load_average_1min'][1]:.1f} on {v['cores']} cores)",
+                        ["figure", "value"], [
+        ["frames tracked (samples / frames delivered)", f"{v['tracked_share']*100:.1f} % ({v['samples']} of "
+                                                        f"{v['frames_delivered_per_camera']})"],
+        ["sample rate", f"{v['rate_pairs_per_s']:.1f} /s"],
+        ["latency, frame arrival -> recorded sample, p50 / p95", f"{v['latency_p50_ms']:.0f} / {v['latency_p95_ms']:.0f} ms"],
+        ["dropped: unpaired / tracking behind", f"{v['dropped_unpaired']} / {v['dropped_behind']}"],
+        ["pairs without a pose", f"{v['lost_frames']}"],
+        ["CPU used by the process", f"{v['cpu_cores_used']:.2f} cores"],
+        ["tip error vs the rendered truth, RMS / max", f"{v['tip_error_rms_mm']:.2f} / {v['tip_error_max_mm']:.2f} mm"]])
 
 
 def report(results: dict) -> str:
@@ -306,6 +412,8 @@ def report(results: dict) -> str:
         out.append(format_table("Robustness", ["test", "pose rate", "figure"], rows))
     if "speed" in results:
         out.append(_report_speed(results["speed"]))
+    if "live" in results:
+        out.append(_report_live(results["live"]))
     return "\n\n".join(out)
 
 
@@ -350,12 +458,15 @@ def _report_speed(sp: dict) -> str:
 
 
 def main(quick: bool = False, seed: int = 0, out: str | None = None, poses: int | None = None,
-         only: tuple[str, ...] | None = None, lighting_frames: int | None = None) -> int:
+         only: tuple[str, ...] | None = None, lighting_frames: int | None = None,
+         live_seconds: float | None = None) -> int:
     sizes = QUICK if quick else Sizes()
     if poses:
         sizes = Sizes(**{**sizes.__dict__, "poses": poses})
     if lighting_frames:
         sizes = Sizes(**{**sizes.__dict__, "lighting_frames": lighting_frames})
+    if live_seconds:
+        sizes = Sizes(**{**sizes.__dict__, "live_seconds": live_seconds})
     results = run(sizes, seed, only=only)
     print(report(results))
     path = write_results("tracking", results, out)

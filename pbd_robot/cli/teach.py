@@ -27,6 +27,7 @@ def register(commands, groups) -> None:
     p.add_argument("--width", type=int, help="cameras: frame width [px]")
     p.add_argument("--height", type=int, help="cameras: frame height [px]")
     p.add_argument("--exposure", type=float, help="cameras: exposure (driver units; turns auto exposure off)")
+    p.add_argument("--gain", type=float, help="cameras: gain (driver units), where the driver allows")
     p.add_argument("--pair-tolerance-ms", type=float, default=10.0,
                    help="cameras: frames further apart are not paired (dropped and counted) [ms] (default 10)")
     p.add_argument("--max-duration-s", type=float, help="stop after this long [s]")
@@ -47,7 +48,7 @@ def _source(args, rig):
     if kind == "cameras":
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
-        settings = S.CameraSettings(width=args.width, height=args.height, exposure=args.exposure,
+        settings = S.CameraSettings(width=args.width, height=args.height, exposure=args.exposure, gain=args.gain,
                                     auto_exposure=False if args.exposure is not None else None,
                                     pair_tolerance_s=args.pair_tolerance_ms * 1e-3)
         return S.CameraSource(rest[0].split(","), settings), False
@@ -100,7 +101,7 @@ def _teach(args) -> int:
     status = Text("starting ...")
 
     def on_message(text: str) -> None:
-        style = "bold red" if ("LOST" in text or "fault" in text) else "green"
+        style = "bold red" if ("LOST" in text or "fault" in text) else ("yellow" if text.startswith("LIGHT") else "green")
         console.print(Text(text, style=style))
 
     with Live(status, console=console, refresh_per_second=8, transient=False) as live:
@@ -112,6 +113,8 @@ def _teach(args) -> int:
         hint = {"key": f"Enter/space marks {marked}; ", "dwell": f"holding still marks {marked}; "}.get(trigger, "")
         console.print(f"teaching from {source.name} into {args.out}; {hint}Ctrl-C ends the recording")
         with source:
+            for note in getattr(source, "unsupported", []):
+                console.print(Text(f"warning: {note}", style="yellow"))
             if trigger == "key":
                 with KeyTrigger() as keys:
                     result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,

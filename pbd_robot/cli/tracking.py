@@ -38,7 +38,9 @@ def register(commands, groups) -> None:
     p.add_argument("--quick", action="store_true", help="fewer frames (a few minutes)")
     p.add_argument("--poses", type=int, help="number of random poses (default 300)")
     p.add_argument("--lighting-frames", type=int, help="frames per lighting condition (default 30)")
-    p.add_argument("--only", help="comma-separated sections: accuracy, lighting, ghosts, occlusion, speed (default all)")
+    p.add_argument("--only", help="comma-separated sections: accuracy, lighting, ghosts, occlusion, speed, live "
+                                  "(default all)")
+    p.add_argument("--live-seconds", type=float, help="length of the live test [s] (default 60)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON file (default bench_results/tracking.json)")
     p.set_defaults(run=_bench_tracking)
@@ -52,7 +54,7 @@ def _bench_tracking(args) -> int:
         unknown = [x for x in only if x not in SECTIONS]
         if unknown:
             raise InputError(f"--only {args.only!r}: unknown section {unknown[0]!r}; sections are {', '.join(SECTIONS)}")
-    return main(args.quick, args.seed, args.out, args.poses, only, args.lighting_frames)
+    return main(args.quick, args.seed, args.out, args.poses, only, args.lighting_frames, args.live_seconds)
 
 
 def _tool_show(args) -> int:

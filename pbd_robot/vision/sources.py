@@ -213,8 +213,12 @@ class CameraSettings:
     width, height : frame size [px]; fps : frame rate [1/s]
     exposure : the driver's CAP_PROP_EXPOSURE value (units are the driver's: log2 s for
         V4L2/DirectShow, e.g. -6 = 1/64 s); auto_exposure : False turns auto exposure off
+    gain : the driver's CAP_PROP_GAIN value (units are the driver's)
     pair_tolerance_s : two frames further apart than this are not a pair [s]
     timeout_s : a camera with no frame for this long has stopped delivering [s]
+    newest : when the reader falls behind, skip to the newest frames (the skipped ones
+        are counted in ``overruns``): latency stays at a frame or two instead of the
+        buffer's length
     """
 
     width: int | None = None
@@ -222,8 +226,10 @@ class CameraSettings:
     fps: float | None = None
     exposure: float | None = None
     auto_exposure: bool | None = None
+    gain: float | None = None
     pair_tolerance_s: float = 0.010
     timeout_s: float = 2.0
+    newest: bool = True
 
     def __post_init__(self):
         if not (self.pair_tolerance_s > 0 and self.timeout_s > 0):
@@ -245,6 +251,7 @@ class _Grabber(threading.Thread):
         self.frames: collections.deque = collections.deque(maxlen=keep)
         self.lock = threading.Lock()
         self.running = True
+        self.overruns = 0                # frames pushed out unread: the consumer was too slow
         self.last_frame_s = time.monotonic()
         self.failures = 0
         self.error = ""
@@ -260,6 +267,8 @@ class _Grabber(threading.Thread):
             now = time.monotonic()
             if ok and frame is not None:
                 with self.lock:
+                    if len(self.frames) == self.frames.maxlen:
+                        self.overruns += 1
                     self.frames.append((now, frame))
                     self.last_frame_s = now
                     self.count += 1
@@ -267,6 +276,13 @@ class _Grabber(threading.Thread):
             else:
                 self.failures += 1
                 time.sleep(0.002)
+
+    def skip_to_newest(self, keep: int) -> None:
+        """Drop all but the newest ``keep`` frames (counted as overruns)."""
+        with self.lock:
+            while len(self.frames) > keep:
+                self.frames.popleft()
+                self.overruns += 1
 
     def take_oldest(self):
         with self.lock:
@@ -298,6 +314,19 @@ class CameraSource:
         self._grabbers: list[_Grabber] = []
         self._n = 0
         self._t0: float | None = None
+        self.unsupported: list[str] = []      # settings the drivers refused (exposure, gain)
+        self._overruns_closed = 0
+
+    @property
+    def overruns(self) -> int:
+        """Frames the cameras delivered that were pushed out before they were read (the
+        consumer, e.g. the tracker, was slower than the cameras)."""
+        return sum(g.overruns for g in self._grabbers) + self._overruns_closed
+
+    @property
+    def t0_s(self) -> float | None:
+        """Monotonic clock time [s] of the first pair: pair.t_s + t0_s is when it arrived."""
+        return self._t0
 
     def _open(self, device: str, side: str):
         arg: Any = int(device) if device.isdigit() else device
@@ -313,8 +342,11 @@ class CameraSource:
         if s.auto_exposure is not None:
             # V4L2: 1 = manual, 3 = aperture priority (auto); other backends map these
             cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3.0 if s.auto_exposure else 1.0)
-        if s.exposure is not None:
-            cap.set(cv2.CAP_PROP_EXPOSURE, float(s.exposure))
+        for prop, value, name in ((cv2.CAP_PROP_EXPOSURE, s.exposure, "exposure"), (cv2.CAP_PROP_GAIN, s.gain, "gain")):
+            if value is not None:
+                # where the backend ignores it, say so (the operator sets the light instead)
+                if not cap.set(prop, float(value)):
+                    self.unsupported.append(f"the {side} camera's driver does not set {name}")
         return cap
 
     def __enter__(self):
@@ -337,6 +369,7 @@ class CameraSource:
         for g in self._grabbers:
             g.join(timeout=1.0)
             g.cap.release()
+            self._overruns_closed += g.overruns
         self._grabbers = []
 
     def read(self) -> FramePair | None:
@@ -351,6 +384,9 @@ class CameraSource:
                 if not g.frames and now - g.last_frame_s > self.settings.timeout_s:
                     raise SourceFault(f"{self.name}: the {side} camera ({device}) stopped delivering frames "
                                       f"(nothing for {now - g.last_frame_s:.1f} s, after {g.count} frames)")
+            if self.settings.newest:
+                for g in self._grabbers:
+                    g.skip_to_newest(2)
             heads = [g.take_oldest() for g in self._grabbers]
             if heads[0] is None or heads[1] is None:
                 time.sleep(0.001)
