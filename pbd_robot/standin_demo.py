@@ -340,8 +340,9 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     lap("dry run")
 
     # 6. replay
-    execution, where = _replay(traj, tcp_model, rehearsal, st, out, notes, say)
-    figures["replay"] = {"on": where, "completed": execution.completed, "samples": int(len(execution.sample)),
+    execution, where = _replay(traj, tcp_model, rehearsal, lambda a: dry_run(a, DryRunSettings(cell=dcell), tcp_model),
+                               st, out)
+    figures["replay"] = {"on": where, "backend": st.replay, "completed": execution.completed, "samples": int(len(execution.sample)),
                          "max_path_deviation_mm": execution.max_path_deviation_m * 1e3,
                          "max_tracking_deviation_mm": execution.max_deviation_m * 1e3, "cause": execution.cause,
                          "streamed_s": execution.streamed_s, "planned_s": execution.planned_s,
@@ -409,38 +410,37 @@ STANDIN_STALL_S = 0.25     # stall limit for the demo's replay through the local
 STANDIN_WATCHDOG_S = 0.5   # its controller-side watchdog [s]
 
 
-def _replay(traj, tcp_model, rehearsal, st: DemoSettings, out: Path, notes: list, say):
-    """Stream the trajectory: through the controller stand-in (``ur://127.0.0.1``) when
-    asked for and it starts, else (or when that replay does not complete) on SimRobot."""
+def _replay(traj, tcp_model, rehearsal, rehearse, st: DemoSettings, out: Path):
+    """Stream the trajectory on the backend asked for: ``controller``, through the UR
+    controller stand-in (its own process on a free loopback address) and the ur_rtde
+    client; ``sim``, on SimRobot. (ExecutionReport, where it ran). A replay that cannot
+    start or does not complete is a RobotFault: it is never run again on another backend."""
+    from .errors import PbdError, RobotFault
     from .robot import connect_robot, stream
     from .robot.ur import URSettings
     if st.replay == "controller":
-        from .sim.ur_controller import ControllerProcess, ports_free
-        host = "127.0.0.1"
-        busy = ports_free(host)
-        if busy:
-            notes.append(f"controller stand-in not started: ports {busy} on {host} are in use; replayed on SimRobot")
-            say(notes[-1])
-        else:
-            ctl = ControllerProcess(robot=st.robot, host=host, log_path=out / "controller.log")
-            try:
-                ctl.start()
-                # The stand-in and the client share this machine with everything else; a
-                # real arm keeps the strict defaults (a 20 ms stall is a fault there).
-                with connect_robot(f"ur://{host}", tcp_model, tcp_model.period_s,
-                                   settings=URSettings(watchdog_s=STANDIN_WATCHDOG_S)) as robot:
-                    report = stream(robot, traj, approval=rehearsal, stall_timeout_s=STANDIN_STALL_S)
-                if report.completed:
-                    return report, f"UR controller stand-in (ur://{host}, ur_rtde client)"
-                notes.append(f"replay through the controller stand-in stopped: {report.cause}; replayed on SimRobot")
-                say(notes[-1])
-            except Exception as e:   # the stand-in is optional: say why and replay on SimRobot
-                notes.append(f"controller stand-in unavailable ({type(e).__name__}: {e}); replayed on SimRobot")
-                say(notes[-1])
-            finally:
-                ctl.stop()
-    with connect_robot("sim", tcp_model, tcp_model.period_s) as robot:
-        report = stream(robot, traj, approval=rehearsal)
+        from .sim.ur_controller import ControllerProcess, free_loopback_host
+        where = "UR controller stand-in"
+        try:
+            ctl = ControllerProcess(robot=st.robot, host=free_loopback_host(), log_path=out / "controller.log")
+            ctl.start()
+        except (PbdError, OSError, RuntimeError) as e:
+            raise RobotFault(f"the demo replays through the {where}, which did not start: {e} "
+                             "(pbd-robot demo --replay sim replays on SimRobot instead)") from None
+        try:
+            where = f"{where} (ur://{ctl.host}, ur_rtde client)"
+            # The stand-in and the client share this machine with everything else; a
+            # real arm keeps the strict defaults (a 20 ms stall is a fault there).
+            with connect_robot(f"ur://{ctl.host}", tcp_model, tcp_model.period_s,
+                               settings=URSettings(watchdog_s=STANDIN_WATCHDOG_S)) as robot:
+                report = stream(robot, traj, approval=rehearsal, rehearse=rehearse, stall_timeout_s=STANDIN_STALL_S)
+        finally:
+            ctl.stop()
+    else:
+        where = "SimRobot (PyBullet)"
+        with connect_robot("sim", tcp_model, tcp_model.period_s) as robot:
+            report = stream(robot, traj, approval=rehearsal, rehearse=rehearse)
     if not report.completed:
-        raise InputError(f"replay on SimRobot stopped: {report.cause}")
-    return report, "SimRobot (PyBullet)"
+        raise RobotFault(f"the replay on {where} stopped at sample {report.stopped_sample} "
+                         f"(t = {report.stopped_t_s:.3f} s): {report.cause}")
+    return report, where

@@ -23,6 +23,11 @@ def test_demo_follows_the_drawn_path_within_a_millimetre(tmp_path, capsys):
     # hole (0.21 mm on SimRobot and through the controller stand-in's servoJ)
     assert max(figures["fidelity"]["holes_mm"]) < 1.0
     assert figures["dryrun"]["passed"] and figures["replay"]["completed"]
+    # it ran where it was asked to: through the controller stand-in and ur_rtde, on time
+    rep = figures["replay"]
+    assert rep["backend"] == "controller" and rep["on"].startswith("UR controller stand-in (ur://127.0.0."), rep
+    assert "replayed on UR controller stand-in" in printed
+    assert rep["streamed_s"] <= rep["planned_s"] * 1.005 + 0.05, rep      # (0.05 s: this machine's pauses)
 
 
 def test_demo_refuses_a_folder_with_someone_elses_files(tmp_path):

@@ -131,3 +131,47 @@ def test_accepts_4x4_pose_lines(tmp_path, rng):
     d = read_demo(p).demo
     np.testing.assert_allclose(d.T_cam_tool[0], T)
     assert d.waypoint[0]
+
+
+# --- the demo's replay: where it was asked to run, or an error ---------------------------------
+
+def _demo_replay_inputs(tmp_path):
+    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.dryrun import DryRunSettings, dry_run
+    from pbd_robot.kinematics import load_robot
+    model = load_robot("ur5e")
+    traj = waypoint_trajectory(model, 0.3, seed=1)
+    return traj, model, dry_run(traj, DryRunSettings(tracking=False), model)
+
+
+def test_demo_replay_through_the_standin_never_falls_back(tmp_path, monkeypatch):
+    """The stand-in cannot start, or its replay stops: the demo fails (RobotFault, a non-zero
+    exit), saying so; it does not replay on SimRobot instead."""
+    from pbd_robot.errors import RobotFault
+    from pbd_robot.robot.sim import SimRobot
+    from pbd_robot.sim.ur_controller import ControllerProcess
+    from pbd_robot.standin_demo import DemoSettings, _replay
+    traj, model, ok = _demo_replay_inputs(tmp_path)
+    sims = []
+    monkeypatch.setattr(SimRobot, "__init__", lambda self, *a, **k: sims.append(1) or (_ for _ in ()).throw(
+        AssertionError("replayed on SimRobot")))
+
+    def refuse(self):
+        raise OSError("address already in use")
+    monkeypatch.setattr(ControllerProcess, "start", refuse)
+    with pytest.raises(RobotFault, match="stand-in, which did not start: address already in use.*--replay sim"):
+        _replay(traj, model, ok, None, DemoSettings(replay="controller"), tmp_path)
+    assert sims == []
+
+
+def test_demo_replay_that_stops_is_an_error(tmp_path, monkeypatch):
+    from pbd_robot.errors import RobotFault
+    from pbd_robot.robot import sim as sim_module
+    from pbd_robot.robot.sim import SimFaults
+    from pbd_robot.standin_demo import DemoSettings, _replay
+    traj, model, ok = _demo_replay_inputs(tmp_path)
+    real = sim_module.SimRobot
+    monkeypatch.setattr(sim_module, "SimRobot",
+                        lambda *a, **k: real(*a, **{**k, "faults": SimFaults(protective_stop_at_s=0.1)}))
+    with pytest.raises(RobotFault, match=r"replay on SimRobot \(PyBullet\) stopped at sample \d+ .*protective stop"):
+        _replay(traj, model, ok, None, DemoSettings(replay="sim"), tmp_path)

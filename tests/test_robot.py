@@ -156,9 +156,18 @@ def test_replay_reports_lag_apart_from_path_deviation(model, traj, approval):
 def test_replay_approaches_streams_and_stops(model, traj, approval):
     fake = FakeRTDE(model, traj.q[0] + 0.2)
     settings = URSettings(lookahead_time_s=0.05, gain=500, watchdog_s=0.08)
+    rehearsed, seen = [], []
     with _ur(model, fake, settings=settings) as ur:
-        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S)
+        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S, rehearse=lambda a: rehearsed.append(a)
+                     or dry_run(a, DryRunSettings(tracking=False), model), confirm=seen.append)
     assert rep.completed and rep.max_deviation_m < 1e-9
+    # the approach was rehearsed as the straight joint line it runs, from rest to rest
+    (a,) = rehearsed
+    assert np.allclose(a.q[0], traj.q[0] + 0.2) and np.allclose(a.q[-1], traj.q[0]) and not check_limits(a)
+    off_line = a.q - (a.q[0] + ((a.q - a.q[0]) @ -np.ones(6) / 6)[:, None] * -np.ones(6))
+    assert np.abs(off_line).max() < 1e-12
+    assert seen[0].trajectory is a and seen[0].largest_rad == pytest.approx(0.2)
+    assert seen[0].duration_s == pytest.approx(a.duration_s) and "0.200 rad" in seen[0].summary()
     n = fake.names()
     assert n[0] == "setWatchdog" and fake.calls[0][1] == pytest.approx(1 / 0.08)
     assert n[1] == "moveJ" and fake.calls[1][2] <= 0.3 and fake.calls[1][4] is True     # soft, watched approach
@@ -354,3 +363,49 @@ def test_stream_keeps_an_absolute_schedule(model, traj, approval):
     np.testing.assert_allclose(rep.q, traj.q, atol=1e-12)
     qd_fake = np.diff(np.vstack([traj.q[:1], traj.q]), axis=0) / dt
     np.testing.assert_allclose(rep.qd, qd_fake, atol=1e-9)
+
+
+def _low_trajectory(model):
+    """A short joint move starting with the wrist low over the table: [0, -1, 2.3, -0.5, -1.57, 0]."""
+    from pbd_robot.trajectory import Limits, Trajectory, time_ptp
+    lim = Limits.from_robot(model.limits).scaled(0.5)
+    qa = np.array([0.0, -1.0, 2.3, -0.5, -1.57, 0.0])
+    t = time_ptp(qa, qa + [0.2, 0, 0, 0, 0, 0], lim, model.period_s)
+    n = len(t.q)
+    return Trajectory(robot=model.name, period_s=model.period_s, t=np.arange(n) * model.period_s, q=t.q, qd=t.qd,
+                      qdd=t.qdd, T_base_tcp=np.stack([model.fk_tcp(x) for x in t.q]), limits=lim, speed=0.5,
+                      mode="waypoints", demo_hash="low", knots=np.array([0, n - 1]), segments=("joint",))
+
+
+def test_an_approach_into_the_table_is_refused_before_anything_moves(model):
+    """The arm starts with its wrist turned up (clear of the table) and the first sample
+    has it turned the other way: the straight joint line between swings the wrist through
+    the table. Refused, naming the table, before anything reaches the controller."""
+    low = _low_trajectory(model)
+    ok = dry_run(low, DryRunSettings(tracking=False), model)
+    assert ok.passed
+    q_start = low.q[0] + [0, 0, 0, -2.5, 0, 0]
+    fake = FakeRTDE(model, q_start)
+    asked = []
+    with _ur(model, fake) as ur:
+        with pytest.raises(DryRunFailed, match=r"approach .* fails its dry run: cell collision at sample \d+.*table"):
+            stream(ur, low, approval=ok, rehearse=lambda a: dry_run(a, DryRunSettings(tracking=False), model),
+                   confirm=asked.append)
+        # without a rehearsal a real arm is not approached at all
+        with pytest.raises(DryRunFailed, match="approach to the first sample .* was not rehearsed"):
+            stream(ur, low, approval=ok)
+    assert asked == []
+    assert not {"moveJ", "servoJ", "setWatchdog"} & set(fake.names())
+
+
+def test_confirmation_sees_the_approach_and_can_refuse(model, traj, approval):
+    fake = FakeRTDE(model, traj.q[0] + [0.3, 0, -0.1, 0, 0, 0])
+
+    def no(move):
+        assert move.largest_rad == pytest.approx(0.3) and move.joint == 0 and move.duration_s > 1.0
+        raise DryRunFailed("not confirmed; the arm was not moved")
+    with _ur(model, fake) as ur:
+        with pytest.raises(DryRunFailed, match="not confirmed"):
+            stream(ur, traj, approval=approval, rehearse=lambda a: dry_run(a, DryRunSettings(tracking=False), model),
+                   confirm=no)
+    assert not {"moveJ", "servoJ", "setWatchdog"} & set(fake.names())

@@ -402,3 +402,31 @@ def test_decimate_keeps_the_forced_knots():
     forced = decimate(T, 0.3e-3, math.radians(0.5), keep=[57, 120])
     assert 57 not in plain and {0, 57, 120, 199} <= set(forced)
     assert len(forced) <= len(plain) + 2
+
+
+def test_check_limits_requires_rest_at_both_ends():
+    """A trajectory that starts (or ends) moving is refused by check_limits and the dry run,
+    naming the sample and the joint; the same path from rest passes."""
+    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.dryrun import DryRunSettings, dry_run
+    from pbd_robot.kinematics import load_robot
+    from pbd_robot.trajectory import Trajectory, check_limits
+    model = load_robot("ur5e")
+    traj = waypoint_trajectory(model, 0.6, seed=4)
+    assert not check_limits(traj)
+    # cut at its fastest sample: it starts at 0.32 rad/s or more
+    k = int(np.argmax(np.abs(traj.qd).max(axis=1)))
+    for part, where in ((slice(k, None), "start"), (slice(0, k + 1), "end")):
+        t = traj.t[part] - traj.t[part][0]
+        cut = Trajectory(robot=traj.robot, period_s=traj.period_s, t=t, q=traj.q[part], qd=traj.qd[part],
+                         qdd=traj.qdd[part], T_base_tcp=traj.T_base_tcp[part], limits=traj.limits, speed=traj.speed,
+                         mode=traj.mode, demo_hash="cut", knots=np.array([0, len(t) - 1]), segments=("joint",))
+        assert np.abs(cut.qd[0 if where == "start" else -1]).max() >= 0.32
+        bad = check_limits(cut)
+        quantities = {v.quantity for v in bad}
+        assert f"speed at the {where}" in quantities and "acceleration" in quantities, bad
+        edge = 0 if where == "start" else len(t) - 1
+        assert all(abs(v.sample - edge) <= 2 for v in bad)
+        assert any(f"speed at the {where}" in str(v) and "rad/s" in str(v) for v in bad)
+        rep = dry_run(cut, DryRunSettings(tracking=False), model)
+        assert not rep.passed and rep.first.kind == "limit" and abs(rep.first.sample - edge) <= 2, rep.first

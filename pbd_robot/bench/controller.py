@@ -79,7 +79,8 @@ def stream_urrobot(host: str, traj, model):
     with URRobot(host, tcp_model, period_s=traj.period_s, settings=settings) as robot:
         realtime = _realtime_priority(RT_PRIORITY)
         try:
-            rep = stream(robot, traj, approval=approval, stall_timeout_s=STALL_S)
+            rep = stream(robot, traj, approval=approval, stall_timeout_s=STALL_S,
+                         rehearse=lambda a: dry_run(a, DryRunSettings(), tcp_model))
         finally:
             if realtime:
                 _normal_priority()

@@ -145,8 +145,9 @@ def _replay(args) -> int:
     print(report.summary())
     if not report.passed:
         raise DryRunFailed(f"dry run failed ({report.first}); the arm was not moved")
-    if kind != "sim":
-        _confirm(args, streamed)
+    if kind != "sim" and not args.yes and not sys.stdin.isatty():
+        raise DryRunFailed(f"refusing to move {args.address} without confirmation: no terminal to ask on "
+                           f"(pass --yes to confirm in advance)")
 
     options = {"faults": faults} if kind == "sim" else {"settings": ur_settings}
     if kind == "sim":
@@ -154,7 +155,8 @@ def _replay(args) -> int:
         options["q0"] = _sim_start(traj, streamed, args.resume, state_path)
     robot_model = model.with_tcp(_tcp(model, streamed))
     with connect_robot(args.address, robot_model, streamed.period_s, **options) as robot:
-        result = _stream_with_progress(robot, streamed, report, stall_s)
+        result = _stream_with_progress(robot, streamed, report, stall_s, rehearse=lambda a: dry_run(a, settings, model),
+                                       confirm=_confirmation(args, kind, streamed))
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
     save_execution(result, streamed, csv_path)
     stopped_at = None
@@ -191,36 +193,49 @@ def _plan_demo(path: Path, args):
     return result.trajectory
 
 
-def _confirm(args, traj) -> None:
+def _confirmation(args, kind: str, traj):
+    """The ``confirm`` of the stream: says what the approach will do (its dry run passed by
+    then) and, for a real arm without --yes, asks on the terminal."""
     from ..errors import DryRunFailed
-    if args.yes:
-        return
-    if not sys.stdin.isatty():
-        raise DryRunFailed(f"refusing to move {args.address} without confirmation: no terminal to ask on "
-                           f"(pass --yes to confirm in advance)")
-    answer = input(f"move the arm at {args.address} along trajectory {traj.trajectory_hash[:12]} "
-                   f"({traj.duration_s:.1f} s)? type 'yes': ")
-    if answer.strip().lower() != "yes":
-        raise DryRunFailed("not confirmed; the arm was not moved")
+
+    def confirm(move) -> None:
+        what = move.summary() if move is not None else "the arm is at the first sample (no approach)"
+        print(f"{what}; rehearsed: passed" if move is not None else what)
+        if kind == "sim" or args.yes:
+            return
+        answer = input(f"move the arm at {args.address}: {what}; then trajectory {traj.trajectory_hash[:12]} "
+                       f"({traj.duration_s:.1f} s)? type 'yes': ")
+        if answer.strip().lower() != "yes":
+            raise DryRunFailed("not confirmed; the arm was not moved")
+    return confirm
 
 
-def _stream_with_progress(robot, traj, approval, stall_s=None):
+def _stream_with_progress(robot, traj, approval, stall_s=None, rehearse=None, confirm=None):
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn
     from ..robot import stream
     console = Console(stderr=True)
     worst = [0.0]
-    with Progress(TextColumn("[bold]replay[/bold]"), BarColumn(), TextColumn("{task.fields[info]}"),
-                  console=console, transient=False, disable=not console.is_terminal) as bar:
-        task = bar.add_task("replay", total=len(traj), info="")
-        every = max(1, int(0.05 / traj.period_s))
+    bar = Progress(TextColumn("[bold]replay[/bold]"), BarColumn(), TextColumn("{task.fields[info]}"),
+                   console=console, transient=False, disable=not console.is_terminal)
+    task = bar.add_task("replay", total=len(traj), info="")
+    every = max(1, int(0.05 / traj.period_s))
 
-        def on_period(k, t, dev):
-            worst[0] = max(worst[0], dev)
-            if k % every == 0 or k == len(traj) - 1:
-                bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
-                                                       f"worst tracking {worst[0] * 1e3:.3f} mm")
-        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s)
+    def confirmed(move):            # the progress display starts once the operator said yes
+        if confirm is not None:
+            confirm(move)
+        bar.start()
+
+    def on_period(k, t, dev):
+        worst[0] = max(worst[0], dev)
+        if k % every == 0 or k == len(traj) - 1:
+            bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
+                                                   f"worst tracking {worst[0] * 1e3:.3f} mm")
+    try:
+        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s,
+                      rehearse=rehearse, confirm=confirmed)
+    finally:
+        bar.stop()
 
 
 def _sim_start(traj, streamed, resume: bool, state_path: Path):

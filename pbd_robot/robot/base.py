@@ -23,6 +23,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+# move_joint's jerk limit per unit of its acceleration limit [1/s] (rest to rest along the
+# joint line; UR's movej itself has no jerk limit)
+MOVE_JERK_PER_ACCELERATION = 10.0
+
 # sleep_until: time.sleep wakes up to ~0.1 ms late, so the last SPIN_S are spun
 SPIN_S = 2e-4
 
@@ -64,6 +68,7 @@ class Robot(Protocol):
     """An arm that can be streamed to.
 
     name : the robot description's name ("ur5e"), must match the trajectory's
+    model : the RobotModel (with the TCP) the arm is driven with
     address : where it is ("sim", "ur://192.168.1.10")
     period_s : control period of :meth:`servo` [s]
     moves_hardware : True for a real arm (a passing dry run is required before streaming)
@@ -72,6 +77,7 @@ class Robot(Protocol):
     address: str
     period_s: float
     moves_hardware: bool
+    model: object
 
     def __enter__(self) -> "Robot": ...
     def __exit__(self, *exc) -> None: ...
@@ -83,9 +89,9 @@ class Robot(Protocol):
         """(4, 4) measured T_base_tcp [m]."""
 
     def move_joint(self, q: np.ndarray, speed: float, acceleration: float) -> None:
-        """Move to joints q (6,) [rad], linear in joint space, leading axis at most ``speed``
-        [rad/s] and ``acceleration`` [rad/s^2]; blocks until there or stopped by a fault.
-        Ends any servo stream first."""
+        """Move to joints q (6,) [rad] along the straight joint line, leading axis at most
+        ``speed`` [rad/s] and ``acceleration`` [rad/s^2], from rest to rest; blocks until
+        there or stopped by a fault. Ends any servo stream first."""
 
     def measure(self) -> Measurement:
         """The joints, their speeds and when the controller measured them."""

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..sim.arm import Box, Cell, PyBulletArm
-from .base import Measurement, RobotBase, RobotState
+from .base import MOVE_JERK_PER_ACCELERATION, Measurement, RobotBase, RobotState
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,7 @@ class SimRobot(RobotBase):
         if not watchdog_s > 0:
             raise InputError(f"watchdog_s must be positive, got {watchdog_s}")
         self.arm = PyBulletArm(robot, period_s=period_s, q0=q0, cell=cell, T_flange_tcp=T_flange_tcp)
+        self.model = self.arm.model
         self.name = self.arm.model.name
         self.address = "sim"
         self.period_s = self.arm.period_s
@@ -132,8 +133,7 @@ class SimRobot(RobotBase):
         self._period()
 
     def move_joint(self, q, speed: float, acceleration: float) -> None:
-        from ..trajectory.model import Limits
-        from ..trajectory.timing import time_ptp
+        from ..trajectory.timing import time_joint_line
         q = self.arm._joint_vector(q, "move target")
         if not (speed > 0 and acceleration > 0):
             raise InputError(f"move_joint: speed and acceleration must be positive, got {speed}, {acceleration}")
@@ -143,9 +143,9 @@ class SimRobot(RobotBase):
         L = self.arm.model.limits
         if not L.within(q, tol=1e-9):
             raise InputError(f"move_joint: target {np.round(q, 4).tolist()} is outside the joint limits")
-        lim = Limits(L.q_min, L.q_max, np.minimum(L.qd_max, speed), np.minimum(L.qdd_max, acceleration),
-                     np.minimum(L.qddd_max, 10.0 * acceleration))
-        move = time_ptp(self.arm.q(), q, lim, self.period_s, what="move_joint")
+        # the straight joint line, as stream's approach_move rehearses it (and UR's movej runs)
+        move = time_joint_line(self.arm.q(), q, speed, acceleration, MOVE_JERK_PER_ACCELERATION * acceleration,
+                               self.period_s)
         for qk in move.q[1:]:
             self.arm.command(qk)
             self._period()

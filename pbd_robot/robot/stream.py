@@ -7,8 +7,11 @@ slow-down, resumption after a stop).
 1. refuses a trajectory for another robot or period, one that violates its limits
    (``trajectory.check_limits``) and, for an arm that ``moves_hardware``, one without a
    passing dry run of exactly this trajectory (its hash);
-2. approaches the first sample softly with ``move_joint`` at low speed when the arm is
-   elsewhere (never a jump);
+2. when the arm is elsewhere, plans the approach to the first sample (:func:`approach_move`:
+   the straight joint line ``move_joint`` follows, at low speed, from rest to rest), has it
+   rehearsed (``rehearse``: its dry run, required for an arm that ``moves_hardware``) and
+   refuses before anything moves unless that passes; then asks ``confirm`` (which sees the
+   approach) and approaches softly with ``move_joint`` (never a jump);
 3. sends the samples with ``servo`` on an absolute schedule, one per period: period n
    starts at t0 + n * period on the robot's clock (``wait_until``), its target is sent at
    once, and everything else of that period - reading the robot's state, the measured
@@ -47,7 +50,8 @@ from ..errors import DryRunFailed, InputError, PlanError
 from ..files import atomic_write_text
 from ..geometry import closest_on_polyline, rotvec_from_matrix
 from ..trajectory.model import Trajectory, check_limits
-from .base import Robot, RobotState
+from ..trajectory.timing import time_joint_line
+from .base import MOVE_JERK_PER_ACCELERATION, Robot, RobotState
 
 APPROACH_SPEED_RAD_S = 0.3        # leading joint speed of the soft approach
 APPROACH_ACCELERATION_RAD_S2 = 0.6
@@ -55,6 +59,65 @@ APPROACH_TOLERANCE_RAD = 2e-3     # closer than this to the first sample: no app
 OVERRIDE_RATE_PER_S = 2.0         # the speed override's progress rate changes at most this fast [1/s]
 OVERRIDE_RATE_ACCEL_PER_S2 = 8.0  # ... and its change itself at most this fast [1/s^2]
 OVERRIDE_MIN = 0.05               # the smallest override a speed_scale() answer is raised to
+
+
+@dataclass(frozen=True, eq=False)
+class Approach:
+    """The move from where the arm is to a trajectory's first sample, as it is rehearsed and
+    as ``move_joint`` runs it: the straight joint line, from rest to rest.
+
+    q_from : (6,) the arm's joints [rad]; trajectory : the move as a Trajectory (its own
+    hash, the trajectory's limits; what ``rehearse`` dry-runs)
+    largest_rad, joint : the largest joint motion [rad] and its joint (0..5)
+    speed_rad_s, acceleration_rad_s2 : the leading joint's speed and acceleration (the
+        speed lowered where the TCP would exceed the trajectory's TCP speed limit)
+    """
+    q_from: np.ndarray
+    trajectory: Trajectory
+    largest_rad: float
+    joint: int
+    speed_rad_s: float
+    acceleration_rad_s2: float
+
+    @property
+    def duration_s(self) -> float:
+        return self.trajectory.duration_s
+
+    def summary(self) -> str:
+        return (f"approach to the first sample: largest joint motion {self.largest_rad:.3f} rad "
+                f"({math.degrees(self.largest_rad):.1f} deg, joint {self.joint + 1}) in {self.duration_s:.1f} s, "
+                f"leading joint at most {self.speed_rad_s:.2f} rad/s")
+
+
+def approach_move(model, q_from, traj: Trajectory, speed: float = APPROACH_SPEED_RAD_S,
+                  acceleration: float = APPROACH_ACCELERATION_RAD_S2) -> Approach | None:
+    """The approach from joints ``q_from`` (6,) [rad] to ``traj.q[0]`` with ``model`` (the
+    RobotModel with the trajectory's TCP), or None when the arm is within
+    APPROACH_TOLERANCE_RAD of it. The leading joint moves at most ``speed`` [rad/s] and
+    ``acceleration`` [rad/s^2] (jerk MOVE_JERK_PER_ACCELERATION times that), slower where
+    the TCP would exceed the trajectory's TCP speed limit."""
+    q_from = np.asarray(q_from, dtype=float).reshape(6)
+    d = traj.q[0] - q_from
+    largest = float(np.abs(d).max())
+    if largest <= APPROACH_TOLERANCE_RAD:
+        return None
+    vmax = traj.limits.tcp_speed_max
+    if math.isfinite(vmax):
+        # TCP path length per radian of the leading joint, worst along the line
+        line = q_from + np.linspace(0.0, 1.0, 65)[:, None] * d
+        P = np.stack([model.fk_tcp(q)[:3, 3] for q in line])
+        per_rad = float(np.linalg.norm(np.diff(P, axis=0), axis=1).max()) / (largest / 64)
+        if per_rad > 0:
+            speed = min(speed, 0.9 * vmax / per_rad)
+    move = time_joint_line(q_from, traj.q[0], speed, acceleration, MOVE_JERK_PER_ACCELERATION * acceleration,
+                           traj.period_s)
+    n = len(move.q)
+    T = np.stack([model.fk_tcp(q) for q in move.q])
+    t = Trajectory(robot=traj.robot, period_s=traj.period_s, t=np.arange(n) * traj.period_s, q=move.q, qd=move.qd,
+                   qdd=move.qdd, T_base_tcp=T, limits=traj.limits, speed=traj.speed, mode="waypoints",
+                   demo_hash=f"approach to {traj.trajectory_hash} from {np.round(q_from, 6).tolist()}",
+                   knots=np.array([0, n - 1]), segments=("joint",))
+    return Approach(q_from, t, largest, int(np.argmax(np.abs(d))), float(speed), float(acceleration))
 
 
 @dataclass(frozen=True)
@@ -175,11 +238,18 @@ class ExecutionReport:
 def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: float | None = None,
            approach_speed: float = APPROACH_SPEED_RAD_S, approach_acceleration: float = APPROACH_ACCELERATION_RAD_S2,
            on_period: Callable[[int, float, float], None] | None = None,
+           rehearse: Callable[[Trajectory], object] | None = None,
+           confirm: Callable[[Approach | None], None] | None = None,
            should_stop: Callable[[], str] | None = None,
            speed_scale: Callable[[], float] | None = None) -> ExecutionReport:
     """Stream ``traj`` to ``robot`` (see the module docstring).
 
     approval : the passing DryRunReport of this trajectory (required if robot.moves_hardware)
+    rehearse : the dry run of the approach, (Trajectory) -> DryRunReport (required if
+        robot.moves_hardware and the arm is not at the first sample); a failed one is
+        refused before anything moves
+    confirm : called with the Approach (None: the arm is at the first sample) once it
+        passed its rehearsal, before anything moves; it raises to refuse
     stall_timeout_s : a gap between two targets longer than one period plus this [s] stops
         the stream (default 10 periods); the first target has no gap before it
     on_period : called in every period, after its target was sent and the arm measured, with
@@ -192,6 +262,9 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
     are reported in the ExecutionReport, never raised.
     """
     _check_streamable(robot, traj, approval)
+    move = _rehearsed_approach(robot, traj, rehearse, approach_speed, approach_acceleration)
+    if confirm is not None:
+        confirm(move)
     period = robot.period_s
     stall = 10 * period if stall_timeout_s is None else float(stall_timeout_s)
     M = len(traj)
@@ -227,11 +300,12 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
 
     try:
         cause = fault_now()
-        if not cause:
-            q_now = robot.joint_positions()
-            approach = float(np.abs(q_now - traj.q[0]).max())
-            if approach > APPROACH_TOLERANCE_RAD:
-                robot.move_joint(traj.q[0], approach_speed, approach_acceleration)
+        if not cause and move is not None:
+            approach = move.largest_rad
+            if float(np.abs(robot.joint_positions() - move.q_from).max()) > APPROACH_TOLERANCE_RAD:
+                cause = "the arm moved after its approach was rehearsed"
+            else:
+                robot.move_joint(traj.q[0], move.speed_rad_s, move.acceleration_rad_s2)
                 cause = fault_now()
                 if not cause:
                     left = float(np.abs(robot.joint_positions() - traj.q[0]).max())
@@ -391,6 +465,27 @@ class _Progress:
             r, r_d = min(max(r, OVERRIDE_MIN), 1.0), 0.0
         self.r, self.r_d = r, r_d
         self.s += r        # samples per period: the robot streams at the trajectory's period
+
+
+def _rehearsed_approach(robot, traj: Trajectory, rehearse, speed: float, acceleration: float) -> Approach | None:
+    """The approach from the arm's joints, rehearsed (DryRunFailed before anything moves
+    unless it passes; an arm in a fault state is left to the stream, which reports it)."""
+    if robot.state() is not RobotState.OK:
+        return None
+    move = approach_move(robot.model, robot.joint_positions(), traj, speed, acceleration)
+    if move is None:
+        return None
+    if rehearse is None:
+        if robot.moves_hardware:
+            raise DryRunFailed(f"refusing to move {robot.address}: the approach to the first sample "
+                               f"({move.largest_rad:.3f} rad) was not rehearsed")
+        return move
+    report = rehearse(move.trajectory)
+    if not getattr(report, "passed", False):
+        raise DryRunFailed(f"refusing to move {robot.address}: the approach from the arm's joints "
+                           f"{np.round(move.q_from, 3).tolist()} to the first sample fails its dry run: "
+                           f"{getattr(report, 'first', '')}; nothing was moved")
+    return move
 
 
 def _state_text(robot) -> str:

@@ -43,12 +43,12 @@ from .model import (DOF, MODES, REL_TOL, SEGMENT_KINDS, Limits, Trajectory, Viol
                     trajectory_hash)
 from .filtering import FilterSettings, OutlierReport, local_poly_weights, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .waypoints import Waypoint, WaypointSettings, collapse_dwells, decimate, find_waypoints
-from .timing import Timed, concatenate, knot_states, speed_profile, time_path, time_ptp
+from .timing import Timed, concatenate, knot_states, speed_profile, time_joint_line, time_path, time_ptp
 from .planner import PathSettings, PlanRequest, PlanResult, plan
 
 __all__ = ['DOF', 'MODES', 'SEGMENT_KINDS', 'Limits', 'Trajectory', 'trajectory_hash', 'Violation',
            'REL_TOL', 'finite_differences', 'check_limits', 'FilterSettings', 'tcp_poses', 'OutlierReport',
            'reject_outliers', 'trim_idle', 'local_poly_weights', 'smooth_path', 'WaypointSettings',
            'Waypoint', 'find_waypoints', 'collapse_dwells', 'decimate', 'Timed', 'speed_profile',
-           'knot_states', 'time_path', 'time_ptp', 'concatenate', 'PathSettings', 'PlanRequest',
+           'knot_states', 'time_path', 'time_ptp', 'time_joint_line', 'concatenate', 'PathSettings', 'PlanRequest',
            'PlanResult', 'plan']

@@ -133,13 +133,14 @@ class Violation:
     sample: int
     t: float         # [s]
     joint: int       # 0..5, or -1 for the TCP
-    quantity: str    # "position", "velocity", "acceleration", "jerk", "tcp speed"
+    quantity: str    # "position", "velocity", "acceleration", "jerk", "tcp speed",
+                     # "speed at the start", "speed at the end" (a trajectory starts and ends at rest)
     value: float     # SI
     limit: float     # SI
 
     def __str__(self) -> str:
         unit = {"position": "rad", "velocity": "rad/s", "acceleration": "rad/s^2", "jerk": "rad/s^3",
-                "tcp speed": "m/s"}[self.quantity]
+                "tcp speed": "m/s", "speed at the start": "rad/s", "speed at the end": "rad/s"}[self.quantity]
         who = "TCP" if self.joint < 0 else f"joint {self.joint}"
         return (f"sample {self.sample} (t = {self.t:.3f} s): {who} {self.quantity} {self.value:.6g} {unit}, "
                 f"limit {self.limit:.6g} {unit}")
@@ -159,14 +160,21 @@ def finite_differences(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     return d1 / dt, d2 / dt**2, d3 / dt**3
 
 
+REST_SPEED_RAD_S = 1e-6   # the planned joint speed at the first and the last sample: at rest
+
+
 def check_limits(traj: Trajectory, limits: Limits | None = None, max_report: int = 20) -> list[Violation]:
     """Every sample against the position, velocity, acceleration and jerk limits (finite
     differences of the sampled q at the trajectory's period) and the TCP speed limit
-    (differences of the sampled TCP positions). Returns at most ``max_report`` violations,
-    worst first within each quantity; empty when the trajectory is within its limits."""
+    (differences of the sampled TCP positions), and rest at both ends: the arm stands still
+    before the first sample and after the last, so the planned speeds there are zero
+    (within REST_SPEED_RAD_S) and the differences into and out of rest are within the
+    limits too. Returns at most ``max_report`` violations, worst first within each
+    quantity; empty when the trajectory is within its limits."""
     lim = limits or traj.limits
     q = np.asarray(traj.q)
     dt = traj.period_s
+    M = len(q)
     roundoff = 16 * np.finfo(float).eps * max(1.0, float(np.abs(q).max(initial=0.0)))
     out: list[Violation] = []
 
@@ -176,8 +184,21 @@ def check_limits(traj: Trajectory, limits: Limits | None = None, max_report: int
         order = np.argsort(-excess[tuple(bad.T)])[:max_report]
         for k in order:
             i, j = int(bad[k][0]), int(bad[k][1])
-            out.append(Violation(i + offset, float(traj.t[min(i + offset, len(traj.t) - 1)]), j, quantity,
-                                 float(values[i, j]), float(limit[j])))
+            s = min(max(i + offset, 0), M - 1)
+            out.append(Violation(s, float(traj.t[s]), j, quantity, float(values[i, j]), float(limit[j])))
+
+    # rest at both ends: the planned speeds, and the samples continued by three at rest
+    if M:
+        for k, name in ((0, "speed at the start"), (M - 1, "speed at the end")):
+            for j in np.flatnonzero(np.abs(traj.qd[k]) > REST_SPEED_RAD_S):
+                out.append(Violation(k, float(traj.t[k]), int(j), name, float(traj.qd[k][j]), 0.0))
+        if M >= 2:
+            n = min(M, 3)
+            for edge, offset in ((np.concatenate([np.repeat(q[:1], 3, axis=0), q[:n]]), -2),
+                                 (np.concatenate([q[M - n:], np.repeat(q[-1:], 3, axis=0)]), M - n + 1)):
+                _, a, jk = finite_differences(edge, dt)          # (the velocities: below)
+                add(a, lim.qdd_max, roundoff / dt**2, "acceleration", offset)
+                add(jk, lim.qddd_max, roundoff / dt**3, "jerk", offset)
 
     # position: outside [q_min, q_max]
     below = lim.q_min - q
@@ -203,4 +224,9 @@ def check_limits(traj: Trajectory, limits: Limits | None = None, max_report: int
                     break
                 out.append(Violation(int(i) + 1, float(traj.t[i + 1]), -1, "tcp speed", float(speed[i]),
                                      lim.tcp_speed_max))
-    return out[:max_report]
+    seen, unique = set(), []
+    for v in out:           # the differences at the ends are checked twice
+        if (v.sample, v.joint, v.quantity) not in seen:
+            seen.add((v.sample, v.joint, v.quantity))
+            unique.append(v)
+    return unique[:max_report]

@@ -300,6 +300,25 @@ def time_ptp(q0: np.ndarray, q1: np.ndarray, limits: Limits, period_s: float, *,
     return Timed(Q, QD, QDD, np.array([0, len(Q) - 1]), np.array([0.0, tr.duration]))
 
 
+def time_joint_line(q0: np.ndarray, q1: np.ndarray, speed: float, acceleration: float, jerk: float,
+                    period_s: float) -> Timed:
+    """A rest-to-rest move along the straight joint-space line q0 -> q1 (each (6,) [rad]),
+    the path of UR's ``movej``: every joint moves in proportion, the one moving furthest at
+    most ``speed`` [rad/s], ``acceleration`` [rad/s^2] and ``jerk`` [rad/s^3] (time-optimal,
+    ruckig, on the progress along the line)."""
+    q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+    d = q1 - q0
+    D = float(np.abs(d).max())
+    if D == 0.0:
+        zero = np.zeros((1, DOF))
+        return Timed(q0[None].copy(), zero, zero.copy(), np.array([0, 0]), np.array([0.0, 0.0]))
+    big = np.full(DOF, 1e9)
+    lim = Limits(-big, big, np.full(DOF, float(speed)), np.full(DOF, float(acceleration)), np.full(DOF, float(jerk)))
+    s = time_ptp(np.zeros(DOF), np.full(DOF, D), lim, period_s, what="joint line")   # every column the same
+    u = d / D
+    return Timed(q0 + s.q[:, :1] * u, s.qd[:, :1] * u, s.qdd[:, :1] * u, s.knot, s.knot_t)
+
+
 def concatenate(parts: Sequence[Timed], period_s: float) -> Timed:
     """Join timed pieces that each start where the previous one ends, at rest (a piece
     may hold its last knot's state for some samples after it)."""
