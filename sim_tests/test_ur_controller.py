@@ -646,3 +646,19 @@ def test_bench_controller_writes_its_figures(tmp_path, capsys, short_traj):
     assert pauses["time_lost_s"] >= pauses["gaps_over_half_period"] * 0.5 * dt
     out = capsys.readouterr().out
     assert "streamed / planned duration" in out and "clock-only loop, same schedule" in out
+
+
+def test_bench_faults_names_every_protective_stop(tmp_path, capsys):
+    """A protective stop mid-stream is reported as one (the control interface may see the
+    paused script a period before the receive interface sees the safety status; named
+    wrong in 3 of 10 runs before the cause was read again a period later). 3 runs here;
+    ``pbd-robot bench faults`` runs 20."""
+    from pbd_robot.cli import main
+    from pbd_robot.sim.ur_controller import free_loopback_host
+    out = tmp_path / "faults.json"
+    assert main(["bench", "faults", "--runs", "3", "--host", free_loopback_host(), "--output", str(out)]) == 0
+    res = json.loads(out.read_text())["results"]
+    assert res["named_right"] == 3 and res["causes"] == ["protective stop"], res
+    for r in res["runs_detail"]:
+        assert r["injected_at_sample"] <= r["stopped_sample"] <= r["injected_at_sample"] + 50, r
+    assert "protective stops named 'protective stop'" in capsys.readouterr().out

@@ -83,33 +83,57 @@ def _numbers(line):
     return np.array([float(x) for x in re.findall(r"\[([^\]]*)\]", line)[0].split(",")])
 
 
-def test_urscript_waypoints_movej_movel(planned):
-    tr = planned["waypoints"]
-    text = trajectory_urscript(tr, blend_radius_m=0.002)
-    lines = [l.strip() for l in text.splitlines()]
+@pytest.mark.parametrize("mode", ["waypoints", "continuous"])
+def test_urscript_is_what_was_rehearsed(planned, mode):
+    """Every sample a servoj at the period (waypoint trajectories too: a movej between the
+    waypoints would not follow the rehearsed joint moves), the last held for the lookahead
+    time; the approach movej at replay's approach speed."""
+    from pbd_robot.robot.stream import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S
+    tr = planned[mode]
+    lines = [l.strip() for l in trajectory_urscript(tr).splitlines()]
     assert lines[0] == "def pbd_program():" and lines[-2] == "end" and lines[-1] == "pbd_program()"
     moves = [l for l in lines if l.startswith(("movej(", "movel("))]
-    assert len(moves) == len(tr.knots)
-    assert moves[0].startswith("movej(") and all(m.startswith("movel(") for m in moves[1:])  # linear segments
-    for m, k in zip(moves, tr.knots):
-        np.testing.assert_allclose(_numbers(m), tr.q[k], atol=1e-6)
-    assert "r=0.0020" in moves[1] and moves[-1].endswith("r=0.0000)  # waypoint 3")
+    assert len(moves) == 1 and moves[0].startswith("movej(")
+    np.testing.assert_allclose(_numbers(moves[0]), tr.q[0], atol=1e-6)
     v = float(re.search(r"v=([0-9.]+)", moves[0]).group(1))
-    assert v <= tr.limits.qd_max.min() + 1e-4
-    vl = float(re.search(r"v=([0-9.]+)", moves[1]).group(1))
-    assert vl == pytest.approx(tr.limits.tcp_speed_max, abs=1e-4)
-
-
-def test_urscript_continuous_servoj_at_the_period(planned):
-    tr = planned["continuous"]
-    lines = trajectory_urscript(tr).splitlines()
-    servo = [l for l in lines if "servoj(" in l]
-    assert len(servo) == len(tr) - 1
+    a = float(re.search(r"a=([0-9.]+)", moves[0]).group(1))
+    assert v <= APPROACH_SPEED_RAD_S and a <= APPROACH_ACCELERATION_RAD_S2 and v < tr.limits.qd_max.min()
+    servo = [l for l in lines if l.startswith("servoj(")]
+    assert len(servo) == len(tr) - 1 + 1           # the samples after the first, and the held last one
     assert all(f"t={tr.period_s:g}," in l for l in servo)
+    np.testing.assert_allclose(np.array([_numbers(l) for l in servo[:-1]]), tr.q[1:], atol=1e-6)
     np.testing.assert_allclose(_numbers(servo[-1]), tr.q[-1], atol=1e-6)
-    np.testing.assert_allclose(_numbers([l for l in lines if "movej(" in l][0]), tr.q[0], atol=1e-6)
+    assert "while i < 25:" in lines and lines[-3] == "stopj(2.0)"
     with pytest.raises(InputError):
         trajectory_urscript(tr, servo_gain=5)
+
+
+def test_gated_exports_refuse_an_unchecked_trajectory(tmp_path, planned, robot):
+    """URScript and ROS only for the trajectory whose dry run passed (its hash), else refused
+    and nothing written; --unchecked writes it with a warning on top."""
+    from pbd_robot.dryrun import DryRunSettings, dry_run
+    from pbd_robot.errors import DryRunFailed
+    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.robot.stream import slow_down
+    tr = waypoint_trajectory(robot, 0.3, seed=1)
+    ok = dry_run(tr, DryRunSettings(tracking=False), robot)
+    assert ok.passed
+    other = dry_run(slow_down(robot, tr, 0.8), DryRunSettings(tracking=False), robot)
+    failed = dry_run(tr, DryRunSettings(tracking=False, tcp_speed_max_m_s=1e-3), robot)
+    assert not failed.passed
+    for fmt in ("urscript", "ros"):
+        out = tmp_path / f"t.{fmt}"
+        for approval, why in ((None, "no dry run"), (other, "another trajectory"), (failed, "dry run failed")):
+            with pytest.raises(DryRunFailed, match=f"refusing to export .* as {fmt}: .*{why}"):
+                export_trajectory(tr, fmt, out, approval=approval)
+            assert not out.exists()
+        export_trajectory(tr, fmt, out, approval=ok)
+        assert "WARNING" not in out.read_text()
+        export_trajectory(tr, fmt, out, approval=failed, unchecked=True)
+        first = out.read_text().splitlines()[0]
+        assert first.startswith("# WARNING: NOT REHEARSED") and "dry run failed" in first
+    # CSV and JSON move nothing: no dry run needed
+    export_trajectory(tr, "csv", tmp_path / "t.csv")
 
 
 def test_ros_joint_trajectory_yaml(planned):
@@ -140,9 +164,23 @@ def test_cli_plan_and_export(tmp_path, robot, capsys):
     assert "reachability of the waypoints:" in text and "peak joint speed" in text and "waypoints reached" in text
     tr = load_trajectory(out)
     assert tr.mode == "waypoints" and tr.speed == 0.5
-    for fmt, name in (("csv", "t.csv"), ("json", "t2.json"), ("urscript", "t.script"), ("ros", "t.yaml")):
+    for fmt, name in (("csv", "t.csv"), ("json", "t2.json")):
         assert main(["export", str(out), "--format", fmt, "--out", str(tmp_path / name)]) == 0
         assert (tmp_path / name).stat().st_size > 0
+    # URScript and ROS: refused before the dry run, marked with --unchecked, plain after it
+    for fmt, name in (("urscript", "t.script"), ("ros", "t.yaml")):
+        capsys.readouterr()
+        assert main(["export", str(out), "--format", fmt, "--out", str(tmp_path / name)]) == 1
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "refusing to export" in err and "no dry run" in err
+        assert not (tmp_path / name).exists()
+        assert main(["export", str(out), "--format", fmt, "--out", str(tmp_path / name), "--unchecked"]) == 0
+        assert (tmp_path / name).read_text().startswith("# WARNING: NOT REHEARSED")
+        assert "WARNING" in capsys.readouterr().out
+    assert main(["dry-run", str(out)]) == 0
+    for fmt, name in (("urscript", "t.script"), ("ros", "t.yaml")):
+        assert main(["export", str(out), "--format", fmt, "--out", str(tmp_path / name)]) == 0
+        assert "WARNING" not in (tmp_path / name).read_text()
     assert load_trajectory(tmp_path / "t2.json").trajectory_hash == tr.trajectory_hash
     # errors: one line, non-zero exit
     capsys.readouterr()

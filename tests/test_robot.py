@@ -27,7 +27,8 @@ class FakeRTDE:
     trip, a loaded machine); ``initPeriod`` is the clock, ``waitPeriod(t0)`` sleeps until
     t0 + one period. The timestamp is when the state last changed."""
 
-    def __init__(self, model, q0, pstop_at_servo=None, lose_at_servo=None, follow=1.0, delay=0, read_s=0.0):
+    def __init__(self, model, q0, pstop_at_servo=None, lose_at_servo=None, follow=1.0, delay=0, read_s=0.0,
+                 pstop_seen_s=0.0):
         self.model, self.q = model, np.asarray(q0, float).copy()
         self.qd = np.zeros(6)
         self.calls, self.pstop_at, self.lose_at = [], pstop_at_servo, lose_at_servo
@@ -36,6 +37,9 @@ class FakeRTDE:
         self.protective = False
         self.progress = -1
         self.dt, self.read_s = model.period_s, read_s
+        # a protective stop pauses the script at once (control interface), the receive
+        # interface shows the safety status pstop_seen_s later (its own next package)
+        self.pstop_seen_s, self.pstop_t = pstop_seen_s, None
         self.now = 1000.0
         self.stamp = 0.0
         self.servo_times = []
@@ -59,7 +63,7 @@ class FakeRTDE:
         self.sleep(t0.total_seconds() + self.dt - self.clock())
 
     def isConnected(self): return True
-    def isProgramRunning(self): return True
+    def isProgramRunning(self): return self.pstop_t is None
     def getAsyncOperationProgress(self):
         p, self.progress = self.progress, -1
         return p
@@ -77,6 +81,8 @@ class FakeRTDE:
         self._log("servoJ", t, lookahead, gain, list(q))
         if self.pstop_at is not None and self.servos >= self.pstop_at:
             self.protective = True
+            if self.pstop_t is None:
+                self.pstop_t = self.clock()
         self.targets.append(np.asarray(q, float))
         self.servo_times.append(self.clock())
         if not self.protective:
@@ -102,7 +108,7 @@ class FakeRTDE:
         from pbd_robot.geometry import rotvec_from_matrix
         T = self.model.fk_tcp(self.q)
         return list(T[:3, 3]) + list(rotvec_from_matrix(T[:3, :3]))
-    def isProtectiveStopped(self): return self.protective
+    def isProtectiveStopped(self): return self.protective and self.clock() >= self.pstop_t + self.pstop_seen_s
     def isEmergencyStopped(self): return False
 
     def names(self):
@@ -254,6 +260,24 @@ def test_protective_stop_mid_stream(model, traj, approval):
     assert "protective stop" in rep.cause and rep.state == "protective stop"
     n = fake.names()
     assert n.count("servoJ") == 150 and n[n.index("servoJ") + 149 + 1] == "servoStop"  # no target after the fault
+
+
+def test_protective_stop_named_when_the_stopped_script_is_seen_first(model, traj, approval):
+    """The control interface sees the paused script half a period before the receive
+    interface sees the protective stop: read once more a period later, the cause is named
+    from the safety status."""
+    fake = FakeRTDE(model, traj.q[0], pstop_at_servo=150, pstop_seen_s=0.5 * traj.period_s)
+    with _ur(model, fake) as ur:
+        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S)
+    assert not rep.completed and rep.stopped_sample == 149
+    assert rep.cause == "protective stop" and rep.state == "protective stop", rep.cause
+    n = fake.names()
+    assert n.count("servoJ") == 150 and n[n.index("servoJ") + 150] == "servoStop"      # stopped first, then read
+    # a stop the safety status never explains keeps its own name
+    fake = FakeRTDE(model, traj.q[0], pstop_at_servo=150, pstop_seen_s=60.0)
+    with _ur(model, fake) as ur:
+        rep = stream(ur, traj, approval=approval, stall_timeout_s=NO_STALL_S)
+    assert "control script is not running" in rep.cause
 
 
 def test_lost_connection_mid_stream(model, traj, approval):

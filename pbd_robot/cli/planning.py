@@ -38,8 +38,9 @@ def register(commands, groups) -> None:
     p = commands.add_parser("export", help="export a trajectory as CSV, JSON, URScript or ROS 2 YAML")
     p.add_argument("trajectory", type=input_path, help="trajectory file from 'plan'")
     p.add_argument("--format", required=True, choices=("csv", "json", "urscript", "ros"))
-    p.add_argument("--blend-mm", type=float, default=0.0,
-                   help="URScript, waypoint trajectories: blend radius at intermediate waypoints [mm] (default 0: stop)")
+    p.add_argument("--unchecked", action="store_true",
+                   help="urscript/ros: export without a passing dry run of this trajectory (NAME.dryrun.json beside "
+                        "it); the file then starts with a warning")
     p.add_argument("--out", required=True, help="file to write")
     p.set_defaults(run=_export)
 
@@ -92,11 +93,18 @@ def _plan(args) -> int:
 
 
 def _export(args) -> int:
-    from ..export import export_trajectory, load_trajectory
+    from ..dryrun import load_report, report_path
+    from ..export import GATED_FORMATS, approval_problem, export_trajectory, load_trajectory
     traj = load_trajectory(args.trajectory)
-    options = {"blend_radius_m": args.blend_mm * 1e-3} if args.format == "urscript" else {}
-    path = export_trajectory(traj, args.format, args.out, **options)
+    approval = None
+    rp = report_path(args.trajectory)
+    if args.format in GATED_FORMATS and rp.is_file():
+        approval = load_report(rp)
+    path = export_trajectory(traj, args.format, args.out, approval=approval, unchecked=args.unchecked)
     print(f"wrote {path} ({args.format}, {len(traj)} samples, {traj.duration_s:.2f} s)")
+    if args.format in GATED_FORMATS:
+        why = approval_problem(traj, approval)
+        print(f"WARNING: {path} is marked as not rehearsed: {why}" if why else f"its dry run ({rp.name}) passed")
     return 0
 
 

@@ -30,6 +30,15 @@ def register(commands, groups) -> None:
     b.add_argument("--output", help="JSON file (default bench_results/controller.json)")
     b.set_defaults(run=_bench)
 
+    f = groups["bench"].add_parser("faults", help="protective stops injected mid-stream through ur_rtde and the stand-in: "
+                                                  "how often the replay names the cause right")
+    f.add_argument("--runs", type=int, default=20, help="streams, each stopped once (default 20)")
+    f.add_argument("--robot", default="ur5e", help="robot description (default ur5e)")
+    f.add_argument("--host", default="127.0.0.1", help="loopback address for the stand-in (default 127.0.0.1)")
+    f.add_argument("--seed", type=int, default=0, help="where the stops are injected")
+    f.add_argument("--output", help="JSON file (default bench_results/faults.json)")
+    f.set_defaults(run=_bench_faults)
+
 
 def _serve(args) -> int:
     from ..sim.ur_controller import serve
@@ -43,3 +52,8 @@ def _bench(args) -> int:
     from ..bench.controller import run
     return run(duration_s=args.duration_s, robot=args.robot, host=args.host, output=args.output, via=args.via,
                trajectory=args.trajectory)
+
+
+def _bench_faults(args) -> int:
+    from ..bench.faults import run
+    return run(runs=args.runs, robot=args.robot, host=args.host, seed=args.seed, output=args.output)

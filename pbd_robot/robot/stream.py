@@ -277,11 +277,15 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
     t0 = None               # the schedule: period n starts at t0 + n * period (robot clock)
     n = 0                   # periods on the schedule so far
 
+    robot_said = ""         # the cause as the robot named it (named again one period later)
+
     def fault_now() -> str:
+        nonlocal robot_said
         st = robot.state()
         if st is RobotState.OK:
             return (should_stop() or "") if should_stop is not None else ""
-        return robot.fault() or st.value
+        robot_said = robot.fault() or st.value
+        return robot_said
 
     def send(q) -> tuple[float, float]:
         """Period n: wait for its start, send q; (sent time, lateness) [s]."""
@@ -364,6 +368,8 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
             cause = cause or f"stop failed: {e}"
         if cause:
             issued = seen   # stop() is the first thing done once the fault is seen
+        if robot_said and robot_said in cause:
+            cause = cause.replace(robot_said, _named_again(robot, robot_said))
     completed = not cause and last == M - 1
     if completed:
         try:
@@ -465,6 +471,19 @@ class _Progress:
             r, r_d = min(max(r, OVERRIDE_MIN), 1.0), 0.0
         self.r, self.r_d = r, r_d
         self.s += r        # samples per period: the robot streams at the trajectory's period
+
+
+def _named_again(robot, said: str) -> str:
+    """The fault's cause read once more, one period after it was seen (the arm is stopped by
+    then): a controller's connections may each see a state change a period apart (a
+    protective stop pauses the control script, and its stop may be seen before the safety
+    status), so the later reading names it."""
+    try:
+        robot.wait_until(robot.time_s() + robot.period_s)
+        st = robot.state()
+        return (robot.fault() or st.value) if st is not RobotState.OK else said
+    except Exception:
+        return said
 
 
 def _rehearsed_approach(robot, traj: Trajectory, rehearse, speed: float, acceleration: float) -> Approach | None:

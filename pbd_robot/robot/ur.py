@@ -148,18 +148,27 @@ class URRobot(RobotBase):
 
     # -- state
     def state(self) -> RobotState:
+        """The controller's state now. A safety stop (emergency, protective) is read from the
+        receive interface every time, also after a fault was seen: it pauses the control
+        script, and the control interface, a second connection, may see the script stop a
+        period before the receive interface sees why. So a safety stop names the fault even
+        when the stopped script was seen first."""
         if self._closed:
             self._fault = self._fault or "the connection was closed"
             return RobotState.DISCONNECTED
+        try:
+            if self._recv.isEmergencyStopped():
+                self._fault = "emergency stop"
+                return RobotState.EMERGENCY_STOP
+            if self._recv.isProtectiveStopped():
+                if self._fault != "emergency stop":
+                    self._fault = "protective stop"
+                return RobotState.PROTECTIVE_STOP
+        except Exception as e:
+            return self._lose(f"connection lost ({e})")
         if self._lost:
             return RobotState.DISCONNECTED
         try:
-            if self._recv.isEmergencyStopped():
-                self._fault = self._fault or "emergency stop"
-                return RobotState.EMERGENCY_STOP
-            if self._recv.isProtectiveStopped():
-                self._fault = self._fault or "protective stop"
-                return RobotState.PROTECTIVE_STOP
             if not (self._recv.isConnected() and self._ctrl.isConnected()):
                 return self._lose("connection lost")
             if not self._ctrl.isProgramRunning():
