@@ -2,7 +2,9 @@
 
 - JSON, ``format: pbd-robot.trajectory``, ``version: 1``: robot, period, limits, speed
   factor, mode, knots and segment kinds, arrays ``t`` (M,), ``q``, ``qd``, ``qdd`` (M, 6),
-  ``T_base_tcp`` (M, 4, 4), the source demonstration's hash and the trajectory's own hash.
+  ``T_base_tcp`` (M, 4, 4), the source demonstration's hash and the trajectory's own hash,
+  and ``events``: the process events ``{name, t, sample, output, value, lead_s, path_s,
+  taught_xyz_m}`` (:class:`~pbd_robot.trajectory.events.TrajectoryEvent`).
   Floats are written with Python's shortest round-trip repr, so reading gives the same
   trajectory bit for bit; :func:`load_trajectory` checks every shape and the hash.
 - CSV: a header ``t,q0,...,q5`` then one sample a line (seconds, radians).
@@ -12,6 +14,9 @@
   a ``movej`` between the waypoints would run another profile), the last sample held for
   the lookahead time, ``stopj``.
 - ROS 2: a ``trajectory_msgs/JointTrajectory`` as YAML (UR joint names).
+- Process events: URScript output calls inline at their samples; beside a CSV export
+  ``<stem>.events.csv`` (:func:`events_csv`), beside a ROS export ``<stem>.io.json``, the
+  ``ur_msgs/srv/SetIO`` calls with their times (:func:`ros_io_calls`).
 
 Both move an arm without pbd-robot in the loop, so :func:`export_trajectory` writes them
 only for a trajectory with a passing dry run of that very trajectory (its hash), as
@@ -32,6 +37,7 @@ from .errors import DryRunFailed, InputError
 from .files import as_array, as_float, atomic_write_text, check_format, field, load_document, read_text
 from .robot.stream import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S
 from .robot.ur import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
+from .trajectory.events import TrajectoryEvent
 from .trajectory.model import DOF, MODES, Limits, Trajectory
 
 FORMAT = "pbd-robot.trajectory"
@@ -55,6 +61,7 @@ def trajectory_to_dict(traj: Trajectory) -> dict:
         "joint_names": list(UR_JOINT_NAMES),
         "t": traj.t.tolist(), "q": traj.q.tolist(), "qd": traj.qd.tolist(), "qdd": traj.qdd.tolist(),
         "T_base_tcp": traj.T_base_tcp.tolist(),
+        "events": [e.to_dict() for e in traj.events],
     }
 
 
@@ -115,11 +122,15 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
         raise InputError(f"{path}: segments must be a list of names")
     if len(segments) != max(len(knots) - 1, 0):
         raise InputError(f"{path}: {len(knots)} knots need {max(len(knots) - 1, 0)} segments, got {len(segments)}")
+    events_doc = doc.get("events", [])
+    if not isinstance(events_doc, list):
+        raise InputError(f"{path}: events must be a list")
+    events = tuple(TrajectoryEvent.from_dict(e, f"{path}: events[{i}]", m) for i, e in enumerate(events_doc))
     stored = field(doc, "trajectory_hash", path)
     traj = Trajectory(robot=robot, period_s=period, t=t, q=q, qd=qd, qdd=qdd, T_base_tcp=T,
                       limits=_limits_from(doc, path), speed=speed, mode=mode,
                       demo_hash=str(field(doc, "demo_hash", path)), knots=np.asarray(knots, dtype=int),
-                      segments=tuple(segments))
+                      segments=tuple(segments), events=events)
     if stored != traj.trajectory_hash:
         raise InputError(f"{path}: trajectory_hash does not match the content (the file was changed after "
                          f"planning; plan it again)")
@@ -170,6 +181,9 @@ def trajectory_urscript(traj: Trajectory, program: str = "pbd_program",
     """A URScript program for the trajectory (see the module docstring).
 
     servo_lookahead_s, servo_gain : servoj smoothing (UR ranges 0.03-0.2 s and 100-2000).
+
+    Process events: the output call (:func:`urscript_io_call`) comes right before the
+    ``servoj`` of the sample that commands it.
     """
     if not (0.03 <= servo_lookahead_s <= 0.2) or not (100 <= servo_gain <= 2000):
         raise InputError("servoj lookahead must be in [0.03, 0.2] s and gain in [100, 2000]")
@@ -186,7 +200,12 @@ def trajectory_urscript(traj: Trajectory, program: str = "pbd_program",
            f"  movej({_vec(traj.q[0])}, a={APPROACH_ACCELERATION_RAD_S2:g}, v={APPROACH_SPEED_RAD_S:g}, r=0)"
            f"  # to the start, at replay's approach speed",
            f"  # {len(traj)} set points, one per {traj.period_s * 1e3:g} ms control cycle, as rehearsed"]
-    for q in traj.q[1:]:
+    calls = {}
+    for e in traj.events:
+        calls.setdefault(e.sample, []).append(f"  {urscript_io_call(e)}  # {e.name} at sample {e.sample}")
+    out += calls.get(0, [])
+    for k, q in enumerate(traj.q[1:], start=1):
+        out += calls.get(k, [])
         out.append(f"  servoj({_vec(q)}, a=0, v=0, {servo})")
     out.append(f"  # hold the last sample {hold * traj.period_s:g} s: servoj lags its target by the lookahead time")
     out.append(f"  i = 0\n  while i < {hold}:\n    servoj({_vec(traj.q[-1])}, a=0, v=0, {servo})\n    i = i + 1\n  end")
@@ -248,7 +267,10 @@ def export_trajectory(traj: Trajectory, fmt: str, path: str | os.PathLike, *, ap
                        f"# motion is within the limits and clear of the cell. Dry-run trajectory "
                        f"{traj.trajectory_hash[:16]} before running it.\n")
     text = {"csv": trajectory_csv, "urscript": trajectory_urscript, "ros": trajectory_ros_yaml}[fmt](traj, **options)
-    return atomic_write_text(path, warning + text)
+    out = atomic_write_text(path, warning + text)
+    for side, side_text in event_sidecars(traj, fmt, out).items():
+        atomic_write_text(side, side_text)
+    return out
 
 
 def approval_problem(traj: Trajectory, approval) -> str:
@@ -260,3 +282,65 @@ def approval_problem(traj: Trajectory, approval) -> str:
     if not getattr(approval, "passed", False):
         return f"its dry run failed ({getattr(approval, 'first', '')})"
     return ""
+
+
+# -- process events beside the exports -------------------------------------------------------
+
+def urscript_io_call(e) -> str:
+    """The URScript call that sets an event's output (``set_standard_digital_out(0, True)``)."""
+    from .process import Output
+    o = Output.parse(e.output)
+    fn = {"digital_out": "set_standard_digital_out", "tool_digital_out": "set_tool_digital_out",
+          "analog_out": "set_standard_analog_out"}[o.kind]
+    value = ("True" if e.value else "False") if o.digital else f"{float(e.value):.6g}"
+    return f"{fn}({o.index}, {value})"
+
+
+# ur_robot_driver's io_and_status_controller: ur_msgs/srv/SetIO (fun 1 digital out, 3 analog
+# out; pins 0-7 standard digital outputs, 16-17 tool digital outputs, 0-1 analog outputs)
+ROS_SET_IO_SERVICE = "/io_and_status_controller/set_io"
+_ROS_FUN = {"digital_out": 1, "tool_digital_out": 1, "analog_out": 3}
+_ROS_PIN_OFFSET = {"digital_out": 0, "tool_digital_out": 16, "analog_out": 0}
+
+EVENTS_CSV_HEADER = ("event,output,value,sample,command_t_s,t_s,lead_s,path_s_m,x_m,y_m,z_m")
+
+
+def events_csv(traj: Trajectory) -> str:
+    """CSV text, one process event a line: name, output, value (1/0 or a fraction), the sample
+    that commands it and its time [s], when the TCP reaches the place [s], the lead [s], the
+    place along the path [m] and its taught position (base frame) [m]."""
+    rows = [EVENTS_CSV_HEADER]
+    for e in traj.events:
+        value = (1 if e.value else 0) if isinstance(e.value, bool) else repr(float(e.value))
+        rows.append(",".join(str(x) for x in (e.name, e.output, value, e.sample, repr(e.sample * traj.period_s),
+                                               repr(e.t), repr(e.lead_s), repr(e.path_s), *map(repr, e.taught_xyz_m))))
+    return "\n".join(rows) + "\n"
+
+
+def ros_io_calls(traj: Trajectory) -> dict:
+    """The ROS sidecar: every process event as a ``ur_msgs/srv/SetIO`` call with the time
+    from the trajectory's start at which to make it (the commanding sample's time)."""
+    from .process import Output
+    calls = []
+    for e in traj.events:
+        o = Output.parse(e.output)
+        ns = int(round(e.sample * traj.period_s * 1e9))
+        state = (1.0 if e.value else 0.0) if o.digital else float(e.value)
+        calls.append({"time_from_start": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
+                      "t_s": e.sample * traj.period_s, "sample": e.sample, "event": e.name, "output": e.output,
+                      "fun": _ROS_FUN[o.kind], "pin": _ROS_PIN_OFFSET[o.kind] + o.index, "state": state})
+    return {"format": "pbd-robot.ros-io", "version": 1, "trajectory_hash": traj.trajectory_hash,
+            "service": ROS_SET_IO_SERVICE, "type": "ur_msgs/srv/SetIO", "calls": calls}
+
+
+def event_sidecars(traj: Trajectory, fmt: str, path: Path) -> dict[Path, str]:
+    """Files written beside an export when the trajectory has process events: CSV ->
+    ``<stem>.events.csv``, ROS -> ``<stem>.io.json`` (URScript carries its calls inline)."""
+    if not traj.events:
+        return {}
+    path = Path(path)
+    if fmt == "csv":
+        return {path.with_name(path.stem + ".events.csv"): events_csv(traj)}
+    if fmt == "ros":
+        return {path.with_name(path.stem + ".io.json"): json.dumps(ros_io_calls(traj), indent=1) + "\n"}
+    return {}
