@@ -32,6 +32,11 @@ def bead_traj(model):
     return replace(tr, events=events, trajectory_hash="")
 
 
+def _rehearse(model):
+    from pbd_robot.dryrun import DryRunSettings, dry_run
+    return lambda approach: dry_run(approach, DryRunSettings(tracking=False), model)
+
+
 def _approved(traj, model):
     from pbd_robot.dryrun import DryRunSettings, dry_run
     rep = dry_run(traj, DryRunSettings(tracking=False), model)
@@ -57,7 +62,8 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
     from pbd_robot.robot import connect_robot, stream
     from pbd_robot.robot.ur import URSettings
     with connect_robot(f"ur://{ur_standin.host}", model, bead_traj.period_s, settings=URSettings(watchdog_s=0.25)) as r:
-        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), stall_timeout_s=STALL_S)
+        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), stall_timeout_s=STALL_S,
+                     rehearse=_rehearse(model))
     assert rep.completed, rep.summary()
     changes = json.loads(ur_standin.control("outputs"))["changes"]
     errors = []
@@ -91,7 +97,8 @@ def test_protective_stop_mid_bead_turns_the_dispenser_off(ur_standin, model, bea
             assert ur_standin.control("protective_stop") == "ok protective stop"
 
     with connect_robot(f"ur://{ur_standin.host}", model, bead_traj.period_s, settings=URSettings(watchdog_s=0.25)) as r:
-        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), on_period=inject, stall_timeout_s=STALL_S)
+        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), on_period=inject, stall_timeout_s=STALL_S,
+                     rehearse=_rehearse(model))
     assert not rep.completed and "protective stop" in rep.cause, rep.summary()
     out = json.loads(ur_standin.control("outputs"))
     assert out["bits"] & 1 == 0                                   # the dispenser is off
