@@ -21,7 +21,7 @@ STALL_S = 0.25
 def bead_traj(model):
     """A ~2 s trajectory with a bead: digital_out[0] on at 0.5 s and off at 1.5 s (40 / 20 ms
     lead), tool_digital_out[1] pulsed in between (events placed on the planned TCP path)."""
-    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.testing import waypoint_trajectory
     tr = waypoint_trajectory(model, 2.0, seed=3)
     P = tr.T_base_tcp[:, :3, 3]
     spec = [("process_on", 0.5013, "digital_out[0]", True, 0.04), ("blow", 0.9007, "tool_digital_out[1]", True, 0.0),

@@ -6,7 +6,7 @@ the trajectory's acceleration limits."""
 import numpy as np
 import pytest
 
-from pbd_robot.bench.dryrun import waypoint_trajectory
+from pbd_robot.testing import waypoint_trajectory
 from pbd_robot.kinematics import load_robot
 from pbd_robot.robot import stream
 from pbd_robot.robot.sim import SimRobot

@@ -21,7 +21,7 @@ slow-down, resumption after a stop).
    target was sent is recorded. A fault (robot state not OK, a stalled stream, Ctrl-C, an
    exception) makes it call ``stop`` in that same period;
 4. for a backend whose servo lags its target (it has a ``settle`` attribute, a
-   :class:`Settle`; URRobot: servoJ's lookahead), holds the last sample - sends it every
+   :class:`~.base.Settle`; URRobot: servoJ's lookahead), holds the last sample - sends it every
    period, on the same schedule and with the same checks - until the arm has caught up;
 5. always ends with ``stop`` (servo stop), and returns an :class:`ExecutionReport` that
    names the sample, the time and the cause where it stopped.
@@ -127,16 +127,6 @@ def approach_move(model, q_from, traj: Trajectory, speed: float = APPROACH_SPEED
                    demo_hash=f"approach to {traj.trajectory_hash} from {np.round(q_from, 6).tolist()}",
                    knots=np.array([0, n - 1]), segments=("joint",))
     return Approach(q_from, t, largest, int(np.argmax(np.abs(d))), float(speed), float(acceleration))
-
-
-@dataclass(frozen=True)
-class Settle:
-    """How a stream ends on a backend whose servo lags its target: the last sample is held
-    (sent every period) for at least ``min_s`` [s], then until every measured joint is
-    within ``tolerance_rad`` [rad] of it, for at most ``max_s`` [s] in all."""
-    min_s: float
-    max_s: float
-    tolerance_rad: float
 
 
 @dataclass(frozen=True, eq=False)
