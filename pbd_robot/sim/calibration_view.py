@@ -50,7 +50,8 @@ class LiveSyntheticSource:
         pass
 
     def read(self):
-        from ..vision.sources import FramePair, render_pair
+        from ..vision.sources import FramePair
+        from .source import render_pair
         T = self.pose_now()
         k = self._n
         self._n += 1
