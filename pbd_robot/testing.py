@@ -334,9 +334,10 @@ def _gross(T: np.ndarray, rng, offset_m: float, angle_rad: float) -> np.ndarray:
 
 
 def simulate_pairs(cell: SyntheticCell, rng: np.random.Generator, n: int = 15,
-                   outlier: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   outlier: int | None = None, tracker_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Noisy (T_base_flange (n, 4, 4), T_cam_tool (n, 4, 4)) for a robot-held calibration;
-    pair ``outlier`` (if given) is grossly wrong."""
+    pair ``outlier`` (if given) is grossly wrong; the tracker's noise is ``tracker_scale``
+    times TRACKER_NOISE_M / TRACKER_NOISE_RAD (the solver's prior stays at 1x)."""
     X = cell.T_flange_tool
     guess = make_T(np.eye(3), [0.0, 0.0, 0.15])   # what the user knows of the tool mount
 
@@ -347,7 +348,7 @@ def simulate_pairs(cell: SyntheticCell, rng: np.random.Generator, n: int = 15,
                                                  seed=int(rng.integers(1 << 31))))
     B_true = np.array([inv_T(cell.T_base_cam) @ A @ X for A in A_true])
     A = np.array([_noisy(T, rng, ROBOT_NOISE_M, ROBOT_NOISE_RAD) for T in A_true])
-    B = np.array([_noisy(T, rng, TRACKER_NOISE_M, TRACKER_NOISE_RAD) for T in B_true])
+    B = np.array([_noisy(T, rng, tracker_scale * TRACKER_NOISE_M, tracker_scale * TRACKER_NOISE_RAD) for T in B_true])
     if outlier is not None:
         B[outlier] = _gross(B[outlier], rng, OUTLIER_M, OUTLIER_RAD)
     return A, B

@@ -331,6 +331,9 @@ def test_bench_smoke(tmp_path):
     assert set(results["methods"]) >= {"pbd-robot", "cv2.calibrateHandEye TSAI", "cv2.calibrateRobotWorldHandEye LI"}
     ours = results["methods"]["pbd-robot"]["clean"]
     assert ours["median_mm"] < 2.5 and results["pbd_robot"]["outlier_detected_rate"] == 1.0
+    # the tracker's noise half and double the solver's prior: reported, and still found
+    mm = results["prior_mismatch"]
+    assert set(mm) == {"0.5", "2"} and mm["0.5"]["clean"]["median_mm"] < 2.5 and mm["2"]["clean"]["median_mm"] < 5.0
 
 
 def test_cli_rejects_bad_noise(tmp_path, capsys):

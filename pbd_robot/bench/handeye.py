@@ -10,6 +10,9 @@ filtered by a UR5e-like reach shell and by the camera's field of view.
 Noise (Gaussian, standard deviation per axis, applied in the moving frame):
 tracker 0.3 mm / 0.2 deg on T_cam_tool, robot 0.1 mm / 0.01 deg on T_base_flange.
 Outlier trials: one pair of the 15 has its T_cam_tool off by 10 mm and 2 deg.
+Prior mismatch: the same, with the tracker's noise half and double what the solver
+expects (its ExpectedNoise prior stays at 0.3 mm / 0.2 deg): errors, outliers dropped alone,
+false drops on clean data.
 Touch points: 8 points in a 0.5 x 0.5 x 0.25 m box, p_cam 0.3 mm and p_base 0.2 mm per
 axis; outlier trials have one point off by 10 mm.
 """
@@ -28,6 +31,8 @@ from ..handeye import calibrate_robot_held, calibrate_touch_points
 from ..testing import (OUTLIER_M, OUTLIER_RAD, ROBOT_NOISE_M, ROBOT_NOISE_RAD, TOUCH_BASE_NOISE_M, TOUCH_CAM_NOISE_M,
                        TRACKER_NOISE_M, TRACKER_NOISE_RAD, make_cell, simulate_pairs, simulate_touch)
 from . import format_table, write_results
+
+PRIOR_MISMATCH = (0.5, 2.0)   # tracker noise / the solver's prior
 
 HAND_EYE_METHODS = (("TSAI", cv2.CALIB_HAND_EYE_TSAI), ("PARK", cv2.CALIB_HAND_EYE_PARK),
                     ("HORAUD", cv2.CALIB_HAND_EYE_HORAUD), ("ANDREFF", cv2.CALIB_HAND_EYE_ANDREFF),
@@ -112,6 +117,22 @@ def run(trials: int = 50, seed: int = 0, n_pairs: int = 15, n_points: int = 8) -
         touch_dirty.append(_errors(res.T_base_cam, cell.T_base_cam))
         touch_detected += [r.index for r in res.dropped] == [j_out]
 
+    mismatch = {}
+    for scale in PRIOR_MISMATCH:
+        errs, bad, found, best_cv_errs = [], 0, 0, []
+        for _ in range(trials):
+            cell = make_cell(rng)
+            k_out = int(rng.integers(n_pairs))
+            A, B = simulate_pairs(cell, rng, n_pairs, tracker_scale=scale)
+            res = calibrate_robot_held(A, B)
+            errs.append(_errors(res.T_base_cam, cell.T_base_cam))
+            bad += bool(res.dropped)
+            best_cv_errs.append(_errors(opencv_robot_world(A, B, cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH), cell.T_base_cam))
+            A2, B2 = simulate_pairs(cell, rng, n_pairs, outlier=k_out, tracker_scale=scale)
+            found += [r.index for r in calibrate_robot_held(A2, B2).dropped] == [k_out]
+        mismatch[f"{scale:g}"] = {"clean": _summary(errs), "false_drop_rate_clean": bad / trials,
+                                  "outlier_detected_rate": found / trials,
+                                  "cv2_shah_clean": _summary(best_cv_errs)}
     yard = times["cv2.calibrateHandEye TSAI"]
     methods = {name: {"clean": _summary(clean[name]), "one_outlier": _summary(dirty[name]),
                       "time_ratio_vs_tsai": times[name] / yard} for name in solvers}
@@ -134,6 +155,7 @@ def run(trials: int = 50, seed: int = 0, n_pairs: int = 15, n_points: int = 8) -
                                                               if n != "pbd-robot")),
             "best_opencv_by_position": best_cv,
         },
+        "prior_mismatch": mismatch,
         "touch_points": {"clean": _summary(touch_clean), "one_outlier": _summary(touch_dirty),
                          "outlier_detected_rate": touch_detected / trials, "false_drop_rate_clean": touch_false / trials},
     }
@@ -161,6 +183,15 @@ def report(results: dict) -> str:
                f"{p['false_drop_rate_clean'] * 100:.0f}%")
     out.append(f"targets (<= 1 mm, <= 0.1 deg, no worse than the best OpenCV method): "
                f"{'met' if p['targets_met'] else 'NOT met'}")
+    out.append("")
+    out.append(format_table(
+        "pbd-robot with tracker noise unlike its prior (prior: 1x = "
+        f"{s['tracker_noise_mm_deg_per_axis'][0]} mm / {s['tracker_noise_mm_deg_per_axis'][1]} deg)",
+        ["tracker noise", "median mm", "p90 mm", "median deg", "outlier dropped alone", "false drops",
+         "cv2 SHAH median mm"],
+        [[f"{k}x", f"{m['clean']['median_mm']:.3f}", f"{m['clean']['p90_mm']:.3f}", f"{m['clean']['median_deg']:.4f}",
+          f"{m['outlier_detected_rate'] * 100:.0f}%", f"{m['false_drop_rate_clean'] * 100:.0f}%",
+          f"{m['cv2_shah_clean']['median_mm']:.3f}"] for k, m in results["prior_mismatch"].items()]))
     t = results["touch_points"]
     out.append("")
     out.append(format_table(

@@ -16,15 +16,40 @@ from ..errors import InputError
 from ..vision.sources import SIDES, FramePair, SourceFault
 
 
+PARENT_WATCH_S = 0.5      # a worker looks this often whether its parent is still there [s]
+
+
 def process_pool(workers: int):
     """A ``concurrent.futures`` pool of ``workers`` rendering processes (fork where the
-    platform has it: the workers inherit the loaded modules); None for 0 workers."""
+    platform has it: the workers inherit the loaded modules); None for 0 workers. The
+    workers end with their parent, however it ends (kill -9 included): each watches it
+    (:func:`_watch_parent`)."""
     if workers <= 0:
         return None
     import concurrent.futures
     import multiprocessing
+    import os
     ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx)
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_watch_parent,
+                                                  initargs=(os.getpid(),))
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Worker initializer: a daemon thread that ends this process within PARENT_WATCH_S of
+    its parent's end (it is then re-parented: getppid changes). A thread rather than
+    prctl(PR_SET_PDEATHSIG), which fires when the parent *thread* that started the worker
+    ends, not the parent process."""
+    import os
+    import threading
+    import time
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_WATCH_S)
+        os._exit(1)
+    if os.getppid() != parent_pid:       # the parent was already gone
+        os._exit(1)
+    threading.Thread(target=watch, name="watch-parent", daemon=True).start()
 
 
 def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int):
