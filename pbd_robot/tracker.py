@@ -12,6 +12,7 @@ places and sizes (no Hough); the whole images are searched only if that fails.""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -70,6 +71,7 @@ class TrackDetails:
     observations: list[tuple[int, int]]          # (camera, marker index) used in the refinement
     local: bool                                   # found by the local search from the previous pose
     triangulated: dict[int, np.ndarray] = field(default_factory=dict)   # marker index -> p_cam (3,) [m]
+    measured: dict[tuple[int, int], Circle] = field(default_factory=dict)  # (camera, marker index) -> the outline the pose used
 
 
 class Tracker:
@@ -93,6 +95,17 @@ class Tracker:
         self.last_details: TrackDetails | None = None
 
     # ------------------------------------------------------------------ public
+    def with_right_camera(self, T_cam2_cam: np.ndarray) -> "Tracker":
+        """This tracker for one frame pair whose right camera sees the tool from
+        ``T_cam2_cam`` (4, 4) instead of the calibration's pose: the tool's motion between
+        the two exposures folded into the right camera (see :mod:`pbd_robot.vision.timing`).
+        Shares the ray lookups; ``last_details`` is the copy's own."""
+        other = copy.copy(self)
+        T_cam2_cam = np.asarray(T_cam2_cam, dtype=np.float64)
+        other.rig = replace(self.rig, R=T_cam2_cam[:3, :3].copy(), T=T_cam2_cam[:3, 3].copy())
+        other._T_cams_cam = [np.eye(4), other.rig.T_cam2_cam]
+        return other
+
     def track(self, left: np.ndarray, right: np.ndarray, previous: ToolPose | None = None) -> ToolPose:
         """Pose of the tool in a frame pair (grey uint8 images of the calibrated size)."""
         self._check_images(left, right)
@@ -253,7 +266,8 @@ class Tracker:
             return ToolPose(None, reason="too few markers left after refinement")
         residual, P_tri = self._fit_residual(T, obs, stereo)
         reproj = float(np.sqrt(np.mean(err ** 2)))
-        self.last_details = TrackDetails(circles, matches, keys, local, dict(zip(stereo, P_tri)))
+        self.last_details = TrackDetails(circles, matches, keys, local, dict(zip(stereo, P_tri)),
+                                         {key: obs[key] for key in keys})
         max_residual = cfg.max_residual_m if len(stereo) > 3 else 0.6 * cfg.max_residual_m   # 3 points: stricter
         if residual > max_residual:
             return ToolPose(None, reason=f"marker fit residual {residual*1e3:.2f} mm exceeds {max_residual*1e3:.2f} mm")

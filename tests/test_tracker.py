@@ -97,7 +97,8 @@ def test_track_cli_end_to_end_and_bad_input(tmp_path, capsys):
     args = ["track", "--calib", str(calib), "--left", str(tmp_path / "L/*.png"), "--right", str(tmp_path / "R/*.png"), "--out", str(out)]
     assert main(args) == 0
     lines = out.read_text().splitlines()
-    assert lines[0] == "frame,x,y,z,qx,qy,qz,qw,markers,residual_m,reproj_px" and len(lines) == 3
+    assert lines[0] == "frame,t,x,y,z,qx,qy,qz,qw,markers,residual_m,reproj_px" and len(lines) == 3
+    assert [float(line.split(",")[1]) for line in lines[1:]] == pytest.approx([0.0, 1 / 30])
     capsys.readouterr()
     # a corrupt image, a missing pattern, a calibration for another size
     (tmp_path / "R" / "001.png").write_bytes(b"\x89PNG garbage")
@@ -105,7 +106,7 @@ def test_track_cli_end_to_end_and_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "001.png" in err[0] and "cannot decode image" in err[0]
     assert main(["track", "--calib", str(calib), "--left", str(tmp_path / "none*.png"), "--right", "x", "--out", str(out)]) == 1
-    assert "no files match" in capsys.readouterr().err
+    assert "no left images match" in capsys.readouterr().err
     small = cv2.resize(cv2.imread(str(tmp_path / "L" / "000.png"), 0), (640, 360))
     cv2.imwrite(str(tmp_path / "L" / "000.png"), small)
     cv2.imwrite(str(tmp_path / "R" / "000.png"), small)

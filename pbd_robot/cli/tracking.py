@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import glob
 import io
 import json
 
@@ -15,9 +14,8 @@ from ..geometry import xyzw_from_matrix
 from ..resources import default_file
 from ..tool import load_tool
 from ..vision.camera import load_stereo
-from ..vision.images import read_grey
 
-TRACK_COLUMNS = ["frame", "x", "y", "z", "qx", "qy", "qz", "qw", "markers", "residual_m", "reproj_px"]
+TRACK_COLUMNS = ["frame", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "markers", "residual_m", "reproj_px"]
 
 
 def register(commands, groups) -> None:
@@ -26,13 +24,35 @@ def register(commands, groups) -> None:
     p.add_argument("--json", action="store_true", help="print the tool as JSON")
     p.set_defaults(run=_tool_show)
 
-    p = commands.add_parser("track", help="tool poses from stereo image pairs -> CSV")
+    p = commands.add_parser("track", help="tool poses from stereo image pairs -> CSV",
+                            description="Track the tool in two image folders. Frames are timed by their file names "
+                                        "when those are integer nanoseconds, else by a times.csv beside the images "
+                                        "(file,t_s), else by their order at --fps; each left frame is paired with "
+                                        "the right frame nearest in time, and the pose is given at the left frame's "
+                                        "time with the right camera's view brought to it.")
     p.add_argument("--calib", help="stereo calibration (default: calib/stereo.yaml)")
     p.add_argument("--tool", help="tool file (default: calib/tool.yaml)")
     p.add_argument("--left", required=True, help="left images: a glob pattern, e.g. 'L/*.png'")
     p.add_argument("--right", required=True, help="right images: a glob pattern, e.g. 'R/*.png'")
-    p.add_argument("--out", required=True, help="CSV of poses (tool tip frame in the left camera frame, metres)")
+    p.add_argument("--out", required=True, help="CSV of poses (tool tip frame in the left camera frame, metres; "
+                                                "t: the left frame's time [s])")
+    _timing_arguments(p)
     p.set_defaults(run=_track)
+
+    p = groups["calibrate"].add_parser(
+        "time-offset", help="estimate the right camera's clock offset from a recording of the moving tool",
+        description="Track a recording of the tool moving (0.1-0.3 m/s, in all directions, a few seconds), find "
+                    "the offset between the cameras' clocks that fits the stereo views best and store it as "
+                    "time_offset_s in the stereo calibration (the OpenCV nodes stay as they are).")
+    p.add_argument("--left", required=True, help="left images: a glob pattern")
+    p.add_argument("--right", required=True, help="right images: a glob pattern")
+    p.add_argument("--calib", help="stereo calibration to read (default: calib/stereo.yaml)")
+    p.add_argument("--tool", help="tool file (default: calib/tool.yaml)")
+    p.add_argument("--out", help="stereo calibration to write (default: the one read)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate when the images carry no times [1/s]")
+    p.add_argument("--line-delay-us", type=float,
+                   help="rolling shutter: each row exposed this much after the one above [us]; stored as line_delay_s")
+    p.set_defaults(run=_calibrate_time_offset)
 
     p = groups["bench"].add_parser("tracking", help="tracker accuracy, robustness and speed on the synthetic rig")
     p.add_argument("--quick", action="store_true", help="fewer frames (a few minutes)")
@@ -63,43 +83,88 @@ def _tool_show(args) -> int:
     return 0
 
 
-def _files(pattern: str, side: str) -> list[str]:
-    files = sorted(glob.glob(pattern))
-    if not files:
-        raise InputError(f"--{side} {pattern!r}: no files match")
-    return files
+def _timing_arguments(p) -> None:
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate when the images carry no times [1/s] (default 30)")
+    p.add_argument("--time-offset-ms", type=float,
+                   help="the right camera's clock minus the left one's [ms] (default: stereo.yaml's time_offset_s, "
+                        "else estimated from the moving tool)")
+    p.add_argument("--line-delay-us", type=float,
+                   help="rolling shutter line delay [us] (default: stereo.yaml's line_delay_s, else 0)")
+
+
+def _timing(args, rig):
+    """(CameraTiming, whether to estimate the offset) from the flags and the calibration."""
+    from dataclasses import replace
+    from ..vision.timing import CameraTiming
+    timing = CameraTiming.from_rig(rig)
+    if args.line_delay_us is not None:
+        timing = replace(timing, line_delay_s=args.line_delay_us * 1e-6)
+    if args.time_offset_ms is not None:
+        return replace(timing, time_offset_s=args.time_offset_ms * 1e-3), False
+    return timing, "time_offset_s" not in rig.extra
+
+
+def _run_tracking(args, rig, tool, timing, estimate: bool):
+    from ..tracker import Tracker
+    from ..vision.sources import ImageFolderSource
+    from ..vision.timing import track_recording
+    source = ImageFolderSource(args.left, args.right, fps=args.fps, time_offset_s=timing.time_offset_s)
+    unpaired = len(source.files[0]) - len(source)
+    print(f"{source.timing}; {len(source)} pairs by time"
+          + (f" ({unpaired} left frames without a right one within {source.pair_tolerance_s * 1e3:.1f} ms)"
+             if unpaired else ""))
+    return source, track_recording(source, Tracker(rig, tool), timing, estimate_offset=estimate)
+
+
+def _offset_line(result, timing, estimate: bool) -> str:
+    if result.offset is not None:
+        return "clock offset: estimated " + result.offset.line()
+    if estimate:
+        note = result.offset_note.removeprefix("clock offset: ")
+        return f"clock offset: not estimated ({note}); using {timing.time_offset_s * 1e3:+.2f} ms"
+    return f"clock offset: {timing.time_offset_s * 1e3:+.2f} ms (given)"
 
 
 def _track(args) -> int:
-    from ..tracker import Tracker   # the tracker pulls in the vision stack; only track needs it
-
     rig = load_stereo(args.calib or default_file("calib", "stereo.yaml"))
     tool = load_tool(args.tool)
-    lefts, rights = _files(args.left, "left"), _files(args.right, "right")
-    if len(lefts) != len(rights):
-        raise InputError(f"--left matches {len(lefts)} files but --right {len(rights)}; pairs need equal counts")
-    tracker = Tracker(rig, tool)
+    timing, estimate = _timing(args, rig)
+    source, result = _run_tracking(args, rig, tool, timing, estimate)
+    print(_offset_line(result, timing, estimate))
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(TRACK_COLUMNS)
-    previous = None
     found = 0
-    for i, (lp, rp) in enumerate(zip(lefts, rights)):
-        left, right = read_grey(lp), read_grey(rp)
-        if left.shape != right.shape:
-            raise InputError(f"pair {i}: {lp} is {left.shape[1]}x{left.shape[0]} but {rp} is {right.shape[1]}x{right.shape[0]}")
-        if left.shape != (rig.left.height, rig.left.width):
-            raise InputError(f"{lp}: image is {left.shape[1]}x{left.shape[0]} but the calibration is for "
-                             f"{rig.left.width}x{rig.left.height}")
-        pose = tracker.track(left, right, previous)
-        previous = pose if pose.valid else None
+    for record, pose in zip(result.records, result.poses):
+        t = f"{record.t_s:.9f}"
         if pose.valid:
             found += 1
             p, q = pose.T_cam_tool[:3, 3], xyzw_from_matrix(pose.T_cam_tool[:3, :3])
-            writer.writerow([i, *(f"{v:.7f}" for v in p), *(f"{v:.8f}" for v in q), len(pose.markers),
+            writer.writerow([record.index, t, *(f"{v:.7f}" for v in p), *(f"{v:.8f}" for v in q), len(pose.markers),
                              f"{pose.residual_m:.3e}", f"{pose.reproj_px:.4f}"])
         else:
-            writer.writerow([i, "", "", "", "", "", "", "", 0, "", ""])
+            writer.writerow([record.index, t, "", "", "", "", "", "", "", 0, "", ""])
     atomic_write_text(args.out, buf.getvalue())
-    print(f"{found} of {len(lefts)} pairs with a pose; written {args.out}")
+    print(f"{found} of {len(result.records)} pairs with a pose; written {args.out}")
+    return 0
+
+
+def _calibrate_time_offset(args) -> int:
+    from dataclasses import replace
+    from ..vision.camera import save_stereo
+    from ..vision.timing import CameraTiming
+    path = args.calib or default_file("calib", "stereo.yaml")
+    rig = load_stereo(path)
+    tool = load_tool(args.tool)
+    timing = replace(CameraTiming.from_rig(rig), time_offset_s=0.0)
+    if args.line_delay_us is not None:
+        timing = replace(timing, line_delay_s=args.line_delay_us * 1e-6)
+    _, result = _run_tracking(args, rig, tool, timing, True)
+    if result.offset is None:
+        raise InputError(f"time offset: {result.offset_note}")
+    out = args.out or path
+    extra = {**rig.extra, "time_offset_s": float(result.offset.offset_s), "line_delay_s": float(timing.line_delay_s)}
+    save_stereo(replace(rig, extra=extra), out)
+    print(result.offset.line())
+    print(f"written {out} (time_offset_s {result.offset.offset_s:.6f}, line_delay_s {timing.line_delay_s:.3e})")
     return 0

@@ -124,11 +124,13 @@ class StereoRig:
 
 # ---------------------------------------------------------------------------- files
 _NODES = ("image_width", "image_height", "K1", "D1", "K2", "D2", "R", "T")
+#: optional nodes: the right camera's clock offset and the rolling shutter's line delay [s]
+_TIMING_NODES = ("time_offset_s", "line_delay_s")
 
 
 def save_stereo(rig: StereoRig, path: str | os.PathLike, comment: str | None = None) -> Path:
     """Write ``rig`` as OpenCV FileStorage YAML (nodes image_width, image_height, K1, D1,
-    K2, D2, R, T [m], rms_px), atomically."""
+    K2, D2, R, T [m], rms_px, and ``rig.extra``: e.g. time_offset_s, line_delay_s [s]), atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix or '.yaml'}")
@@ -208,6 +210,13 @@ def load_stereo(path: str | os.PathLike) -> StereoRig:
         T = matrix("T", sizes=(3,))
         rms_node = fs.getNode("rms_px")
         rms = float(rms_node.real()) if not rms_node.empty() else float("nan")
+        extra = {}
+        for name in _TIMING_NODES:          # optional: the temporal calibration (vision.timing)
+            n = fs.getNode(name)
+            if not n.empty():
+                if not n.isReal() and not n.isInt():
+                    raise InputError(f"{path}: {name} must be a number of seconds")
+                extra[name] = float(n.real())
     finally:
         fs.release()
     for name, K in (("K1", K1), ("K2", K2)):
@@ -218,7 +227,14 @@ def load_stereo(path: str | os.PathLike) -> StereoRig:
     baseline = float(np.linalg.norm(T))
     if not 1e-3 < baseline < 10.0:
         raise InputError(f"{path}: baseline |T| = {baseline:.4g} m is implausible; T must be in metres (expected 0.001..10)")
-    return StereoRig(Camera(K1, D1, width, height), Camera(K2, D2, width, height), R, T, rms)
+    rig = StereoRig(Camera(K1, D1, width, height), Camera(K2, D2, width, height), R, T, rms, extra)
+    if extra:
+        from .timing import CameraTiming
+        try:
+            CameraTiming.from_rig(rig)
+        except InputError as e:
+            raise InputError(f"{path}: {e}") from None
+    return rig
 
 
 class RayLookup:

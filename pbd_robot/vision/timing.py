@@ -1,0 +1,517 @@
+"""Time in the stereo pipeline: two free-running cameras, a rolling shutter, a clock offset.
+
+The temporal model. Every frame carries its own time (:class:`~pbd_robot.vision.sources.FramePair`:
+``t_s`` the left frame's, ``t_right_s`` the right frame's, each on its own camera's clock;
+a frame's time is when its first row was exposed, mid-exposure). The right camera's
+clock runs ``time_offset_s`` ahead of the left one's (its stamp minus the left's for
+frames exposed at the same instant: USB cameras stamp with different latencies). With a
+rolling shutter, row ``v`` of a frame is exposed ``line_delay_s * v`` after its first row.
+So an outline whose centre lies in row ``v`` of camera ``c``'s frame stamped ``t_c`` was
+seen at, on the left camera's clock,
+
+    t_obs = t_c - [c is the right camera] * time_offset_s + line_delay_s * v      [s]
+
+The pose is estimated at the left frame's time ``t_L``. The tool's motion near ``t_L``
+(:class:`Motion`: a quadratic in position and in rotation fitted to the neighbouring
+poses) relates what each camera saw at its own time to the pose at ``t_L``:
+``T_cam_tool(t_L + dt) = T_cam_tool(t_L) @ B(dt)``. Each marker's model point is moved by
+``B(t_obs - t_L)`` before its outline's centre ray is compared with it, so the six pose
+parameters are refined on outlines seen at different times (:func:`refine_timed`).
+
+:class:`TimedTracker` runs the tracker on each pair with the right camera's pose
+corrected for the predicted motion between the two exposures (so that matching and
+identification see a consistent stereo pair), then refines the pose at ``t_L`` from the
+time-stamped outlines, with the motion of the poses so far (live, causal).
+:func:`refine_records` does it again offline with the motion fitted to the poses on both
+sides, and :func:`estimate_time_offset` finds the clock offset that fits the moving
+tool's outlines best (a still tool carries no information about it: it refuses).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..errors import InputError
+from ..geometry import inv_T, make_T
+from ..pose import refine_pose
+
+LEFT, RIGHT = 0, 1
+
+
+@dataclass(frozen=True)
+class CameraTiming:
+    """The temporal calibration of a stereo rig (``stereo.yaml``: ``time_offset_s``,
+    ``line_delay_s``).
+
+    time_offset_s : the right camera's stamp minus the left camera's for frames exposed at
+        the same instant [s]
+    line_delay_s : rolling shutter: row v is exposed v * line_delay_s after row 0 [s]
+        (0 = global shutter)
+    """
+
+    time_offset_s: float = 0.0
+    line_delay_s: float = 0.0
+
+    def __post_init__(self):
+        if not np.isfinite(self.time_offset_s) or abs(self.time_offset_s) > 1.0:
+            raise InputError(f"time offset must be a finite number of seconds within +-1 s, got {self.time_offset_s}")
+        if not (np.isfinite(self.line_delay_s) and 0.0 <= self.line_delay_s < 1e-3):
+            raise InputError(f"line delay must be in [0, 1 ms) per row, got {self.line_delay_s} s")
+
+    @staticmethod
+    def from_rig(rig) -> "CameraTiming":
+        """The timing stored with a stereo calibration (``rig.extra``; absent: zero)."""
+        extra = getattr(rig, "extra", {}) or {}
+        return CameraTiming(float(extra.get("time_offset_s", 0.0)), float(extra.get("line_delay_s", 0.0)))
+
+    def observed_at(self, camera: int, frame_t_s: float, row_px: float) -> float:
+        """When an outline centred in row ``row_px`` of camera ``camera``'s frame stamped
+        ``frame_t_s`` was seen, on the left camera's clock [s]."""
+        return frame_t_s - (self.time_offset_s if camera == RIGHT else 0.0) + self.line_delay_s * row_px
+
+
+# ----------------------------------------------------------------------------- motion
+
+@dataclass(frozen=True)
+class Motion:
+    """The tool's motion near ``t_s``: ``T(t_s + tau) = [R_ref exp(r(tau)), p(tau)]`` with
+    p, r polynomials in tau [s] (coefficients lowest order first; p [m] in the left camera
+    frame, r the rotation vector in the tool frame relative to ``R_ref``)."""
+
+    t_s: float
+    R_ref: np.ndarray
+    p_coef: np.ndarray           # (3, d + 1)
+    r_coef: np.ndarray           # (3, d + 1)
+
+    def T_at(self, dt) -> np.ndarray:
+        """(n, 4, 4) T_cam_tool at t_s + dt (n,) [s]."""
+        dt = np.atleast_1d(np.asarray(dt, dtype=np.float64))
+        powers = dt[:, None] ** np.arange(self.p_coef.shape[1])[None]
+        p = powers @ self.p_coef.T
+        r = powers @ self.r_coef.T
+        out = np.repeat(np.eye(4)[None], len(dt), axis=0)
+        out[:, :3, :3] = self.R_ref @ Rotation.from_rotvec(r).as_matrix()
+        out[:, :3, 3] = p
+        return out
+
+    def relative(self, dt) -> np.ndarray:
+        """(n, 4, 4) B(dt) = T(t_s)^-1 T(t_s + dt): the motion from t_s, in the tool frame."""
+        T0 = self.T_at([0.0])[0]
+        return inv_T(T0)[None] @ self.T_at(dt)
+
+    @property
+    def speed_m_s(self) -> float:
+        """Speed of the tool tip at t_s [m/s]."""
+        return float(np.linalg.norm(self.p_coef[:, 1])) if self.p_coef.shape[1] > 1 else 0.0
+
+
+def fit_motion(times_s: np.ndarray, T_cam_tool: np.ndarray, t_s: float, half_window_s: float,
+               causal: bool = False) -> Motion | None:
+    """The motion near ``t_s`` from poses ``T_cam_tool`` (N, 4, 4) at ``times_s`` (N,) [s]:
+    every pose within ``half_window_s`` of t_s (``causal``: only those up to t_s, over
+    twice the window), a quadratic when there are four or more of them, a line for two or
+    three, a still pose for one; None for none."""
+    times_s = np.asarray(times_s, dtype=np.float64)
+    if causal:
+        sel = (times_s <= t_s + 1e-9) & (times_s >= t_s - 2.0 * half_window_s)
+    else:
+        sel = np.abs(times_s - t_s) <= half_window_s + 1e-9
+    idx = np.nonzero(sel)[0]
+    if len(idx) == 0:
+        return None
+    tau = times_s[idx] - t_s
+    T = np.asarray(T_cam_tool)[idx]
+    ref = int(np.argmin(np.abs(tau)))
+    R_ref = T[ref, :3, :3]
+    r = Rotation.from_matrix(np.einsum("ji,njk->nik", R_ref, T[:, :3, :3])).as_rotvec()
+    degree = 2 if len(idx) >= 4 else (1 if len(idx) >= 2 else 0)
+    if degree > 0 and np.ptp(tau) < 1e-6:
+        degree = 0
+    A = tau[:, None] ** np.arange(degree + 1)[None]
+    p_coef = np.linalg.lstsq(A, T[:, :3, 3], rcond=None)[0].T
+    r_coef = np.linalg.lstsq(A, r, rcond=None)[0].T
+    return Motion(float(t_s), R_ref.copy(), p_coef, r_coef)
+
+
+# ------------------------------------------------------------------------ observations
+
+@dataclass(frozen=True)
+class Observation:
+    """One identified outline with its time.
+
+    camera : 0 left, 1 right; marker : marker index in the tool
+    axis : (3,) unit ray through the sphere's centre, in that camera's frame
+    sigma_px : its uncertainty [px]; frame_t_s : the frame's stamp on that camera's clock [s]
+    row_px : the row of the outline's centre [px] (rolling shutter)
+    """
+
+    camera: int
+    marker: int
+    axis: np.ndarray
+    sigma_px: float
+    frame_t_s: float
+    row_px: float
+
+
+@dataclass(frozen=True)
+class TimedRecord:
+    """What :class:`TimedTracker` kept of one pair: the pose time (the left frame's) [s],
+    the pose found (also when it was not given: the first pair after acquisition) and
+    the outlines it rests on (empty when no pose was found)."""
+
+    index: int
+    t_s: float
+    pose: object                 # ToolPose
+    observations: tuple[Observation, ...]
+
+
+def observations_from(details, t_left_s: float, t_right_s: float) -> tuple[Observation, ...]:
+    """The time-stamped outlines the tracker's last pose used (``TrackDetails.measured``)."""
+    if details is None:
+        return ()
+    return tuple(Observation(c, k, np.asarray(circ.axis, float), float(circ.sigma_px),
+                             t_left_s if c == LEFT else t_right_s, float(circ.uv[1]))
+                 for (c, k), circ in sorted(details.measured.items()))
+
+
+def refine_timed(T_cam_tool: np.ndarray, observations, timing: CameraTiming, t_pose_s: float,
+                 motion: Motion | None, tool_P: np.ndarray, T_cams_cam, f_px) -> tuple[np.ndarray, np.ndarray]:
+    """T_cam_tool (4, 4) at ``t_pose_s`` refined on outlines seen at their own times (see
+    the module docstring); ``motion``: None = the tool still. Returns (T_cam_tool,
+    reprojection residuals (2 n,) [px])."""
+    obs = list(observations)
+    dts = np.array([timing.observed_at(o.camera, o.frame_t_s, o.row_px) - t_pose_s for o in obs])
+    B = motion.relative(dts) if motion is not None else np.repeat(np.eye(4)[None], len(obs), axis=0)
+    k = np.array([o.marker for o in obs])
+    P_moved = np.einsum("nij,nj->ni", B[:, :3, :3], tool_P[k]) + B[:, :3, 3]
+    per_obs = [(i, i, o.axis, o.sigma_px) for i, o in enumerate(obs)]
+    return refine_pose(T_cam_tool, per_obs, P_moved, [T_cams_cam[o.camera] for o in obs],
+                       [f_px[o.camera] for o in obs])
+
+
+# ------------------------------------------------------------------------ the tracker
+
+class TimedTracker:
+    """Poses at the left frames' times from two free-running cameras (module docstring).
+
+    tracker : a :class:`~pbd_robot.tracker.Tracker` for the calibrated rig
+    timing : the temporal calibration (clock offset, line delay)
+    compensate : False tracks every pair as if both frames were exposed at the left
+        frame's time (the plain tracker; for comparisons)
+    half_window_s : the motion model's reach on either side [s]
+    """
+
+    def __init__(self, tracker, timing: CameraTiming = CameraTiming(), compensate: bool = True,
+                 half_window_s: float = 0.075):
+        self.tracker = tracker
+        self.timing = timing
+        self.compensate = compensate
+        self.half_window_s = float(half_window_s)
+        self.records: list[TimedRecord] = []
+        self.last_details = None
+        self._history: list[tuple[float, np.ndarray, tuple]] = []     # (t [s], T_cam_tool, observations)
+        self._wide_tracker = tracker
+        self._T_cams_cam = [np.eye(4), tracker.rig.T_cam2_cam]
+        self._f = [tracker.rig.left.f_px, tracker.rig.right.f_px]
+
+    @property
+    def rig(self):
+        return self.tracker.rig
+
+    def reset(self) -> None:
+        """Forget the motion so far (a new recording)."""
+        self._history.clear()
+        self.records.clear()
+
+    def _motion(self, t_s: float, extra: tuple[float, np.ndarray] | None = None) -> Motion | None:
+        hist = [h[:2] for h in self._history] + ([extra] if extra is not None else [])
+        if not hist:
+            return None
+        return fit_motion(np.array([h[0] for h in hist]), np.array([h[1] for h in hist]), t_s, self.half_window_s,
+                          causal=True)
+
+    def _row(self, camera: int, T_cam_tool: np.ndarray) -> float:
+        """Row [px] of the tool's markers' centroid in a camera's image."""
+        c = T_cam_tool[:3, :3] @ self.tracker.tool.P_tool.mean(axis=0) + T_cam_tool[:3, 3]
+        c = self._T_cams_cam[camera][:3, :3] @ c + self._T_cams_cam[camera][:3, 3]
+        return float(self.rig.camera(camera).project(c[None])[0, 1])
+
+    def track(self, pair, previous=None):
+        """The tool's pose at ``pair.t_s`` (a ToolPose). ``previous``: a pose to search
+        from when this tracker has no motion of its own yet (e.g. the caller's prediction)."""
+        from ..tracker import ToolPose
+        t_L = float(pair.t_s)
+        t_R_stamp = float(pair.t_right_s)
+        if not self.compensate:
+            pose = self.tracker.track(pair.left, pair.right, previous)
+            self.last_details = self.tracker.last_details
+            self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp) if pose.valid else ())
+            return pose
+        motion = self._motion(t_L)
+        tracker = self.tracker
+        start = previous
+        dt_L = 0.0
+        if motion is not None:
+            T_pred = motion.T_at([t_L - motion.t_s])[0]
+            # the tool's motion from when the left camera saw it to when the right one did,
+            # folded into the right camera's pose for this pair
+            dt_L = self.timing.line_delay_s * self._row(LEFT, T_pred)
+            dt_R = self.timing.observed_at(RIGHT, t_R_stamp, self._row(RIGHT, T_pred)) - t_L
+            B = motion.relative(np.array([dt_L, dt_R]) + (t_L - motion.t_s))
+            B0 = motion.relative([t_L - motion.t_s])[0]
+            T_at_L = T_pred @ inv_T(B0) @ B[0]                 # the pose when the left camera saw it
+            T_at_R = T_pred @ inv_T(B0) @ B[1]
+            delta = T_at_R @ inv_T(T_at_L)                     # left camera frame, left seen -> right seen
+            tracker = self.tracker.with_right_camera(self._T_cams_cam[RIGHT] @ delta)
+            start = ToolPose(T_at_L)
+        pose = tracker.track(pair.left, pair.right, start)
+        if not pose.valid and (motion is None or motion.p_coef.shape[1] < 2) \
+                and abs(pair.skew_s - self.timing.time_offset_s) > 1e-3:
+            # no motion known yet: the right frame may show the tool several pixels off
+            # its epipolar line; look again with the line widened by what a hand can move
+            pose = self._wide(abs(pair.skew_s - self.timing.time_offset_s)).track(pair.left, pair.right, start)
+            tracker = self._wide_tracker
+        self.last_details = tracker.last_details
+        if not pose.valid:
+            self._keep(pair, t_L, pose, ())
+            return pose
+        obs = observations_from(self.last_details, t_L, t_R_stamp)
+        # first guess at t_L: the pose found (it is at the left camera's view time)
+        T0 = pose.T_cam_tool
+        if motion is not None and dt_L:
+            T0 = T0 @ inv_T(motion.relative([dt_L])[0])
+        # the motion through the poses so far and this one, then the pose at t_L, twice
+        T = T0
+        for _ in range(2):
+            m = self._motion(t_L, (t_L, T))
+            T, res = refine_timed(T, obs, self.timing, t_L, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+        earlier = sum(1 for h in self._history if t_L - 2 * self.half_window_s <= h[0] < t_L)
+        self._history.append((t_L, T, obs))
+        del self._history[:-8]
+        if self._rerefine():
+            # the earlier poses are better now: the motion through them, and this pose again
+            m = self._motion(t_L)
+            T, res = refine_timed(T, obs, self.timing, t_L, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+            self._history[-1] = (t_L, T, obs)
+        pose = replace(pose, T_cam_tool=T, reproj_px=float(np.sqrt(np.mean(res ** 2))))
+        self._keep(pair, t_L, pose, obs)
+        if earlier < 2 and self._seen_apart(obs) > 1e-3:
+            # the first two poses after (re)acquisition: their frames were seen apart in
+            # time and the motion in between is not known well enough yet. They seed the
+            # motion, they are not given (offline, refine_records gives them).
+            return ToolPose(None, reason=f"first frame pairs after acquisition: the cameras saw the tool "
+                                         f"{self._seen_apart(obs) * 1e3:.1f} ms apart and its motion is not known yet")
+        return pose
+
+    def _seen_apart(self, obs) -> float:
+        """Largest time between two of the outlines [s]."""
+        t = [self.timing.observed_at(o.camera, o.frame_t_s, o.row_px) for o in obs]
+        return float(max(t) - min(t)) if t else 0.0
+
+    def _rerefine(self) -> bool:
+        """The poses kept for the motion model refined again with the motion fitted on both
+        sides of them, now that a newer pose is known (what is given is not changed)."""
+        if len(self._history) < 2:
+            return False
+        times = np.array([h[0] for h in self._history])
+        Ts = np.array([h[1] for h in self._history])
+        for i in range(len(self._history) - 1):
+            t, T, obs = self._history[i]
+            m = fit_motion(times, Ts, t, self.half_window_s)
+            T2, _ = refine_timed(T, obs, self.timing, t, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+            self._history[i] = (t, T2, obs)
+        return True
+
+    def _wide(self, skew_s: float):
+        """The tracker with the epipolar tolerance widened by ``skew_s`` of hand motion (0.5 m/s)."""
+        import copy
+        f = self.rig.right.f_px
+        tol = self.tracker.config.match.epipolar_tol_px + f * 0.5 * skew_s / 1.0
+        t = copy.copy(self.tracker)
+        t.config = replace(self.tracker.config, match=replace(self.tracker.config.match, epipolar_tol_px=tol))
+        self._wide_tracker = t
+        return t
+
+    def _keep(self, pair, t_L, pose, obs) -> None:
+        self.records.append(TimedRecord(int(pair.index), t_L, pose, obs))
+
+
+# ------------------------------------------------------------------------ offline
+
+def _geometry(tracker):
+    rig = tracker.rig
+    return tracker.tool.P_tool, [np.eye(4), rig.T_cam2_cam], [rig.left.f_px, rig.right.f_px]
+
+
+def _refine_all(records, tracker, timing, half_window_s, poses_T):
+    tool_P, T_cams, f = _geometry(tracker)
+    valid = [i for i, r in enumerate(records) if r.observations]
+    times = np.array([records[i].t_s for i in valid])
+    Ts = np.array([poses_T[i] for i in valid])
+    out, cost, motions = list(poses_T), 0.0, {}
+    for j, i in enumerate(valid):
+        r = records[i]
+        m = fit_motion(times, Ts, r.t_s, half_window_s)
+        T, res = refine_timed(Ts[j], r.observations, timing, r.t_s, m, tool_P, T_cams, f)
+        w = np.repeat([1.0 / o.sigma_px for o in r.observations], 2)
+        out[i] = T
+        cost += float(np.sum((res * w) ** 2))
+        motions[i] = m
+    return out, cost, motions
+
+
+def refine_records(records, tracker, timing: CameraTiming, half_window_s: float = 0.075,
+                   iterations: int = 2) -> list:
+    """Every pose of ``records`` again at its left frame's time, with the motion fitted to
+    the poses on both sides (offline; better than live where the tool accelerates).
+    Returns one ToolPose per record (invalid ones as they were)."""
+    Ts = [r.pose.T_cam_tool if r.observations else None for r in records]
+    for _ in range(iterations):
+        Ts, _, _ = _refine_all(records, tracker, timing, half_window_s, Ts)
+    return [replace(r.pose, T_cam_tool=T) if r.observations else r.pose for r, T in zip(records, Ts)]
+
+
+@dataclass(frozen=True)
+class OffsetEstimate:
+    """offset_s : the right camera's clock minus the left one's [s]; sigma_s : its
+    1-sigma uncertainty [s]; frames : moving frames it rests on; median_speed_m_s : the
+    tool tip's median speed over the recording [m/s]"""
+
+    offset_s: float
+    sigma_s: float
+    frames: int
+    median_speed_m_s: float
+
+    def line(self) -> str:
+        return (f"clock offset {self.offset_s * 1e3:+.2f} ms (+-{self.sigma_s * 1e3:.2f} ms) from {self.frames} "
+                f"frames of the moving tool (median speed {self.median_speed_m_s * 1e3:.0f} mm/s)")
+
+
+def estimate_time_offset(records, tracker, timing: CameraTiming = CameraTiming(), search_s: float = 0.025,
+                         half_window_s: float = 0.075, min_speed_m_s: float = 0.02,
+                         max_sigma_s: float = 0.5e-3) -> OffsetEstimate:
+    """The right camera's clock offset that best fits the moving tool's outlines: the
+    weighted reprojection cost of every pose refined at its left frame's time, as a
+    function of the offset, searched over ``timing.time_offset_s +- search_s`` and
+    refined to its minimum. Only frames where the tip moves faster than
+    ``min_speed_m_s`` count. Raises InputError when the tool hardly moved or the
+    minimum is not sharp enough (uncertainty over ``max_sigma_s``): a still tool says
+    nothing about the offset."""
+    usable = [r for r in records if r.observations]
+    if len(usable) < 5:
+        raise InputError(f"clock offset: {len(usable)} frame pairs with a pose; at least 5 are needed")
+    Ts = [r.pose.T_cam_tool for r in usable]
+    _, _, motions = _refine_all(usable, tracker, timing, half_window_s, Ts)
+    speeds = np.array([motions[i].speed_m_s if motions.get(i) is not None else 0.0 for i in range(len(usable))])
+    median_speed = float(np.median(speeds))
+    moving = [r for r, s in zip(usable, speeds) if s > min_speed_m_s]
+    if len(moving) < 10:
+        raise InputError(f"clock offset: the tool hardly moved (median speed {median_speed * 1e3:.1f} mm/s, "
+                         f"{len(moving)} frames faster than {min_speed_m_s * 1e3:.0f} mm/s): a still tool says nothing "
+                         "about the cameras' clock offset; record the tool moving (0.1-0.3 m/s) or give it "
+                         "(--time-offset-ms)")
+    Ts_all = [r.pose.T_cam_tool for r in usable]
+    moving_idx = [i for i, s in enumerate(speeds) if s > min_speed_m_s]
+
+    def cost(offset: float) -> float:
+        tm = replace(timing, time_offset_s=float(offset))
+        total = 0.0
+        tool_P, T_cams, f = _geometry(tracker)
+        for i in moving_idx:
+            r = usable[i]
+            T, res = refine_timed(Ts_all[i], r.observations, tm, r.t_s, motions[i], tool_P, T_cams, f)
+            w = np.repeat([1.0 / o.sigma_px for o in r.observations], 2)
+            total += float(np.sum((res * w) ** 2))
+        return total
+
+    c0 = timing.time_offset_s
+    grid = c0 + np.arange(-search_s, search_s + 1e-12, 2.5e-3)
+    costs = np.array([cost(o) for o in grid])
+    best = int(np.argmin(costs))
+    lo, hi = grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)]
+    # golden section on the bracket, then a parabola through the last three points
+    g = (np.sqrt(5) - 1) / 2
+    a, b = lo, hi
+    x1, x2 = b - g * (b - a), a + g * (b - a)
+    f1, f2 = cost(x1), cost(x2)
+    for _ in range(14):
+        if f1 < f2:
+            b, x2, f2 = x2, x1, f1
+            x1 = b - g * (b - a)
+            f1 = cost(x1)
+        else:
+            a, x1, f1 = x1, x2, f2
+            x2 = a + g * (b - a)
+            f2 = cost(x2)
+    offset = 0.5 * (a + b)
+    # uncertainty from the curvature of the cost, scaled by the fit's own noise level
+    h = 1.0e-3
+    c_mid, c_lo, c_hi = cost(offset), cost(offset - h), cost(offset + h)
+    curvature = (c_lo + c_hi - 2 * c_mid) / h ** 2
+    n_res = sum(2 * len(usable[i].observations) for i in moving_idx)
+    dof = max(n_res - 6 * len(moving_idx), 1)
+    scale = c_mid / dof
+    sigma = float(np.sqrt(2.0 * scale / curvature)) if curvature > 0 else float("inf")
+    if not sigma <= max_sigma_s:
+        raise InputError(f"clock offset: not determined by this recording (uncertainty {sigma * 1e3:.2f} ms, "
+                         f"{len(moving_idx)} moving frames, median speed {median_speed * 1e3:.0f} mm/s); record the "
+                         "tool moving in all directions or give it (--time-offset-ms)")
+    if abs(offset - c0) > search_s - 1e-3:
+        raise InputError(f"clock offset: the best fit {offset * 1e3:+.1f} ms is at the edge of the search "
+                         f"({c0 * 1e3:+.1f} +- {search_s * 1e3:.0f} ms); the cameras' clocks differ more than that")
+    return OffsetEstimate(float(offset), sigma, len(moving_idx), median_speed)
+
+
+# ------------------------------------------------------------------------ recordings
+
+@dataclass(frozen=True, eq=False)
+class OfflineTrack:
+    """A whole recording tracked (:func:`track_recording`).
+
+    records : what the live pass kept per pair; poses : per pair, the pose at the left
+    frame's time refined with the motion on both sides; timing : the timing used (with
+    the estimated offset); offset : the estimate, None when not estimated; offset_note :
+    why not, when it was asked for and could not be made
+    """
+
+    records: list
+    poses: list
+    timing: CameraTiming
+    offset: OffsetEstimate | None
+    offset_note: str = ""
+
+
+def track_recording(source, tracker, timing: CameraTiming = CameraTiming(), *, estimate_offset: bool = True,
+                    compensate: bool = True, progress=None) -> OfflineTrack:
+    """Track every pair of an (opened or not) finite ``source``; estimate the clock offset
+    from the moving tool when ``estimate_offset`` (else keep ``timing``'s), then refine
+    every pose at its left frame's time. ``progress(pairs done)`` after each pair.
+    Frames of another size than the calibration raise InputError."""
+    from ..errors import TrackingError
+    from .sources import check_size
+    tt = TimedTracker(tracker, timing, compensate=compensate)
+    rig = tracker.rig
+    with source:
+        while True:
+            pair = source.read()
+            if pair is None:
+                break
+            check_size(pair, rig.left.width, rig.left.height, source.name)
+            try:
+                tt.track(pair)
+            except TrackingError as e:
+                raise InputError(f"{source.name}, pair {pair.index}: {e}") from None
+            if progress is not None:
+                progress(len(tt.records))
+    offset, note = None, ""
+    if estimate_offset and compensate:
+        try:
+            offset = estimate_time_offset(tt.records, tracker, timing)
+            timing = replace(timing, time_offset_s=offset.offset_s)
+        except InputError as e:
+            note = str(e)
+    poses = refine_records(tt.records, tracker, timing) if compensate else [r.pose for r in tt.records]
+    return OfflineTrack(tt.records, poses, timing, offset, note)

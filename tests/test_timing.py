@@ -1,0 +1,190 @@
+"""The temporal model: motion fits, poses at the left frame's time from outlines seen at
+other times (skew, rolling shutter), the clock-offset estimate, and time pairing of
+image folders (track)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pbd_robot.cli import main
+from pbd_robot.errors import InputError
+from pbd_robot.geometry import transform_points
+from pbd_robot.sim.filming import Filming, Sweep, frame_times, render_view_moving
+from pbd_robot.sim.stereo_rig import Scene, default_rig, render_stereo
+from pbd_robot.tool import load_tool
+from pbd_robot.tracker import ToolPose, Tracker
+from pbd_robot.vision.camera import save_stereo
+from pbd_robot.vision.sources import FramePair, ImageFolderSource
+from pbd_robot.vision.timing import (CameraTiming, Observation, TimedRecord, TimedTracker, estimate_time_offset,
+                                     fit_motion, refine_records)
+
+
+@pytest.fixture(scope="module")
+def rig_tool():
+    return default_rig(), load_tool()
+
+
+def _observations(rig, tool, motion, t_left, t_right_true, right_stamp, line_delay_s, rng, sigma_px=0.08):
+    """What the two cameras see of the markers: centre rays at each outline's own time
+    (frame time + row * line delay), with noise of sigma_px."""
+    obs = []
+    T_c = [np.eye(4), rig.T_cam2_cam]
+    for c, (t_frame, stamp) in enumerate(((t_left, t_left), (t_right_true, right_stamp))):
+        cam = rig.camera(c)
+        for k in range(len(tool.markers)):
+            t = t_frame
+            for _ in range(3):                       # the row depends on the time and back
+                P = transform_points(T_c[c] @ motion(np.array([t]))[0], tool.P_tool[k:k + 1])[0]
+                row = cam.project(P[None])[0, 1]
+                t = t_frame + line_delay_s * row
+            d = P / np.linalg.norm(P) + rng.normal(0, sigma_px / cam.f_px, 3)
+            obs.append(Observation(c, k, d / np.linalg.norm(d), sigma_px, stamp, float(row)))
+    return tuple(obs)
+
+
+def _records(rig, tool, sweep, n, phase_s, offset_s, line_delay_s, rng):
+    t_left, t_right, stamps = frame_times(n, 30.0, Filming(phase_s=phase_s, time_offset_s=offset_s))
+    recs, truth = [], []
+    for k in range(n):
+        obs = _observations(rig, tool, sweep.T_cam_tool, t_left[k], t_right[k], stamps[k], line_delay_s, rng)
+        T0 = sweep.T_cam_tool([t_left[k]])[0].copy()
+        T0[:3, 3] += [0.5e-3, -0.5e-3, 3e-3] + rng.normal(0, 0.2e-3, 3)   # a start as rough as the skew makes it
+        recs.append(TimedRecord(k, float(t_left[k]), ToolPose(T0, tuple(range(5))), obs))
+        truth.append(sweep.T_cam_tool([t_left[k]])[0])
+    return recs, np.array(truth)
+
+
+def test_fit_motion_recovers_velocity_and_relative_motion():
+    sweep = Sweep(0.2)
+    t = np.arange(0, 0.3, 1 / 30)
+    T = sweep.T_cam_tool(t)
+    m = fit_motion(t, T, 0.15, 0.075)
+    assert m.speed_m_s == pytest.approx(0.2, rel=0.02)
+    B = m.relative([0.0167])[0]
+    B_true = np.linalg.inv(sweep.T_cam_tool([0.15])[0]) @ sweep.T_cam_tool([0.15 + 0.0167])[0]
+    assert np.linalg.norm(B[:3, 3] - B_true[:3, 3]) < 20e-6
+    assert fit_motion(t, T, 5.0, 0.075) is None
+    still = fit_motion(t[:1], T[:1], 0.0, 0.075)
+    assert still.speed_m_s == 0.0 and np.allclose(still.relative([0.01])[0], np.eye(4))
+
+
+@pytest.mark.parametrize("phase_s, line_delay_s", [(0.0167, 0.0), (0.013, 30e-3 / 1080)])
+def test_pose_at_the_left_time_from_outlines_seen_apart(rig_tool, phase_s, line_delay_s):
+    rig, tool = rig_tool
+    rng = np.random.default_rng(3)
+    sweep = Sweep(0.3)
+    recs, truth = _records(rig, tool, sweep, 24, phase_s, 0.0, line_delay_s, rng)
+    tracker = Tracker(rig, tool)
+    timing = CameraTiming(line_delay_s=line_delay_s)
+    poses = refine_records(recs, tracker, timing)
+    err = np.array([p.T_cam_tool[:3, 3] - T[:3, 3] for p, T in zip(poses, truth)])
+    # as if both cameras had exposed at the left frame's time, all rows at once: the old model
+    flat = [TimedRecord(r.index, r.t_s, r.pose, tuple(Observation(o.camera, o.marker, o.axis, o.sigma_px, r.t_s, 0.0)
+                                                      for o in r.observations)) for r in recs]
+    old = refine_records(flat, tracker, CameraTiming(), iterations=1)
+    err_old = np.array([p.T_cam_tool[:3, 3] - T[:3, 3] for p, T in zip(old, truth)])
+    assert np.sqrt(np.mean(err ** 2, axis=0)).max() < 0.25e-3, np.sqrt(np.mean(err ** 2, axis=0))
+    assert np.sqrt(np.mean(err_old ** 2, axis=0)).max() > 1.0e-3
+
+
+def test_clock_offset_is_estimated_from_the_moving_tool_and_refused_for_a_still_one(rig_tool):
+    rig, tool = rig_tool
+    rng = np.random.default_rng(5)
+    tracker = Tracker(rig, tool)
+    recs, _ = _records(rig, tool, Sweep(0.2), 45, 0.011, 0.0072, 0.0, rng)
+    est = estimate_time_offset(recs, tracker)
+    assert est.offset_s == pytest.approx(0.0072, abs=0.3e-3)
+    assert est.sigma_s < 0.3e-3 and est.frames > 30
+    recs, _ = _records(rig, tool, Sweep(0.0), 45, 0.011, 0.0072, 0.0, rng)
+    with pytest.raises(InputError, match="a still tool says nothing"):
+        estimate_time_offset(recs, tracker)
+
+
+def _render_moving(rig, tool, sweep, n, filming, seed=0):
+    t_left, t_right, stamps = frame_times(n, 30.0, filming)
+    pairs = []
+    for k in range(n):
+        rng = np.random.default_rng([seed, k])
+        scene = Scene(np.eye(4), tool)
+        left = render_view_moving(rig, scene, 0, rng, sweep.T_cam_tool, t_left[k], filming, 2)
+        right = render_view_moving(rig, scene, 1, rng, sweep.T_cam_tool, t_right[k], filming, 2)
+        pairs.append(FramePair(k, float(t_left[k]), left, right, t_right_s=float(stamps[k]),
+                               truth=sweep.T_cam_tool([t_left[k]])[0]))
+    return pairs
+
+
+def test_rendered_skewed_pairs_are_tracked_at_the_left_time(rig_tool):
+    """0.2 m/s, the right camera 16.7 ms late, 8 ms exposure: the plain tracker is
+    millimetres off in depth (or loses the tool); compensated, a few tenths."""
+    rig, tool = rig_tool
+    pairs = _render_moving(rig, tool, Sweep(0.2), 10, Filming(phase_s=0.0167, exposure_s=0.008))
+    tt = TimedTracker(Tracker(rig, tool))
+    live = [tt.track(p) for p in pairs]
+    assert not live[0].valid and "first frame pairs after acquisition" in live[0].reason
+    poses = refine_records(tt.records, tt.tracker, tt.timing)
+    err = np.array([p.T_cam_tool[:3, 3] - q.truth[:3, 3] for p, q in zip(poses, pairs) if p.valid])
+    assert len(err) == len(pairs)
+    assert np.sqrt(np.mean(err ** 2, axis=0)).max() < 0.6e-3, np.sqrt(np.mean(err ** 2, axis=0))
+    plain = Tracker(rig, tool)
+    old = [plain.track(p.left, p.right) for p in pairs[4:7]]
+    old_err = [abs(o.T_cam_tool[2, 3] - p.truth[2, 3]) for o, p in zip(old, pairs[4:7]) if o.valid]
+    assert len(old_err) < 3 or max(old_err) > 2e-3
+
+
+def _write_stamped(folder, stamps_ns, images):
+    folder.mkdir()
+    for ns, img in zip(stamps_ns, images):
+        cv2.imwrite(str(folder / f"{ns}.png"), img)
+
+
+def test_track_pairs_timestamp_named_folders_by_time_and_writes_t(rig_tool, tmp_path, capsys):
+    rig, tool = rig_tool
+    rng = np.random.default_rng(2)
+    T = Sweep(0.0).T_cam_tool([0.0])[0]
+    frames = [render_stereo(rig, Scene(T, tool), rng, 2) for _ in range(3)]
+    t0 = 1403636579763555584
+    period = 33_333_333
+    left_ns = [t0 + k * period for k in range(3)]
+    # the right camera: started 1.5 frames later, one frame more, 9 ms phase
+    right_ns = [t0 + 9_000_000 + k * period for k in range(-1, 3)]
+    _write_stamped(tmp_path / "L", left_ns, [f[0] for f in frames])
+    _write_stamped(tmp_path / "R", right_ns, [frames[0][1]] + [f[1] for f in frames])
+    src = ImageFolderSource(str(tmp_path / "L/*.png"), str(tmp_path / "R/*.png"))
+    assert src.pairs == [(0, 1), (1, 2), (2, 3)]
+    assert src.timing == "frame times from the file names (nanoseconds)"
+    calib = save_stereo(rig, tmp_path / "stereo.yaml")
+    out = tmp_path / "poses.csv"
+    assert main(["track", "--calib", str(calib), "--left", str(tmp_path / "L/*.png"), "--right",
+                 str(tmp_path / "R/*.png"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "frame times from the file names (nanoseconds); 3 pairs by time" in printed
+    lines = out.read_text().splitlines()
+    assert lines[0].startswith("frame,t,x,")
+    assert [float(line.split(",")[1]) for line in lines[1:]] == pytest.approx([ns * 1e-9 for ns in left_ns], abs=1e-6)
+    assert all(line.split(",")[2] for line in lines[1:])
+    # folders whose times do not overlap: one clear line, no traceback
+    _write_stamped(tmp_path / "R2", [ns + 10 * 10**9 for ns in right_ns], [frames[0][1]] * 4)
+    assert main(["track", "--calib", str(calib), "--left", str(tmp_path / "L/*.png"), "--right",
+                 str(tmp_path / "R2/*.png"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "times do not overlap" in err[0]
+
+
+def test_times_csv_and_bad_lines(tmp_path):
+    for side in "LR":
+        (tmp_path / side).mkdir()
+        for i in range(3):
+            cv2.imwrite(str(tmp_path / side / f"{i:03d}.png"), np.zeros((8, 8), np.uint8))
+    (tmp_path / "L" / "times.csv").write_text("file,t_s\n000.png,10.0\n001.png,10.1\n002.png,10.2\n")
+    (tmp_path / "R" / "times.csv").write_text("000.png,10.04\n001.png,10.14\n002.png,10.24\n")
+    src = ImageFolderSource(str(tmp_path / "L/*.png"), str(tmp_path / "R/*.png"))
+    with src:
+        pairs = [src.read() for _ in range(3)]
+    assert [p.t_s for p in pairs] == pytest.approx([10.0, 10.1, 10.2])
+    assert [p.skew_s for p in pairs] == pytest.approx([0.04] * 3)
+    assert src.timing == "frame times from the times.csv"
+    (tmp_path / "R" / "times.csv").write_text("000.png,10.04\n001.png,ten\n")
+    with pytest.raises(InputError, match=r"times.csv: line 2: expected 'file,t_s'"):
+        ImageFolderSource(str(tmp_path / "L/*.png"), str(tmp_path / "R/*.png"))
