@@ -27,7 +27,7 @@ import os
 import select
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -39,6 +39,7 @@ from .errors import InputError, PbdError, TrackingError, UnreachableError
 from .geometry import transform_points
 from .tracker import Tracker, ToolPose
 from .vision.sources import FramePair, SourceFault, StereoSource, check_size
+from .vision.timing import CameraTiming, TimedTracker, estimate_time_offset
 
 MODES = ("continuous", "waypoints")
 TRIGGERS = ("key", "dwell", "none")
@@ -125,6 +126,8 @@ class TeachResult:
     fault : True when a camera fault ended it; unreachable_frames : pairs whose pose the
     selected robot could not reach; lost_spans : ((t_lost, t_found or None) [s], ...)
     wall_s : wall time [s]
+    skew_s : (median, max) of |right frame's time - left frame's time| [s] (clock offset applied)
+    time_offset_s : the clock offset used at the end [s]; offset_how : where it came from
     """
 
     path: Path
@@ -140,6 +143,9 @@ class TeachResult:
     unreachable_frames: int
     lost_spans: tuple[tuple[float, float | None], ...]
     wall_s: float
+    skew_s: tuple[float, float] = (0.0, 0.0)
+    time_offset_s: float = 0.0
+    offset_how: str = ""
 
     def summary(self) -> str:
         s = (f"{self.path}: {self.samples} samples from {self.frames} frame pairs over {self.duration_s:.1f} s "
@@ -151,6 +157,8 @@ class TeachResult:
             s += f", {self.waypoints} waypoints, {self.events} events"
         if self.unreachable_frames:
             s += f"; {self.unreachable_frames} poses out of the robot's reach"
+        s += (f"; cameras {self.skew_s[0] * 1e3:.1f} ms apart (median, max {self.skew_s[1] * 1e3:.1f} ms), "
+              f"clock offset {self.time_offset_s * 1e3:+.2f} ms ({self.offset_how})")
         return s + f"; stopped by {self.stopped_by}"
 
 
@@ -332,16 +340,25 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
           preview: PreviewWriter | None = None, key_trigger: KeyTrigger | None = None,
           on_status: Callable[[FrameStatus], None] | None = None,
           on_message: Callable[[str], None] | None = None,
-          on_pose: Callable[[FramePair, ToolPose], None] | None = None) -> TeachResult:
+          on_pose: Callable[[FramePair, ToolPose], None] | None = None,
+          timing: CameraTiming | None = None, estimate_offset: bool = False) -> TeachResult:
     """Record a demonstration from ``source`` into ``out_path`` (see the module docstring).
 
     The source must be opened by the caller (``with source: teach(source, ...)``).
     ``on_pose(pair, pose)`` sees every tracked pair (ground-truth checks in tests).
+    Poses are estimated at the left frames' times (:class:`~pbd_robot.vision.timing.TimedTracker`)
+    with ``timing`` (default: the calibration's); ``estimate_offset`` estimates the clock
+    offset from the moving tool once enough of it was seen, and uses it from then on.
     Raises InputError before recording when the first pair does not fit the calibration;
     camera faults and Ctrl-C end the recording and are reported in the result.
     """
     say = on_message or (lambda text: None)
     rig = tracker.rig
+    timing = timing or CameraTiming.from_rig(rig)
+    timed = TimedTracker(tracker, timing)
+    offset_how = "not estimated yet" if estimate_offset else "calibrated or given"
+    skews: list[float] = []
+    next_estimate = 45
     width, height = rig.left.width, rig.left.height
     meta = {"source": source.name, "mode": settings.mode, "trigger": settings.trigger,
             "image_size": [width, height], **dict(metadata or {})}
@@ -379,9 +396,26 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     T_pred = predict_pose(history, pair.t_s)
                     previous = None if T_pred is None else ToolPose(T_pred)
                     try:
-                        pose = tracker.track(pair.left, pair.right, previous)
+                        pose = timed.track(pair, previous)
                     except TrackingError as e:   # frames the tracker cannot use at all
                         raise InputError(f"{source.name}, frame {pair.index}: {e}") from None
+                    skews.append(abs(pair.skew_s - timed.timing.time_offset_s))
+                    if frames == 1:
+                        how = getattr(source, "timing", "")
+                        say(f"{how + '; ' if how else ''}the right frame {pair.skew_s * 1e3:+.1f} ms after the left; "
+                            f"clock offset {timed.timing.time_offset_s * 1e3:+.2f} ms "
+                            f"({'to be estimated from the moving tool' if estimate_offset else 'calibrated or given'})")
+                    if estimate_offset and sum(1 for r in timed.records if r.observations) >= next_estimate:
+                        next_estimate += 45
+                        try:
+                            est = estimate_time_offset(timed.records[-150:], tracker, timed.timing)
+                            timed.timing = replace(timed.timing, time_offset_s=est.offset_s)
+                            estimate_offset = False
+                            offset_how = f"estimated at t = {pair.t_s:.1f} s"
+                            say(f"{est.line()}; used from t = {pair.t_s:.2f} s on (the samples before used "
+                                f"{timing.time_offset_s * 1e3:+.2f} ms)")
+                        except InputError as e:
+                            offset_how = f"not estimated: {str(e).removeprefix('clock offset: ')}"
                     if on_pose is not None:
                         on_pose(pair, pose)
                     now = time.perf_counter()
@@ -438,7 +472,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     if on_status is not None:
                         on_status(status)
                     if preview is not None and (frames - 1) % settings.preview_every == 0:
-                        preview.write(pair, pose, tracker.last_details, status.line())
+                        preview.write(pair, pose, timed.last_details, status.line())
             except KeyboardInterrupt:
                 stopped_by = "interrupted (Ctrl-C)"
     except PbdError:
@@ -449,4 +483,6 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
         say(f"tracking still lost at the end (since t = {lost_since:.2f} s)")
     return TeachResult(Path(out_path), frames, samples, lost_frames, source.dropped_pairs, waypoints, events,
                        0.0 if t_first is None else float(t_last - t_first), stopped_by, fault, unreachable,
-                       tuple((a, b) for a, b in lost_spans), time.perf_counter() - wall0)
+                       tuple((a, b) for a, b in lost_spans), time.perf_counter() - wall0,
+                       (float(np.median(skews)), float(np.max(skews))) if skews else (0.0, 0.0),
+                       timed.timing.time_offset_s, offset_how)

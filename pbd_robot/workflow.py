@@ -36,6 +36,7 @@ import numpy as np
 from .errors import InputError
 from .files import atomic_write_text
 from .geometry import closest_on_polyline, inv_T, make_T, pose_error, transform_points
+from .sim.filming import WEBCAMS, Filming
 
 MARKER = ".pbd-robot-demo"
 REPLAYS = ("controller", "sim")
@@ -49,6 +50,8 @@ class DemoSettings:
     boards : chessboard pairs for the stereo calibration; handeye_poses : robot poses
     speed : planning speed factor; replay : "controller" (the UR stand-in) or "sim"
     workers : rendering processes; supersample : edge supersampling of the tool frames
+    filming : how the synthetic cameras film the operator (default: free-running webcams,
+        :data:`pbd_robot.sim.filming.WEBCAMS`)
     """
 
     seed: int = 7
@@ -60,6 +63,7 @@ class DemoSettings:
     workers: int = 2
     supersample: int = 2
     robot: str = "ur5e"
+    filming: Filming = WEBCAMS
 
     def __post_init__(self):
         if self.replay not in REPLAYS:
@@ -293,7 +297,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     demo_path = out / "demo.jsonl"
     demo_path.unlink(missing_ok=True)
     source = SimSource(script, rig=true_rig, tool=tool, fps=st.fps, seed=st.seed, supersample=st.supersample,
-                       workers=st.workers, executor=pool)
+                       workers=st.workers, executor=pool, filming=st.filming)
     tip_err = []
 
     def on_pose(pair, pose):
@@ -305,13 +309,16 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
         taught = teach(source, tracker, demo_path, TeachSettings(mode="continuous", trigger="dwell"),
                        metadata={"operator": "scripted (pbd_robot.sim.operator.hole_task)", "robot": st.robot},
                        reach=ReachCheck(tcp_model, he.T_base_cam), on_message=say, on_pose=on_pose,
+                       estimate_offset=not st.filming.still,
                        on_status=(lambda s: progress("teach", s.index + 1, n_frames)) if progress else None)
     files["demo"] = demo_path
     e = np.array(tip_err)
     figures["teach"] = {"frames": taught.frames, "samples": taught.samples, "lost_frames": taught.lost_frames,
                         "duration_s": taught.duration_s, "tracking_rms_mm": float(np.sqrt(np.mean(e ** 2))) * 1e3,
                         "tracking_max_mm": float(e.max()) * 1e3, "unreachable_frames": taught.unreachable_frames,
-                        "dwells_marked": taught.events}
+                        "dwells_marked": taught.events, "skew_median_ms": taught.skew_s[0] * 1e3,
+                        "skew_max_ms": taught.skew_s[1] * 1e3, "time_offset_ms": taught.time_offset_s * 1e3,
+                        "time_offset": taught.offset_how}
     lap("teach")
 
     # 4. plan

@@ -28,8 +28,12 @@ def register(commands, groups) -> None:
     p.add_argument("--width", type=int, help="cameras: frame width [px]")
     p.add_argument("--height", type=int, help="cameras: frame height [px]")
     p.add_argument("--exposure", type=float, help="cameras: exposure (driver units; turns auto exposure off)")
-    p.add_argument("--pair-tolerance-ms", type=float, default=10.0,
-                   help="cameras: frames further apart are not paired (dropped and counted) [ms] (default 10)")
+    p.add_argument("--pair-tolerance-ms", type=float, default=25.0,
+                   help="cameras: a left frame is paired with the nearest right frame; further apart, it is dropped "
+                        "and counted [ms] (default 25)")
+    p.add_argument("--time-offset-ms", type=float,
+                   help="the right camera's clock minus the left one's [ms] (default: stereo.yaml's time_offset_s, "
+                        "else estimated from the moving tool while teaching)")
     p.add_argument("--max-duration-s", type=float, help="stop after this long [s]")
     p.add_argument("--seed", type=int, default=0, help="sim: seed of the operator's tremor and the sensor noise")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
@@ -53,13 +57,15 @@ def _source(args, rig):
         if rest:
             raise InputError("--source sim takes no further values")
         from ..sim.operator import hole_task
-        return S.SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed), True
+        from ..sim.filming import WEBCAMS
+        return S.SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed, filming=WEBCAMS), True
     if kind == "cameras":
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
         settings = S.CameraSettings(width=args.width, height=args.height, exposure=args.exposure,
                                     auto_exposure=False if args.exposure is not None else None,
-                                    pair_tolerance_s=args.pair_tolerance_ms * 1e-3)
+                                    pair_tolerance_s=args.pair_tolerance_ms * 1e-3,
+                                    time_offset_s=(args.time_offset_ms or 0.0) * 1e-3)
         return S.CameraSource(rest[0].split(","), settings), False
     if kind == "video":
         if len(rest) != 2:
@@ -104,6 +110,12 @@ def _teach(args) -> int:
             model = model.with_tcp(he.T_flange_tool)
         reach = ReachCheck(model, he.T_base_cam)
     source, _ = _source(args, rig)
+    from dataclasses import replace
+    from ..vision.timing import CameraTiming
+    timing = CameraTiming.from_rig(rig)
+    estimate = args.time_offset_ms is None and "time_offset_s" not in rig.extra
+    if args.time_offset_ms is not None:
+        timing = replace(timing, time_offset_s=args.time_offset_ms * 1e-3)
     preview = PreviewWriter(args.preview, rig, tool) if args.preview else None
     console = Console(stderr=True)
     tracker = Tracker(rig, tool)
@@ -125,10 +137,12 @@ def _teach(args) -> int:
             if trigger == "key":
                 with KeyTrigger() as keys:
                     result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
-                                   preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message)
+                                   preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message,
+                                   timing=timing, estimate_offset=estimate)
             else:
                 result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
-                               preview=preview, on_status=on_status, on_message=on_message)
+                               preview=preview, on_status=on_status, on_message=on_message,
+                               timing=timing, estimate_offset=estimate)
     print(result.summary())
     if preview is not None:
         print(f"preview: {preview.path}")

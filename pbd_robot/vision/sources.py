@@ -617,6 +617,19 @@ def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersam
     return render_stereo(rig, scene, rng, supersample)
 
 
+def render_pair_moving(rig, pose_at, tool, lighting, seed: int, index: int, supersample: int, t_left: float,
+                       t_right: float, filming):
+    """Worker: one pair of a moving tool filmed by free-running cameras
+    (:func:`pbd_robot.sim.filming.render_view_moving`); ``pose_at(times) -> (n, 4, 4)``."""
+    from ..sim.filming import render_view_moving
+    from ..sim.stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, Scene
+    lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
+    rng = np.random.default_rng([seed, index])
+    scene = Scene(np.eye(4), tool=tool, lighting=lighting)
+    return (render_view_moving(rig, scene, 0, rng, pose_at, t_left, filming, supersample),
+            render_view_moving(rig, scene, 1, rng, pose_at, t_right, filming, supersample))
+
+
 @dataclass(frozen=True)
 class SimFaults:
     """Camera faults of the synthetic rig, for tests and demonstrations.
@@ -636,11 +649,13 @@ class SimSource:
         than the calibration is how a camera at the wrong resolution is simulated
     workers : processes rendering ahead (0: render in this process); ``executor``: an
         existing ``concurrent.futures`` executor to use instead
+    filming : how the cameras film (:class:`~pbd_robot.sim.filming.Filming`: phase,
+        drift, clock offset, exposure, rolling shutter; default: both at once, instantly)
     """
 
     def __init__(self, script, *, rig=None, tool=None, lighting=None, fps: float = 30.0, seed: int = 0,
                  supersample: int = 2, workers: int = 2, executor=None, faults: SimFaults = SimFaults(),
-                 duration_s: float | None = None):
+                 duration_s: float | None = None, filming=None):
         from ..sim.stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, default_rig
         from ..tool import load_tool
         if not fps > 0:
@@ -653,9 +668,15 @@ class SimSource:
         self.seed = int(seed)
         self.supersample = int(supersample)
         self.faults = faults
+        from ..sim.filming import Filming, frame_times
+        self.filming = filming or Filming()
         duration = script.duration_s if duration_s is None else float(duration_s)
-        self.times = np.arange(int(np.floor(duration * self.fps)) + 1) / self.fps
+        n = int(np.floor(duration * self.fps)) + 1
+        self.times, self._t_right, self._right_stamps = frame_times(n, self.fps, self.filming)
         self.name = f"synthetic rig ({len(self.times)} frames at {self.fps:g} fps)"
+        self.timing = ("frame times of the synthetic rig" if self.filming.still else
+                       f"frame times of the synthetic rig's free-running cameras (right {self.filming.phase_s * 1e3:.1f} ms "
+                       f"later, exposure {self.filming.exposure_s * 1e3:.0f} ms)")
         self.dropped_pairs = 0
         self._workers = int(workers)
         self._external = executor
@@ -685,8 +706,12 @@ class SimSource:
             self._executor.shutdown(wait=True, cancel_futures=True)
         self._executor = None
 
-    def _args(self, k: int):
-        return (self.rig, self._truth[k], self.tool, self.lighting, self.seed, k, self.supersample)
+    def _job(self, k: int):
+        """(worker, its arguments) for pair k."""
+        if self.filming.still or self._truth[k] is None:
+            return render_pair, (self.rig, self._truth[k], self.tool, self.lighting, self.seed, k, self.supersample)
+        return render_pair_moving, (self.rig, self.script.T_cam_tool, self.tool, self.lighting, self.seed, k,
+                                    self.supersample, float(self.times[k]), float(self._t_right[k]), self.filming)
 
     def read(self) -> FramePair | None:
         k = self._n
@@ -698,12 +723,15 @@ class SimSource:
                 raise SourceFault(f"{self.name}: the {SIDES[cam]} camera stopped delivering frames at "
                                   f"t = {self.times[k]:.2f} s (after frame {k - 1})")
         if self._executor is None:
-            left, right = render_pair(*self._args(k))
+            fn, args = self._job(k)
+            left, right = fn(*args)
         else:
             ahead = 3 * max(self._workers, 2)
             while self._next_submit < len(self.times) and self._next_submit < k + ahead:
-                self._pending.append(self._executor.submit(render_pair, *self._args(self._next_submit)))
+                fn, args = self._job(self._next_submit)
+                self._pending.append(self._executor.submit(fn, *args))
                 self._next_submit += 1
             left, right = self._pending.popleft().result()
         self._n += 1
-        return FramePair(k, float(self.times[k]), left, right, truth=self._truth[k])
+        return FramePair(k, float(self.times[k]), left, right, t_right_s=float(self._right_stamps[k]),
+                         truth=self._truth[k])
