@@ -59,12 +59,19 @@ def register(commands, groups) -> None:
     p.add_argument("--poses", type=int, help="number of random poses (default 300)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON file (default bench_results/tracking.json)")
+    p.add_argument("--motion", action="store_true",
+                   help="only the motion section: the tool moving 0.05-0.3 m/s, free-running cameras (phase, "
+                        "exposure, rolling shutter, clock offset), with and without the compensation "
+                        "(writes bench_results/tracking_motion.json)")
+    p.add_argument("--motion-frames", type=int, default=90, help="pairs per motion case (default 90)")
     p.set_defaults(run=_bench_tracking)
 
 
 def _bench_tracking(args) -> int:
-    from ..bench.tracking import main   # renders hundreds of frames; imported only when run
-    return main(args.quick, args.seed, args.out, args.poses)
+    from ..bench import tracking   # renders hundreds of frames; imported only when run
+    if args.motion:
+        return tracking.main_motion(args.motion_frames, args.seed, args.out)
+    return tracking.main(args.quick, args.seed, args.out, args.poses)
 
 
 def _tool_show(args) -> int:

@@ -64,7 +64,7 @@ class Filming:
 
 #: Two free-running 30 fps webcams as the demo films them: the right one 11 ms behind,
 #: drifting 0.2 ms per second, 8 ms exposure, global shutter, clocks in agreement.
-WEBCAMS = Filming(phase_s=0.011, drift=2e-4, exposure_s=0.008)
+WEBCAMS = Filming(phase_s=0.011, drift=2e-4, exposure_s=0.008, max_step_px=0.6)
 
 
 def frame_times(n: int, fps: float, filming: Filming) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
