@@ -48,7 +48,8 @@ def _source(args, rig):
             raise InputError("--source sim takes no further values")
         from ..sim.operator import hole_task
         from ..sim.filming import WEBCAMS
-        return S.SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed, filming=WEBCAMS), True
+        from ..sim.source import SimSource
+        return SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed, filming=WEBCAMS), True
     if kind == "cameras":
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")

@@ -168,13 +168,17 @@ class TimedRecord:
     observations: tuple[Observation, ...]
 
 
-def observations_from(details, t_left_s: float, t_right_s: float) -> tuple[Observation, ...]:
-    """The time-stamped outlines the tracker's last pose used (``TrackDetails.measured``)."""
+def observations_from(details, t_left_s: float, t_right_s: float, min_sigma_px: float = 0.0) -> tuple[Observation, ...]:
+    """The time-stamped outlines the tracker's last pose used (``TrackDetails.observations``,
+    their fits in ``TrackDetails.fits``), with the tracker's floor on their uncertainty."""
     if details is None:
         return ()
-    return tuple(Observation(c, k, np.asarray(circ.axis, float), float(circ.sigma_px),
-                             t_left_s if c == LEFT else t_right_s, float(circ.uv[1]))
-                 for (c, k), circ in sorted(details.measured.items()))
+    out = []
+    for c, k in sorted(details.observations):
+        circ = details.fits[(c, k)].circle
+        out.append(Observation(c, k, np.asarray(circ.axis, float), max(float(circ.sigma_px), min_sigma_px),
+                               t_left_s if c == LEFT else t_right_s, float(circ.uv[1])))
+    return tuple(out)
 
 
 def refine_timed(T_cam_tool: np.ndarray, observations, timing: CameraTiming, t_pose_s: float,
@@ -216,6 +220,7 @@ class TimedTracker:
         self._wide_tracker = tracker
         self._T_cams_cam = [np.eye(4), tracker.rig.T_cam2_cam]
         self._f = [tracker.rig.left.f_px, tracker.rig.right.f_px]
+        self._min_sigma = float(getattr(tracker.config, "min_sigma_px", 0.0))
 
     @property
     def rig(self):
@@ -248,7 +253,7 @@ class TimedTracker:
         if not self.compensate:
             pose = self.tracker.track(pair.left, pair.right, previous)
             self.last_details = self.tracker.last_details
-            self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp) if pose.valid else ())
+            self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma) if pose.valid else ())
             return pose
         motion = self._motion(t_L)
         tracker = self.tracker
@@ -278,7 +283,7 @@ class TimedTracker:
         if not pose.valid:
             self._keep(pair, t_L, pose, ())
             return pose
-        obs = observations_from(self.last_details, t_L, t_R_stamp)
+        obs = observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma)
         # first guess at t_L: the pose found (it is at the left camera's view time)
         T0 = pose.T_cam_tool
         if motion is not None and dt_L:
