@@ -331,12 +331,17 @@ class TimedTracker:
         return True
 
     def _wide(self, skew_s: float):
-        """The tracker with the epipolar tolerance widened by ``skew_s`` of hand motion (0.5 m/s)."""
+        """The tracker with its gates widened by ``skew_s`` of hand motion (0.5 m/s)."""
         import copy
         f = self.rig.right.f_px
         tol = self.tracker.config.match.epipolar_tol_px + f * 0.5 * skew_s / 1.0
         t = copy.copy(self.tracker)
-        t.config = replace(self.tracker.config, match=replace(self.tracker.config.match, epipolar_tol_px=tol))
+        cfg = self.tracker.config
+        # the gates on the reprojection and on the 3-D fit widened alike: this pose only
+        # seeds the motion (see track), it is not given
+        t.config = replace(cfg, match=replace(cfg.match, epipolar_tol_px=tol),
+                           max_reproj_px=cfg.max_reproj_px + f * 0.5 * skew_s,
+                           max_residual_m=cfg.max_residual_m + 0.3 * skew_s)
         self._wide_tracker = t
         return t
 
