@@ -36,6 +36,7 @@ import numpy as np
 from .errors import InputError
 from .files import atomic_write_text
 from .geometry import closest_on_polyline, inv_T, make_T, pose_error, transform_points
+from .sim.operator import true_flange_tool
 
 MARKER = ".pbd-robot-demo"
 REPLAYS = ("controller", "sim")
@@ -151,13 +152,6 @@ def _map(pool, fn, args_list, progress: ProgressFn | None, stage: str):
         if progress:
             progress(stage, i + 1, len(args_list))
     return out
-
-
-def true_flange_tool() -> np.ndarray:
-    """(4, 4) how the teaching tool is bolted to the flange in the synthetic cell (TRUE):
-    its pointer along the flange z axis, the tip 160 mm out, turned 30 deg about the axis."""
-    from scipy.spatial.transform import Rotation
-    return make_T(Rotation.from_euler("z", 30.0, degrees=True).as_matrix(), [0.0, 0.0, 0.16])
 
 
 def body_box(body):

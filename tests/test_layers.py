@@ -33,11 +33,6 @@ LAYERS: list[set[str]] = [
 # Imports that break the order today, each with its reason. (importing module, imported unit).
 # Remove an entry when its import goes; the test fails on an entry that no longer happens.
 EXCEPTIONS: dict[tuple[str, str], str] = {
-    # The synthetic cell's true hand-eye pose is defined by the stand-in demo
-    # (standin_demo.true_flange_tool); the calibration view re-exports it lazily. Its home
-    # should be sim/ (the cell's ground truth), with standin_demo importing it from there.
-    ("pbd_robot.sim.calibration_view", "standin_demo"):
-        "the synthetic cell's true T_flange_tool lives in standin_demo",
     # The cell file's format tag CELL_FORMAT is defined with the PyBullet cell model
     # (sim/arm.py); process.py reads the 'process' section of the same file. The cell file
     # model (format tag, loading) belongs in a lower module both use.

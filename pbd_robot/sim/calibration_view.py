@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..geometry import inv_T, make_T
+from .operator import true_flange_tool
 
 
 class LiveSyntheticSource:
@@ -59,10 +60,6 @@ class LiveSyntheticSource:
         return FramePair(k, k / self.fps, left, right, truth=None if T is None else np.array(T))
 
 
-def true_flange_tool() -> np.ndarray:
-    """(4, 4) the teaching tool on the flange in the synthetic cell (TRUE)."""
-    from ..standin_demo import true_flange_tool as truth
-    return truth()
 
 
 def tool_on_arm(robot, flange_model, T_base_cam_true: np.ndarray, T_flange_tool_true: np.ndarray

@@ -117,6 +117,12 @@ class SyntheticCell:
         return R @ Rotation.from_rotvec([0.0, 0.0, spin_rad]).as_matrix()
 
 
+def true_flange_tool() -> np.ndarray:
+    """(4, 4) how the teaching tool is bolted to the flange in the synthetic cell (TRUE):
+    its pointer along the flange z axis, the tip 160 mm out, turned 30 deg about the axis."""
+    return make_T(Rotation.from_euler("z", 30.0, degrees=True).as_matrix(), [0.0, 0.0, 0.16])
+
+
 def _rig_origin_cam() -> np.ndarray:
     """(3,) the rig origin (midway between the cameras) in the left camera frame [m]."""
     # the working-volume centre lies on the rig's z axis, WORK_DISTANCE_M from its origin
