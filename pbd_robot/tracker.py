@@ -17,6 +17,7 @@ measurement and refinement as above from it.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -108,6 +109,17 @@ class Tracker:
         self.last_details: TrackDetails | None = None
 
     # ------------------------------------------------------------------ public
+    def with_right_camera(self, T_cam2_cam: np.ndarray) -> "Tracker":
+        """This tracker for one frame pair whose right camera sees the tool from
+        ``T_cam2_cam`` (4, 4) instead of the calibration's pose: the tool's motion between
+        the two exposures folded into the right camera (see :mod:`pbd_robot.vision.timing`).
+        Shares the ray lookups; ``last_details`` is the copy's own."""
+        other = copy.copy(self)
+        T_cam2_cam = np.asarray(T_cam2_cam, dtype=np.float64)
+        other.rig = replace(self.rig, R=T_cam2_cam[:3, :3].copy(), T=T_cam2_cam[:3, 3].copy())
+        other._T_cams_cam = [np.eye(4), other.rig.T_cam2_cam]
+        return other
+
     def track(self, left: np.ndarray, right: np.ndarray, previous: ToolPose | None = None) -> ToolPose:
         """Pose of the tool in a frame pair (grey uint8 images of the calibrated size)."""
         self._check_images(left, right)
