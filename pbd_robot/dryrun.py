@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .files import atomic_write_text, check_format, load_document
+from .files import atomic_write_text, check_format, json_plain, load_document
 from .geometry import inv_T
 from .kinematics import SingularityThresholds, load_robot
 from .sim.arm import Cell, PyBulletArm, load_cell
@@ -125,7 +125,7 @@ def report_path(trajectory_path: str | os.PathLike) -> Path:
 
 
 def save_report(report: DryRunReport, path: str | os.PathLike) -> Path:
-    return atomic_write_text(path, json.dumps(report.to_dict(), indent=2, default=_plain) + "\n")
+    return atomic_write_text(path, json.dumps(report.to_dict(), indent=2, default=json_plain) + "\n")
 
 
 def load_report(path: str | os.PathLike) -> DryRunReport:
@@ -141,14 +141,6 @@ def load_report(path: str | os.PathLike) -> DryRunReport:
         raise InputError(f"{path}: malformed dry-run report ({e})") from None
 
 
-def _plain(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(type(v).__name__)
-
-
 def tcp_offset_of(model, traj: Trajectory) -> np.ndarray:
     """T_flange_tcp (4, 4) the trajectory's TCP poses were computed with: from sample 0,
     checked on every sample (InputError if one disagrees by more than 1e-6 in any matrix
@@ -159,9 +151,8 @@ def tcp_offset_of(model, traj: Trajectory) -> np.ndarray:
     if err.max() > 1e-6:
         k = int(np.argmax(err > 1e-6))
         err = float(err[k])
-        if True:
-            raise InputError(f"trajectory sample {k}: T_base_tcp does not match {model.name}'s forward kinematics "
-                             f"of q (off by {err:.2e}); planned for another robot description?")
+        raise InputError(f"trajectory sample {k}: T_base_tcp does not match {model.name}'s forward kinematics "
+                         f"of q (off by {err:.2e}); planned for another robot description?")
     return T_flange_tcp
 
 

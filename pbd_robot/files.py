@@ -33,6 +33,18 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return path
 
 
+def json_plain(v: Any):
+    """``default=`` for ``json.dumps``: a numpy array as a list, a numpy scalar as a number,
+    a path as text; TypeError for anything else (nothing is written as its repr)."""
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON-serialisable: {type(v).__name__}")
+
+
 def read_text(path: str | os.PathLike, what: str = "file") -> str:
     path = Path(path)
     try:

@@ -71,6 +71,15 @@ class JointLimits:
         return float(m[j]), j
 
 
+HOME_Q_RAD = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)   # upper arm up, wrist down
+
+
+def home_q(limits: JointLimits) -> np.ndarray:
+    """(6,) the home configuration ``HOME_Q_RAD`` within ``limits`` [rad]: the IK's default
+    seed and the simulated arm's starting pose."""
+    return np.clip(np.array(HOME_Q_RAD), limits.q_min, limits.q_max)
+
+
 @dataclass(frozen=True)
 class DHTable:
     """Standard DH parameters, (6,) each: ``T_base_flange = prod_i Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``."""
@@ -309,8 +318,7 @@ class RobotModel:
         self.data = self.model.createData()
         self._reach_origin, self._reach_radius = self._reach_sphere()
         self._analytic = dh is not None and dh.is_ur
-        self._home = np.array([0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0])
-        self._home = np.clip(self._home, limits.q_min, limits.q_max)
+        self._home = home_q(limits)
         rng = np.random.default_rng(20240607)
         lo, hi = np.maximum(limits.q_min, -math.pi), np.minimum(limits.q_max, math.pi)
         self._restart_seeds = [self._home] + [rng.uniform(lo, hi) for _ in range(11)]

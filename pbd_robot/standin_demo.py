@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import InputError
-from .files import atomic_write_text
+from .files import atomic_write_text, json_plain
 from .geometry import closest_on_polyline, inv_T, make_T, pose_error, transform_points
 
 MARKER = ".pbd-robot-demo"
@@ -387,7 +387,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     total = time.perf_counter() - wall0
     figures["total_s"] = total
     atomic_write_text(out / "figures.json", json.dumps({"figures": figures, "stage_s": stage, "total_s": total},
-                                                       indent=2, default=_plain) + "\n")
+                                                       indent=2, default=json_plain) + "\n")
     files["figures"] = out / "figures.json"
     return DemoResult(out, report, files, stage, total, fid, figures, tuple(notes))
 
@@ -396,14 +396,6 @@ def _natural_seed(model, T_base_tcp: np.ndarray) -> np.ndarray:
     """(6,) IK of the first pose closest to an elbow-up, wrist-down posture facing the work
     (+x of the UR base frame, where the base joint is near pi) [rad]."""
     return model.ik(T_base_tcp, np.array([math.pi, -1.3, 1.6, -1.9, -1.57, 0.0]))
-
-
-def _plain(v):
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    return str(v)
 
 
 STANDIN_STALL_S = 0.25     # stall limit for the demo's replay through the local stand-in [s]

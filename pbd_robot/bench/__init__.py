@@ -13,9 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from ..files import atomic_write_text
+from ..files import atomic_write_text, json_plain
 from ..tables import format_table  # noqa: F401  (the benchmarks import it from here)
 
 DEFAULT_DIR = Path("bench_results")
@@ -36,7 +34,7 @@ def write_results(name: str, results: dict[str, Any], path: str | Path | None = 
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
         "results": results,
     }
-    return atomic_write_text(result_path(name, path), json.dumps(doc, indent=2, default=_plain) + "\n")
+    return atomic_write_text(result_path(name, path), json.dumps(doc, indent=2, default=json_plain) + "\n")
 
 
 def timed(fn, *args, repeat: int = 1, **kwargs) -> tuple[Any, list[float]]:
@@ -50,11 +48,3 @@ def timed(fn, *args, repeat: int = 1, **kwargs) -> tuple[Any, list[float]]:
     return result, times
 
 
-def _plain(v: Any):
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, Path):
-        return str(v)
-    raise TypeError(f"not JSON-serialisable: {type(v).__name__}")

@@ -32,6 +32,7 @@ import numpy as np
 from ..errors import InputError
 from ..files import as_array, as_float, check_format, field, load_document
 from ..geometry import make_T, matrix_from_rotvec, xyzw_from_matrix
+from ..kinematics import home_q
 
 CELL_FORMAT = "pbd-robot.cell"
 N_JOINTS = 6
@@ -171,9 +172,7 @@ class PyBulletArm:
         except BaseException:
             p.disconnect(self._cid)
             raise
-        home = np.clip(np.array([0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0]),
-                       model.limits.q_min, model.limits.q_max)
-        self.reset(home if q0 is None else q0)
+        self.reset(home_q(model.limits) if q0 is None else q0)
 
     # -- construction
     def _build(self) -> None:
