@@ -325,7 +325,8 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
 
     from ..sim.camera_standin import paced_stereo_factory
     from ..teach import TeachSettings, teach
-    from ..vision.sources import CameraSettings, CameraSource, process_pool, render_pair
+    from ..sim.source import process_pool, render_pair
+    from ..vision.sources import CameraSettings, CameraSource
 
     n = int(round(clip_s * fps))
     T0 = random_tool_pose(np.random.default_rng(seed + 3), 20.0, rig)
