@@ -30,7 +30,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .errors import InputError
-from .files import read_text
+from .files import open_new, read_text
 from .geometry import is_rigid, make_T, matrix_from_xyzw, xyzw_from_matrix
 
 FORMAT = "pbd-robot.demo"
@@ -167,11 +167,7 @@ class DemoRecorder:
         self.samples = 0
 
     def __enter__(self) -> "DemoRecorder":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            self._f = open(self.path, "w" if self.overwrite else "x", encoding="utf-8")
-        except FileExistsError:
-            raise InputError(f"{self.path}: file exists; choose another name or allow overwriting") from None
+        self._f = open_new(self.path, self.overwrite, "choose another name or allow overwriting")
         header = {"format": FORMAT, "version": VERSION, "metadata": self.metadata,
                   "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         self._write(header)

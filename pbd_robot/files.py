@@ -33,6 +33,17 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return path
 
 
+def open_new(path: Path, overwrite: bool, hint: str):
+    """``path`` opened for writing text (its folder made): a new file, or an existing one
+    replaced only when ``overwrite``; InputError "PATH: file exists; HINT" otherwise (a
+    recording is never lost to a new one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        return open(path, "w" if overwrite else "x", encoding="utf-8")
+    except FileExistsError:
+        raise InputError(f"{path}: file exists; {hint}") from None
+
+
 def json_plain(v: Any):
     """``default=`` for ``json.dumps``: a numpy array as a list, a numpy scalar as a number,
     a path as text; TypeError for anything else (nothing is written as its repr)."""

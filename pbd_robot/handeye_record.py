@@ -46,6 +46,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import InputError, UnreachableError
+from .files import open_new
 from .geometry import inv_T, make_T
 from .handeye import POINTS_FORMAT, SAMPLES_FORMAT, generate_calibration_poses, pose_diversity
 
@@ -149,11 +150,7 @@ class JsonlRecorder:
         self._f = None
 
     def __enter__(self) -> "JsonlRecorder":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            self._f = open(self.path, "w" if self.overwrite else "x", encoding="utf-8")
-        except FileExistsError:
-            raise InputError(f"{self.path}: file exists; choose another --out or pass --overwrite") from None
+        self._f = open_new(self.path, self.overwrite, "choose another --out or pass --overwrite")
         self._write({**self.header, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
         return self
 
