@@ -9,6 +9,9 @@ File (JSON Lines, UTF-8, one JSON object a line):
   last); ``"T": [[...] x4]`` (4x4) is accepted instead of ``p`` + ``q``. ``ids`` and
   ``waypoint`` are optional (default: unknown / false).
 - an event: ``{"event": "process_on", "t": 1.25}``.
+- a segment speed (written by ``pbd-robot edit``): ``{"speed": 0.3, "t0": 1.0, "t1": 2.5}``
+  — plan the part of the path taught between t0 and t1 [s] at this fraction (0, 1] of
+  the speed it would otherwise get.
 
 A recording is append-only and flushed after every line, so a crash loses at most the
 sample being written. :func:`read_demo` keeps every complete, valid line of a truncated
@@ -49,7 +52,9 @@ class Demonstration:
     waypoint   : (N,) bool, sample flagged as a waypoint by the operator
     events     : ((t [s], name), ...) e.g. ("process_on"), sorted by time
     marker_ids : per sample, the ids of the markers used (empty tuple: not recorded)
-    metadata   : free-form header values (operator, tool, calibration files, ...)
+    metadata   : free-form header values (operator, tool, calibration files, ...; an edited
+                 version names its parent: ``parent``, ``edit``)
+    speeds     : ((t0 [s], t1 [s], factor), ...) segment speeds, sorted by t0
     """
 
     times: np.ndarray
@@ -61,6 +66,7 @@ class Demonstration:
     events: tuple[tuple[float, str], ...] = ()
     marker_ids: tuple[tuple[int, ...], ...] = ()
     metadata: Mapping[str, Any] = dc_field(default_factory=dict)
+    speeds: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self):
         n = len(self.times)
@@ -74,6 +80,10 @@ class Demonstration:
             raise InputError(f"demonstration: marker_ids must have {n} entries, got {len(self.marker_ids)}")
         if n and np.any(np.diff(self.times) <= 0):
             raise InputError("demonstration: times must be strictly increasing")
+        for t0, t1, f in self.speeds:
+            if not (t1 > t0 and 0.0 < f <= 1.0):
+                raise InputError(f"demonstration: a segment speed needs t0 < t1 and a factor in (0, 1], "
+                                 f"got {t0:g}..{t1:g} s x{f:g}")
 
     def __len__(self) -> int:
         return len(self.times)
@@ -84,7 +94,7 @@ class Demonstration:
 
     @staticmethod
     def from_arrays(times, T_cam_tool, markers=None, residual_m=None, reproj_px=None, waypoint=None,
-                    events=(), marker_ids=(), metadata=None) -> "Demonstration":
+                    events=(), marker_ids=(), metadata=None, speeds=()) -> "Demonstration":
         """Build a demonstration from array-likes; quality arrays default to 5 markers, 0 residual."""
         times = np.asarray(times, dtype=np.float64)
         n = len(times)
@@ -98,6 +108,7 @@ class Demonstration:
             events=tuple(sorted((float(t), str(name)) for t, name in events)),
             marker_ids=tuple(tuple(int(i) for i in ids) for ids in marker_ids),
             metadata=dict(metadata or {}),
+            speeds=tuple(sorted((float(a), float(b), float(f)) for a, b, f in speeds)),
         )
 
 
@@ -111,7 +122,7 @@ _HASH_ROT = 1e-9
 
 def demo_hash(demo: Demonstration) -> str:
     """SHA-256 (hex) of a demonstration's content: times, poses, quality figures,
-    waypoint flags and events (not the free-form metadata). Poses are hashed at 0.1 um /
+    waypoint flags, events and segment speeds (not the free-form metadata). Poses are hashed at 0.1 um /
     1e-9 resolution so that the value survives a write/read of the demo file."""
     h = hashlib.sha256(b"pbd-robot.demo/1\0")
     h.update(np.round(demo.times * 1e9).astype("<i8").tobytes())  # ns
@@ -122,6 +133,8 @@ def demo_hash(demo: Demonstration) -> str:
     h.update(np.round(demo.reproj_px * 1e6).astype("<i8").tobytes())
     h.update(np.asarray(demo.waypoint, dtype=np.uint8).tobytes())
     h.update(json.dumps([[round(t, 9), name] for t, name in demo.events]).encode())
+    if demo.speeds:
+        h.update(json.dumps([[round(a, 9), round(b, 9), round(f, 9)] for a, b, f in demo.speeds]).encode())
     return h.hexdigest()
 
 
@@ -209,6 +222,12 @@ class DemoRecorder:
             raise InputError(f"{self.path}: an event needs a name")
         self._write({"event": name, "t": float(t)})
 
+    def speed(self, t0: float, t1: float, factor: float) -> None:
+        """Append a segment speed: the path taught from t0 to t1 [s] at ``factor`` (0, 1]."""
+        if self._f is None:
+            raise InputError(f"{self.path}: recorder is not open (use it in a with-block)")
+        self._write({"speed": float(factor), "t0": float(t0), "t1": float(t1)})
+
     def _write(self, record: dict) -> None:
         self._f.write(json.dumps(record, separators=(",", ":")) + "\n")
         self._f.flush()
@@ -236,6 +255,8 @@ def save_demo(demo: Demonstration, path: str | os.PathLike, overwrite: bool = Fa
                     waypoint=bool(demo.waypoint[i]), marker_ids=ids[i])
         for ev in events:
             rec.event(*ev)
+        for t0, t1, f in demo.speeds:
+            rec.speed(t0, t1, f)
     return Path(path)
 
 
@@ -343,6 +364,7 @@ def read_demo(path: str | os.PathLike) -> DemoRead:
     dropped: list[DroppedLine] = []
     samples: list[tuple] = []
     events: list[tuple[float, str]] = []
+    speeds: list[tuple[float, float, float]] = []
     last_t = -np.inf
     for k, line in enumerate(raw_lines[1:], start=2):
         if not line.strip():
@@ -363,6 +385,12 @@ def read_demo(path: str | os.PathLike) -> DemoRead:
                     raise ValueError("event name must be a non-empty string")
                 events.append((_number(rec, "t"), name))
                 continue
+            if "speed" in rec:
+                t0, t1, f = _number(rec, "t0"), _number(rec, "t1"), _number(rec, "speed")
+                if not (t1 > t0 and 0.0 < f <= 1.0):
+                    raise ValueError(f"a segment speed needs t0 < t1 and speed in (0, 1], got {t0}..{t1} x{f}")
+                speeds.append((t0, t1, f))
+                continue
             sample = _parse_sample(rec)
         except ValueError as e:
             dropped.append(DroppedLine(k, str(e)))
@@ -378,7 +406,7 @@ def read_demo(path: str | os.PathLike) -> DemoRead:
     demo = Demonstration.from_arrays(
         times=t, T_cam_tool=np.stack(T), markers=markers, residual_m=residual, reproj_px=reproj,
         waypoint=waypoint, events=events,
-        marker_ids=ids if any(ids) else (), metadata=metadata)
+        marker_ids=ids if any(ids) else (), metadata=metadata, speeds=speeds)
     return DemoRead(demo=demo, dropped=tuple(dropped), lines=len(raw_lines))
 
 

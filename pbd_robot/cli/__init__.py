@@ -18,7 +18,7 @@ import traceback
 from ..errors import InputError, PbdError
 
 # Modules that add commands, in help order.
-COMMAND_MODULES = ("tracking", "stereo", "handeye", "kinematics", "sim", "planning", "simcontroller", "replay", "teach",
+COMMAND_MODULES = ("tracking", "stereo", "handeye", "kinematics", "sim", "planning", "edit", "simcontroller", "replay", "teach",
                    "standin_demo")
 
 EXIT_ERROR = 1

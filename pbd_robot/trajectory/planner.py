@@ -166,18 +166,19 @@ def _rotation_deviation(P: np.ndarray, R: Rotation, ref_P: np.ndarray, ref_R: Ro
 def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np.ndarray, q_start: np.ndarray,
                    limits: Limits, period_s: float, settings: PathSettings, min_speed_time: float | None,
                    where: Callable[[int], str], what: str, stops: np.ndarray = np.zeros(0, dtype=int),
-                   holds_s: np.ndarray = np.zeros(0)) -> _PathLeg:
+                   holds_s: np.ndarray = np.zeros(0), scale0: np.ndarray | None = None) -> _PathLeg:
     """Knots on a reference path ref_T (R, 4, 4): IK, time, check the TCP path against the
     reference and the TCP speed; add knots / slow down where needed; repeat. ``stops``
     (indices into the reference, each one of the knots): the robot rests there for
-    ``holds_s``."""
+    ``holds_s``. ``scale0`` (K,): the path speed at each knot starts as this fraction
+    (segment speeds); default 1."""
     ik = robot.ik_path(ref_T[knots], q_start)
     if not ik.report.ok:
         raise PlanError(f"{what}: part of the path cannot be reached, refusing to plan: "
                         + _describe_unreachable(ik.report, lambda i: where(int(knots[i]))))
     q_knots = ik.q
     knots = np.asarray(knots)
-    scale = np.ones(len(knots))
+    scale = np.ones(len(knots)) if scale0 is None else np.asarray(scale0, dtype=np.float64).copy()
     ref_P = ref_T[:, :3, 3]
     ref_R = Rotation.from_matrix(ref_T[:, :3, :3])
     for attempt in range(settings.max_refinements + 1):
@@ -384,12 +385,18 @@ def plan(req: PlanRequest) -> PlanResult:
                 span = f"{holds.min():.2f}" if holds.max() - holds.min() < 5e-3 else f"{holds.min():.2f}-{holds.max():.2f}"
                 notes.append(f"stops at {len(stops)} dwell(s) of the demonstration, holding {span} s at each")
             lap("dwells")
+        ref_factor = segment_speed(demo.speeds, times[sl][ref_index])
+        edges = np.flatnonzero(np.diff(ref_factor) != 0)          # knots where a segment speed starts or ends
+        keep = np.unique(np.concatenate([stops, edges, edges + 1])).astype(int)
         knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad,
-                         keep=stops)
+                         keep=keep)
         lap("decimate")
+        if demo.speeds:
+            notes.append(f"{len(demo.speeds)} segment speed(s) of the demonstration: "
+                         + ", ".join(f"{a:.2f}-{b:.2f} s x{f:g}" for a, b, f in demo.speeds))
         leg = _plan_path_leg(robot, ref_T, ref_t, knots, q_seed, limits, period, req.path, timing_speed,
                              lambda i: sample_name(int(ref_index[i]), sl.start), "continuous path",
-                             stops=stops, holds_s=holds)
+                             stops=stops, holds_s=holds, scale0=ref_factor[knots])
         stage["ik+timing+verify"] = time.perf_counter() - clock
         clock = time.perf_counter()
         timed, report = leg.timed, leg.reachability
@@ -410,7 +417,11 @@ def plan(req: PlanRequest) -> PlanResult:
                 report, lambda i: f"waypoint {i} ({wps[i].kind} at t = {wps[i].t_s:.2f} s)"))
         lap("ik")
         parts, dev_m, dev_rad = [], 0.0, 0.0
+        full_limits = limits
+        seg_factor = segment_speed(demo.speeds, np.array([0.5 * (wps[i].t_s + wps[i + 1].t_s)
+                                                          for i in range(len(wps) - 1)]))
         for i in range(len(wps) - 1):
+            limits = full_limits.scaled(float(seg_factor[i])) if seg_factor[i] < 1.0 else full_limits
             what = f"segment {i} (waypoint {i} -> {i + 1})"
             demo_T = times[wps[i + 1].first] - times[wps[i].last]
             min_dur = demo_T / req.speed if req.keep_timing else None
@@ -427,6 +438,7 @@ def plan(req: PlanRequest) -> PlanResult:
                 dev_m, dev_rad = max(dev_m, leg.deviation_m), max(dev_rad, leg.deviation_rad)
             # every leg ends exactly where the next starts
             ik.q[i + 1] = parts[-1].q[-1]
+        limits = full_limits
         whole = concatenate(parts, period)
         # keep only the waypoints as knots (intermediate knots of linear legs are internal)
         ends = np.cumsum([0] + [len(p.q) - 1 for p in parts])
@@ -456,6 +468,17 @@ def plan(req: PlanRequest) -> PlanResult:
                       peak_tcp_speed_m_s=float(speed.max(initial=0.0)), worst_deviation_m=float(dev_m),
                       worst_deviation_rad=float(dev_rad), waypoint_errors=waypoint_errors, outliers=outliers,
                       trimmed_s=trimmed_s, stage_s=stage, notes=tuple(notes), event_offsets_m=placed.offset_m)
+
+
+def segment_speed(speeds, t: np.ndarray) -> np.ndarray:
+    """(N,) the segment-speed factor at demonstration times t (N,) [s]: the smallest factor of
+    the spans (t0, t1, factor) that contain it, 1 outside every span."""
+    t = np.asarray(t, dtype=np.float64)
+    f = np.ones(len(t))
+    for t0, t1, factor in speeds:
+        inside = (t >= t0) & (t <= t1)
+        f[inside] = np.minimum(f[inside], factor)
+    return f
 
 
 NEUTRAL_EVENT = "mark"     # what teach records for a trigger in continuous mode: no output
