@@ -108,6 +108,12 @@ class DryRunReport:
             f"worst: tracking {f['max_tracking_error_m'] * 1e3:.4f} mm, clearance {f['min_clearance_m'] * 1e3:.1f} mm "
             f"({f['min_clearance_pair']}), TCP speed {f['peak_tcp_speed_m_s'] * 1e3:.0f} mm/s, "
             f"|sin q5| {f['min_wrist']:.3f}, |sin q3| {f['min_elbow']:.3f}, shoulder {f['min_shoulder_m'] * 1e3:.0f} mm")
+        for e in f.get("process_events", ()):
+            v = ("on" if e["value"] else "off") if isinstance(e["value"], bool) else f"{e['value']:g}"
+            lines.append(f"process: {e['output']} {v} ({e['event']}) at t = {e['t_s']:.3f} s, "
+                         f"{e['path_s_m'] * 1e3:.1f} mm along the path, TCP ("
+                         + ", ".join(f"{x * 1e3:.1f}" for x in e["xyz_m"])
+                         + f") mm; commanded at sample {e['sample']} ({e['lead_s'] * 1e3:.0f} ms early)")
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -269,6 +275,11 @@ def dry_run(traj: Trajectory, settings: DryRunSettings = DryRunSettings(), model
         figures["max_tracking_error_m"] = float(dev.max())
         figures["max_tracking_error_sample"] = int(dev.argmax())
         figures["tracking_checked"] = bool(settings.tracking)
+    if traj.events:      # where each process output switches (the table of the report)
+        from .trajectory.events import at_time
+        figures["process_events"] = [{"event": e.name, "output": e.output, "value": e.value, "sample": e.sample,
+                                      "t_s": e.t, "lead_s": e.lead_s, "path_s_m": e.path_s,
+                                      "xyz_m": at_time(P, traj.period_s, e.t).tolist()} for e in traj.events]
     findings.sort(key=lambda f: (f.sample, KINDS.index(f.kind)))
     wall = time.perf_counter() - t_start
     return DryRunReport(traj.trajectory_hash, traj.robot, not findings, M, traj.duration_s, tuple(findings), figures,

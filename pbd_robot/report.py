@@ -51,6 +51,25 @@ class ReportData:
     stage_s: dict
     notes: tuple[str, ...] = ()
     files: dict = field(default_factory=dict)
+    process: tuple = ()     # ProcessSwitch per output switch of a process event
+
+
+@dataclass(frozen=True)
+class ProcessSwitch:
+    """Where a process output switched, against where the operator switched it, base frame [m].
+
+    operator_xyz : the tool tip when the operator pressed the pedal (the truth)
+    planned_xyz : the planned tool tip at the event's place
+    executed_xyz : the executed tool tip when the output took effect (switched on the
+        controller + its lead: the valve's latency); None if it never switched
+    """
+    event: str
+    output: str
+    value: object
+    operator_xyz: np.ndarray
+    planned_xyz: np.ndarray
+    executed_xyz: np.ndarray | None
+    switched_t_s: float | None      # when it switched, on the trajectory's time axis [s]
 
 
 def _plt():
@@ -88,6 +107,19 @@ def plot_paths(data: ReportData, path: Path) -> str:
     for P, style, label in curves:
         top.plot(P[:, 0] * mm, P[:, 1] * mm, label=label, **style)
     top.scatter(H[:, 0], H[:, 1], color="k", marker="x", s=30, label="holes")
+    for i, sw in enumerate(data.process):
+        for P, style, label in ((sw.operator_xyz, dict(color="tab:green", marker="*", s=140), "operator switched"),
+                                (sw.executed_xyz, dict(facecolors="none", edgecolors="tab:red", marker="o", s=90),
+                                 "output switched (executed)")):
+            if P is None:
+                continue
+            lab = label if i == 0 else None
+            ax.scatter([P[0] * mm], [P[1] * mm], [P[2] * mm], label=lab, **style)
+            top.scatter([P[0] * mm], [P[1] * mm], label=lab, **style)
+        top.annotate(f"{sw.event}", (sw.operator_xyz[0] * mm, sw.operator_xyz[1] * mm), fontsize=7,
+                     xytext=(4, 4), textcoords="offset points", color="tab:green")
+    if data.process:
+        ax.legend(loc="upper left", fontsize=8)
     top.set_xlabel("x [mm]"); top.set_ylabel("y [mm]")
     top.set_aspect("equal", adjustable="datalim")
     top.grid(alpha=0.3)
@@ -199,6 +231,26 @@ def write_report(folder: str | os.PathLike, data: ReportData) -> Path:
     for name, values in data.figures.items():
         if isinstance(values, dict):
             sections.append(f"<h3>{html.escape(name)}</h3>" + _table((k, _fmt(v)) for k, v in values.items()))
+    process = ""
+    if data.process:
+        head = ("event", "output", "value", "switched at t [s]", "operator switched at [mm]", "planned place [mm]",
+                "executed, when it switched [mm]", "planned - operator [mm]", "executed - operator [mm]")
+        rows = []
+        for sw in data.process:
+            xyz = lambda P: "-" if P is None else ", ".join(f"{x * 1e3:.1f}" for x in P)
+            dist = lambda P: "-" if P is None else f"{np.linalg.norm(P - sw.operator_xyz) * 1e3:.2f}"
+            rows.append((sw.event, sw.output, _fmt(sw.value), "-" if sw.switched_t_s is None else f"{sw.switched_t_s:.3f}",
+                         xyz(sw.operator_xyz), xyz(sw.planned_xyz), xyz(sw.executed_xyz), dist(sw.planned_xyz),
+                         dist(sw.executed_xyz)))
+        cells = lambda r, tag: "".join(f"<{tag}>{html.escape(str(c))}</{tag}>" for c in r)
+        process = ("<h2>Process: where the outputs switched</h2><p>The scripted operator switched the dispenser "
+                   "with a pedal while teaching; the plan placed each switch at its place on the path, and replay "
+                   "set the output early by its lead (the dispenser's latency), so that it takes effect there. "
+                   "Positions are tool tips in the robot base frame; executed: the true tip when the output took "
+                   "effect (the stand-in's own output bits, plus the lead). Markers on the path plots above: "
+                   "star = operator, circle = executed.</p>"
+                   f"<table><tr>{cells(head, 'th')}</tr>" + "".join(f"<tr>{cells(r, 'td')}</tr>" for r in rows)
+                   + "</table>")
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in data.notes) or "<li>none</li>"
     files = _table(data.files.items())
     doc = f"""<!DOCTYPE html>
@@ -213,6 +265,7 @@ tip path the scripted operator drew, both in the robot base frame of the synthet
 This is tracking, both calibrations, planning and execution together.</p>
 {_table(acc)}
 <img src="{images['paths']}" alt="paths"><img src="{images['deviation']}" alt="deviation">
+{process}
 <h2>Joints</h2><img src="{images['joints']}" alt="joints"><img src="{images['speeds']}" alt="speeds">
 <h2>Stages</h2>{_table((k, f"{v:.2f} s") for k, v in stage.items())}<img src="{images['stages']}" alt="stages">
 <h2>Figures per stage</h2>{''.join(sections)}

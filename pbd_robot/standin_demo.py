@@ -9,7 +9,9 @@ Stages (each timed; every file a user would keep is written to the output folder
    rig renders the tool, the tracker finds it, the arm reports its flange ->
    :func:`calibrate_robot_held` -> ``handeye.yaml`` (T_base_cam and T_flange_tool);
 3. ``teach`` — the scripted operator touches the holes of the half-cylinder, filmed by
-   the synthetic rig, through :func:`pbd_robot.teach.teach` -> ``demo.jsonl``;
+   the synthetic rig, through :func:`pbd_robot.teach.teach` -> ``demo.jsonl``; along the
+   first row of holes it switches a dispenser on and off with its pedal (``process_on`` /
+   ``process_off``, mapped to ``digital_out[0]`` by the shipped cell file);
 4. ``plan`` — :func:`pbd_robot.trajectory.plan` (continuous) for the robot whose TCP is
    the tool's tip as calibrated -> ``trajectory.json``;
 5. ``dry run`` — :func:`pbd_robot.dryrun.dry_run` in a cell with the body as a box;
@@ -17,7 +19,9 @@ Stages (each timed; every file a user would keep is written to the output folder
    ``ur://127.0.0.1``) or on :class:`SimRobot`;
 7. ``fidelity`` — the executed tool tip (measured joints, forward kinematics with the TRUE
    tool on the flange) against the tip path the operator drew (true T_base_cam), in the
-   base frame: RMS and max; and per hole;
+   base frame: RMS and max; and per hole; and where each process output switched on the
+   executed path (the controller's own output bits plus the lead) against where the
+   operator switched it;
 8. ``report`` — ``report.html`` with PNGs (:mod:`pbd_robot.report`).
 """
 
@@ -305,7 +309,8 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
         taught = teach(source, tracker, demo_path, TeachSettings(mode="continuous", trigger="dwell"),
                        metadata={"operator": "scripted (pbd_robot.sim.operator.hole_task)", "robot": st.robot},
                        reach=ReachCheck(tcp_model, he.T_base_cam), on_message=say, on_pose=on_pose,
-                       on_status=(lambda s: progress("teach", s.index + 1, n_frames)) if progress else None)
+                       on_status=(lambda s: progress("teach", s.index + 1, n_frames)) if progress else None,
+                       scripted_events=script.events)
     files["demo"] = demo_path
     e = np.array(tip_err)
     figures["teach"] = {"frames": taught.frames, "samples": taught.samples, "lost_frames": taught.lost_frames,
@@ -319,15 +324,20 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     # the tool is long (160 mm from flange to tip): turning it about the tip swings the
     # wrist, so knots at most 5 deg apart keep the IK's joint steps small
     q_seed = _natural_seed(tcp_model, he.T_base_cam @ demo.T_cam_tool[0])
+    from .process import load_process_map
+    from .resources import packaged_file
+    process_map = load_process_map(packaged_file("calib", "cell.yaml"))
     result = plan(PlanRequest(demo=demo, robot=tcp_model, T_base_cam=he.T_base_cam, mode="continuous", speed=st.speed,
-                              q_seed=q_seed, path=PathSettings(max_step_rad=math.radians(5.0))))
+                              q_seed=q_seed, path=PathSettings(max_step_rad=math.radians(5.0)), process=process_map))
     traj = result.trajectory
     files["trajectory"] = save_trajectory(traj, out / "trajectory.json")
     figures["plan"] = {"duration_s": result.duration_s, "knots": len(traj.knots),
                        "worst_deviation_mm": result.worst_deviation_m * 1e3,
                        "peak_tcp_speed_mm_s": result.peak_tcp_speed_m_s * 1e3,
                        "peak_qd": result.peak_qd.tolist(), "qd_limit": result.qd_limit.tolist(),
-                       "samples_dropped": int(result.outliers.dropped)}
+                       "samples_dropped": int(result.outliers.dropped),
+                       "process_events": len(traj.events),
+                       "event_offset_max_mm": float(result.event_offsets_m.max(initial=0.0)) * 1e3}
     lap("plan")
 
     # 5. dry run in the cell (table + the body)
@@ -340,7 +350,8 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     lap("dry run")
 
     # 6. replay
-    execution, where = _replay(traj, tcp_model, rehearsal, st, out, notes, say)
+    execution, where, switched = _replay(traj, tcp_model, rehearsal, st, out, notes, say,
+                                         {o.name: v for o, v in process_map.safe.items()})
     figures["replay"] = {"on": where, "completed": execution.completed, "samples": int(len(execution.sample)),
                          "max_path_deviation_mm": execution.max_path_deviation_m * 1e3,
                          "max_tracking_deviation_mm": execution.max_deviation_m * 1e3, "cause": execution.cause,
@@ -368,6 +379,13 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     fid = fidelity(executed, drawn, holes)
     figures["fidelity"] = {"rms_mm": fid.rms_m * 1e3, "max_mm": fid.max_m * 1e3,
                            "coverage_max_mm": fid.coverage_max_m * 1e3, "holes_mm": (fid.holes_m * 1e3).tolist()}
+    process_rows = process_switches(traj, execution, switched, script, executed,
+                                    (np.stack([flange_model.fk(q) for q in traj.q]) @ T_flange_tool_true)[:, :3, 3])
+    figures["process"] = {f"{sw.event} {sw.output}": {
+        "executed_vs_operator_mm": None if sw.executed_xyz is None else
+        float(np.linalg.norm(sw.executed_xyz - sw.operator_xyz)) * 1e3,
+        "planned_vs_operator_mm": float(np.linalg.norm(sw.planned_xyz - sw.operator_xyz)) * 1e3,
+        "switched_t_s": sw.switched_t_s} for sw in process_rows}
     lap("fidelity")
 
     # 8. report
@@ -380,7 +398,8 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
         holes_base=holes, traj_t=traj.t, traj_q=traj.q, traj_qd=traj.qd, q_min=traj.limits.q_min,
         q_max=traj.limits.q_max, qd_max=traj.limits.qd_max, exec_t=execution.t_s[0] + execution.measured_s - execution.measured_s[0],
         exec_q=execution.q, exec_qd=execution.qd,
-        fidelity=fid, executed_deviation_m=closest_on_polyline(executed, drawn)[0], figures=figures, stage_s=dict(stage), notes=tuple(notes), files={k: str(v.name) for k, v in files.items()})
+        fidelity=fid, executed_deviation_m=closest_on_polyline(executed, drawn)[0], figures=figures, stage_s=dict(stage), notes=tuple(notes), files={k: str(v.name) for k, v in files.items()},
+        process=tuple(process_rows))
     report = write_report(out, data)
     lap("report")
     total = time.perf_counter() - wall0
@@ -389,6 +408,37 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
                                                        indent=2, default=_plain) + "\n")
     files["figures"] = out / "figures.json"
     return DemoResult(out, report, files, stage, total, fid, figures, tuple(notes))
+
+
+def process_switches(traj, execution, switched, script, executed_tip: np.ndarray, planned_tip: np.ndarray):
+    """Per process event of the trajectory: where the operator switched it (the script's
+    drawn tip at its time), the planned tip at its place, and the executed tip when the
+    output took effect. ``switched``: [(t on the stream's clock from its first target [s],
+    output, value)] as the controller (or SimRobot) applied them; executed_tip (K,3) per
+    executed period, planned_tip (M,3) per sample, base frame [m]."""
+    from .report import ProcessSwitch
+    from .trajectory.events import at_time
+    script_events = list(script.events)
+    sent = np.asarray(execution.sent_s, dtype=float)
+    rows = []
+    used = set()
+    for e in traj.events:
+        match = [i for i, (t, n) in enumerate(script_events) if n == e.name and i not in used]
+        if not match:
+            continue
+        used.add(match[0])
+        t_op = script_events[match[0]][0]
+        op = script.tip_base(np.array([t_op]))[0]
+        planned = at_time(planned_tip, traj.period_s, e.t)
+        want = e.t + execution.output_lag_s - e.lead_s     # when the command was due, stream clock
+        cands = [t for t, o, v in switched if o == e.output and v == e.value]
+        exe, t_sw = None, None
+        if cands and len(sent):
+            t_cmd = min(cands, key=lambda t: abs(t - want))
+            t_sw = t_cmd + e.lead_s                        # the output takes effect after its lead
+            exe = np.array([np.interp(t_sw, sent, executed_tip[:, c]) for c in range(3)])
+        rows.append(ProcessSwitch(e.name, e.output, e.value, op, planned, exe, t_sw))
+    return rows
 
 
 def _natural_seed(model, T_base_tcp: np.ndarray) -> np.ndarray:
@@ -409,9 +459,11 @@ STANDIN_STALL_S = 0.25     # stall limit for the demo's replay through the local
 STANDIN_WATCHDOG_S = 0.5   # its controller-side watchdog [s]
 
 
-def _replay(traj, tcp_model, rehearsal, st: DemoSettings, out: Path, notes: list, say):
+def _replay(traj, tcp_model, rehearsal, st: DemoSettings, out: Path, notes: list, say, safe_outputs=None):
     """Stream the trajectory: through the controller stand-in (``ur://127.0.0.1``) when
-    asked for and it starts, else (or when that replay does not complete) on SimRobot."""
+    asked for and it starts, else (or when that replay does not complete) on SimRobot.
+    Returns (report, where, switched): switched = [(t [s] from the stream's first target,
+    output, value)] as the controller applied them (the stand-in's own output log)."""
     from .robot import connect_robot, stream
     from .robot.ur import URSettings
     if st.replay == "controller":
@@ -429,9 +481,12 @@ def _replay(traj, tcp_model, rehearsal, st: DemoSettings, out: Path, notes: list
                 # real arm keeps the strict defaults (a 20 ms stall is a fault there).
                 with connect_robot(f"ur://{host}", tcp_model, tcp_model.period_s,
                                    settings=URSettings(watchdog_s=STANDIN_WATCHDOG_S)) as robot:
-                    report = stream(robot, traj, approval=rehearsal, stall_timeout_s=STANDIN_STALL_S)
+                    report = stream(robot, traj, approval=rehearsal, stall_timeout_s=STANDIN_STALL_S,
+                                    safe_outputs=safe_outputs)
                 if report.completed:
-                    return report, f"UR controller stand-in (ur://{host}, ur_rtde client)"
+                    changes = json.loads(ctl.control("outputs"))["changes"]
+                    return (report, f"UR controller stand-in (ur://{host}, ur_rtde client)",
+                            _switched_from_bits(changes, report.stream_start_s, traj))
                 notes.append(f"replay through the controller stand-in stopped: {report.cause}; replayed on SimRobot")
                 say(notes[-1])
             except Exception as e:   # the stand-in is optional: say why and replay on SimRobot
@@ -440,7 +495,25 @@ def _replay(traj, tcp_model, rehearsal, st: DemoSettings, out: Path, notes: list
             finally:
                 ctl.stop()
     with connect_robot("sim", tcp_model, tcp_model.period_s) as robot:
-        report = stream(robot, traj, approval=rehearsal)
+        report = stream(robot, traj, approval=rehearsal, safe_outputs=safe_outputs)
+        switched = [(t - report.stream_start_s, o, v) for t, o, v in robot.output_log]
     if not report.completed:
         raise InputError(f"replay on SimRobot stopped: {report.cause}")
-    return report, "SimRobot (PyBullet)"
+    return report, "SimRobot (PyBullet)", switched
+
+
+def _switched_from_bits(changes, stream_start_s: float, traj) -> list:
+    """The stand-in's output changes ``[t_s, bits, a0, a1]`` as (t from the stream's first
+    target [s], output, value) for the digital outputs the trajectory's events use."""
+    from .process import Output
+    shift = {"digital_out": 0, "tool_digital_out": 16}
+    outs = sorted({e.output for e in traj.events if Output.parse(e.output).digital})
+    out, prev = [], 0
+    for t, bits, _, _ in changes:
+        for name in outs:
+            o = Output.parse(name)
+            b = 1 << (shift[o.kind] + o.index)
+            if (bits ^ prev) & b:
+                out.append((t - stream_start_s, name, bool(bits & b)))
+        prev = bits
+    return out

@@ -50,6 +50,8 @@ class TeachSettings:
     dwell_s, dwell_m : a dwell is the tool held within dwell_m [m] for dwell_s [s]
     preview_every : rewrite the preview every this many pairs
     max_duration_s : stop after this much source time [s] (None: until the source ends)
+    trigger_events : continuous mode: the event names a trigger records in turn (default
+        ``("mark",)``; a foot pedal switching a process: ``("process_on", "process_off")``)
     """
 
     mode: str = "continuous"
@@ -58,6 +60,7 @@ class TeachSettings:
     dwell_m: float = 1.5e-3
     preview_every: int = 10
     max_duration_s: float | None = None
+    trigger_events: tuple[str, ...] = ("mark",)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -68,6 +71,8 @@ class TeachSettings:
             raise InputError(f"dwell time and tolerance must be positive, got {self.dwell_s} s, {self.dwell_m} m")
         if self.max_duration_s is not None and not self.max_duration_s > 0:
             raise InputError(f"maximum duration must be positive, got {self.max_duration_s} s")
+        if not self.trigger_events or not all(isinstance(n, str) and n.isidentifier() for n in self.trigger_events):
+            raise InputError(f"trigger events must be names (letters, digits, _), got {self.trigger_events!r}")
         if int(self.preview_every) != self.preview_every or self.preview_every < 1:
             raise InputError(f"preview interval must be a positive number of frames, got {self.preview_every}")
 
@@ -332,11 +337,14 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
           preview: PreviewWriter | None = None, key_trigger: KeyTrigger | None = None,
           on_status: Callable[[FrameStatus], None] | None = None,
           on_message: Callable[[str], None] | None = None,
-          on_pose: Callable[[FramePair, ToolPose], None] | None = None) -> TeachResult:
+          on_pose: Callable[[FramePair, ToolPose], None] | None = None,
+          scripted_events: tuple[tuple[float, str], ...] = ()) -> TeachResult:
     """Record a demonstration from ``source`` into ``out_path`` (see the module docstring).
 
     The source must be opened by the caller (``with source: teach(source, ...)``).
     ``on_pose(pair, pose)`` sees every tracked pair (ground-truth checks in tests).
+    ``scripted_events`` ((t [s], name), ...): events a script marks (the synthetic cell's
+    operator), recorded at their own times as the recording passes them.
     Raises InputError before recording when the first pair does not fit the calibration;
     camera faults and Ctrl-C end the recording and are reported in the result.
     """
@@ -346,6 +354,8 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     meta = {"source": source.name, "mode": settings.mode, "trigger": settings.trigger,
             "image_size": [width, height], **dict(metadata or {})}
     dwell = _DwellDetector(settings.dwell_s, settings.dwell_m) if settings.trigger == "dwell" else None
+    script_events = sorted((float(t), str(n)) for t, n in scripted_events)
+    fired_count = 0
     frames = samples = lost_frames = waypoints = events = unreachable = 0
     lost_spans: list[list] = []
     stopped_by, fault = "end of source", False
@@ -411,8 +421,12 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                                 flag = True
                                 waypoints += 1
                             else:
-                                rec.event(pair.t_s, "mark")
+                                rec.event(pair.t_s, settings.trigger_events[fired_count % len(settings.trigger_events)])
+                                fired_count += 1
                                 events += 1
+                        while script_events and script_events[0][0] <= pair.t_s:
+                            rec.event(*script_events.pop(0))
+                            events += 1
                         rec.add(pair.t_s, pose.T_cam_tool, markers=len(pose.markers), residual_m=pose.residual_m,
                                 reproj_px=pose.reproj_px, waypoint=flag, marker_ids=pose.markers)
                         samples += 1

@@ -23,6 +23,14 @@ def test_demo_follows_the_drawn_path_within_a_millimetre(tmp_path, capsys):
     # hole (0.21 mm on SimRobot and through the controller stand-in's servoJ)
     assert max(figures["fidelity"]["holes_mm"]) < 1.0
     assert figures["dryrun"]["passed"] and figures["replay"]["completed"]
+    # the process: the operator switched the dispenser on and off along the first row; the
+    # output took effect on the executed path within 1.5 mm of where the operator switched it
+    # (0.32 / 0.46 mm measured through the stand-in; tracking and both calibrations included)
+    process = figures["process"]
+    assert set(process) == {"process_on digital_out[0]", "process_off digital_out[0]"}
+    for row in process.values():
+        assert row["executed_vs_operator_mm"] is not None and row["executed_vs_operator_mm"] < 1.5
+    assert "Process: where the outputs switched" in (out / "report.html").read_text()
 
 
 def test_demo_refuses_a_folder_with_someone_elses_files(tmp_path):

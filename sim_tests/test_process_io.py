@@ -63,7 +63,8 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
     errors = []
     for e in bead_traj.events:
         seen = [t for t, v in _switch_times(changes, e.output) if v == e.value]
-        planned = rep.stream_start_s + e.t - e.lead_s
+        # the arm reaches the place servoJ's lookahead after the stream sent it (output_lag_s)
+        planned = rep.stream_start_s + e.t + rep.output_lag_s - e.lead_s
         t_ctrl = min(seen, key=lambda t: abs(t - planned))
         errors.append(t_ctrl - planned)
     # the end of the stream put both outputs off
@@ -73,9 +74,11 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
           f"stream lateness p99 {lat['p99_s'] * 1e3:.2f} ms, max {lat['max_s'] * 1e3:.1f} ms")
     # rounding to a period (<= 1 ms) + the write; a machine pause of either process adds to it,
     # so the bound here is 2 ms plus how late the stream's period was (the report measures it)
+    assert rep.output_lag_s == pytest.approx(0.05)
     late = {int(k): float(x) for k, x in zip(rep.sample, rep.lateness_s)}
+    lag = round(rep.output_lag_s / bead_traj.period_s)
     for e, err in zip(bead_traj.events, errors):
-        assert -1.0e-3 - 1e-4 <= err <= 2e-3 + late.get(e.sample, 0.0) + 0.05, (e, err)
+        assert -1.0e-3 - 1e-4 <= err <= 2e-3 + late.get(e.sample + lag, 0.0) + 0.05, (e, err)
 
 
 def test_protective_stop_mid_bead_turns_the_dispenser_off(ur_standin, model, bead_traj):

@@ -15,6 +15,9 @@ def register(commands, groups) -> None:
                    help="waypoints: a trigger flags a waypoint; continuous: a trigger records an event (default)")
     p.add_argument("--trigger", choices=("auto", "key", "dwell", "none"), default="auto",
                    help="key: Enter/space on the terminal; dwell: holding the tool still; auto: key on a TTY, else dwell")
+    p.add_argument("--trigger-events", default="mark", metavar="NAMES",
+                   help="continuous mode: the events a trigger records in turn, comma-separated (default mark; "
+                        "a pedal switching a dispenser: process_on,process_off)")
     p.add_argument("--dwell-s", type=float, default=0.5, help="dwell trigger: still for this long [s] (default 0.5)")
     p.add_argument("--dwell-tolerance-mm", type=float, default=1.5, help="dwell trigger: within this [mm] (default 1.5)")
     p.add_argument("--calib", help="stereo calibration (default: calib/stereo.yaml)")
@@ -83,7 +86,8 @@ def _teach(args) -> int:
         raise InputError("--trigger key needs a terminal on stdin; use --trigger dwell")
     settings = TeachSettings(mode=args.mode, trigger=trigger,
                              dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3,
-                             preview_every=args.preview_every, max_duration_s=args.max_duration_s)
+                             preview_every=args.preview_every, max_duration_s=args.max_duration_s,
+                             trigger_events=tuple(n.strip() for n in args.trigger_events.split(",") if n.strip()))
     reach = None
     if args.robot:
         from ..handeye import load_handeye
@@ -94,6 +98,7 @@ def _teach(args) -> int:
             model = model.with_tcp(he.T_flange_tool)
         reach = ReachCheck(model, he.T_base_cam)
     source, _ = _source(args, rig)
+    scripted = tuple(getattr(getattr(source, "script", None), "events", ()) or ())   # the sim operator's pedal
     preview = PreviewWriter(args.preview, rig, tool) if args.preview else None
     console = Console(stderr=True)
     tracker = Tracker(rig, tool)
@@ -115,10 +120,11 @@ def _teach(args) -> int:
             if trigger == "key":
                 with KeyTrigger() as keys:
                     result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
-                                   preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message)
+                                   preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message,
+                                   scripted_events=scripted)
             else:
                 result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
-                               preview=preview, on_status=on_status, on_message=on_message)
+                               preview=preview, on_status=on_status, on_message=on_message, scripted_events=scripted)
     print(result.summary())
     if preview is not None:
         print(f"preview: {preview.path}")

@@ -26,7 +26,9 @@ slow-down, resumption after a stop).
 Process outputs (a trajectory with ``events``; the robot has ``set_output``): each event's
 output is set in the period that sends its ``sample`` (with a speed override: the period
 whose target is within half a period's travel of the event's place less its lead, the lead
-counted in real time at the current progress rate). The stream always ends with every
+counted in real time at the current progress rate); on a backend whose servo lags its
+target (``servo_lag_s``; URRobot: servoJ's lookahead), that much later, so that the output
+takes effect when the arm itself, not the stream, reaches the place. The stream always ends with every
 process output in its safe state (``safe_outputs``; default off): on a fault, in the period
 the fault is seen, before the arm is stopped (each output is one short write; a valve must
 not keep dispensing while the arm decelerates); the report says when and where.
@@ -105,6 +107,7 @@ class ExecutionReport:
     final_error_rad : largest joint distance of the arm from the last sample after the
         final stop [rad] (None if the stream did not complete)
     stream_start_s : the robot clock when the first target was sent [s] (the schedule's t0)
+    output_lag_s : how much later than planned the outputs were commanded: the servo's lag [s]
     outputs : every process output set, in order (:class:`OutputSwitch`), the safe state last
     safe_state_s : robot clock when the outputs were put in their safe state [s] (None: the
         trajectory has no process outputs); safe_state_error : why that failed ('' if it did not)
@@ -136,6 +139,7 @@ class ExecutionReport:
     settled: bool = True
     final_error_rad: float | None = None
     stream_start_s: float | None = None
+    output_lag_s: float = 0.0
     outputs: tuple = ()
     safe_state_s: float | None = None
     safe_state_error: str = ""
@@ -353,7 +357,7 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         path_deviation_m=path_dev, period_s=period, stopped_sample=stopped,
         stopped_t_s=None if completed else float(traj.t[stopped]), cause=cause,
         state=_state_text(robot), fault_seen_s=seen, stop_issued_s=issued, approach_rad=approach,
-        settle_s=settle_s, settled=settled, final_error_rad=final_err, stream_start_s=t0,
+        settle_s=settle_s, settled=settled, final_error_rad=final_err, stream_start_s=t0, output_lag_s=outputs.lag_s,
         outputs=tuple(outputs.log), safe_state_s=outputs.safe_s, safe_state_error=outputs.safe_error,
         safe_state_xyz_m=outputs.safe_xyz)
 
@@ -380,6 +384,10 @@ class _ProcessOutputs:
     def __init__(self, robot, traj: Trajectory, safe_outputs):
         from ..process import Output
         self.robot, self.period = robot, float(traj.period_s)
+        # a servo that lags its target (servoJ: by its lookahead) brings the arm to a place
+        # that much after the stream: its outputs are commanded that much later too
+        self.lag_s = float(getattr(robot, "servo_lag_s", 0.0))
+        self.lag_samples = int(round(self.lag_s / self.period))
         self.pending = sorted(traj.events, key=lambda e: (e.sample, e.t))
         used = {e.output for e in traj.events}
         safe = {} if safe_outputs is None else {Output.parse(k).name: v for k, v in dict(safe_outputs).items()}
@@ -398,9 +406,9 @@ class _ProcessOutputs:
         while self.pending:
             e = self.pending[0]
             if rate >= 1.0 - 1e-12:
-                if e.sample > round(s_samples):
+                if e.sample + self.lag_samples > round(s_samples):
                     return
-            elif (e.t - rate * e.lead_s) / self.period > s_samples + 0.5 * rate:
+            elif (e.t + rate * (self.lag_s - e.lead_s)) / self.period > s_samples + 0.5 * rate:
                 return
             self.pending.pop(0)
             self.robot.set_output(e.output, e.value)

@@ -144,6 +144,7 @@ class URRobot(RobotBase):
         self.name = model.name
         self.period_s = float(model.period_s if period_s is None else period_s)
         self.settings = settings
+        self.servo_lag_s = settings.lookahead_time_s    # servoJ brings the arm there this much later
         self.settle = Settle(min_s=settings.lookahead_time_s,
                              max_s=settings.lookahead_time_s + settings.settle_timeout_s,
                              tolerance_rad=settings.settle_tolerance_rad)

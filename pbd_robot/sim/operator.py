@@ -169,12 +169,14 @@ class OperatorScript:
     """What the operator does: segments covering [0, duration_s], the cell, the tremor.
 
     dwells : ((t0 [s], t1 [s], hole index), ...) the times the tip rests in each hole
+    events : ((t [s], name), ...) process events the operator marks (a foot pedal), by time
     """
 
     cell: SyntheticCell
     segments: tuple[Segment, ...]
     tremor: Tremor
     seed: int = 0
+    events: tuple[tuple[float, str], ...] = ()
 
     @property
     def duration_s(self) -> float:
@@ -248,7 +250,8 @@ class OperatorScript:
 def hole_task(cell: SyntheticCell | None = None, *, dwell_s: float = 0.6, move_s: float = 0.75,
               lift_m: float = 0.015, lift_s: float = 0.35, approach_m: float = 0.05, still_s: float = 0.4,
               pause_s: float = 0.3, spin_rad: float = math.radians(-60.0), tremor: Tremor = Tremor(), seed: int = 0,
-              holes: int | None = None, leave_view: tuple[float, float] | None = None) -> OperatorScript:
+              holes: int | None = None, leave_view: tuple[float, float] | None = None,
+              process_row: int | None = 0) -> OperatorScript:
     """The operator's script for the hole task (see the module docstring).
 
     dwell_s : time in each hole [s] (0.5-1 s is what an operator does)
@@ -263,6 +266,9 @@ def hole_task(cell: SyntheticCell | None = None, *, dwell_s: float = 0.6, move_s
     holes : visit only the first ``holes`` holes (default all)
     leave_view : (after hole k, for d seconds): after the dwell in hole k the operator
         takes the tool out of the cameras' view for d seconds, then carries on
+    process_row : along this row of holes (0 or 1; None: none) the operator switches a
+        dispenser on and off: ``process_on`` halfway up out of the row's first hole (the
+        tool moving), ``process_off`` halfway down into its last hole
     """
     cell = cell or SyntheticCell()
     P, N = cell.body.holes()
@@ -317,4 +323,13 @@ def hole_task(cell: SyntheticCell | None = None, *, dwell_s: float = 0.6, move_s
     end = lifted(len(poses) - 1, approach_m)
     add(poses[-1], end, 0.8, "move")
     add(end, end, still_s, "still")
-    return OperatorScript(cell, tuple(segs), tremor, seed)
+    events: list[tuple[float, str]] = []
+    per_row = cell.body.holes_per_row
+    if process_row is not None:
+        if process_row not in (0, 1):
+            raise InputError(f"hole_task: process_row must be 0, 1 or None, got {process_row}")
+        first, last = process_row * per_row, min(process_row * per_row + per_row - 1, len(poses) - 1)
+        dwell = {s.hole: s for s in segs if s.kind == "dwell"}
+        if first < last and first in dwell and last in dwell:
+            events = [(dwell[first].t1_s + 0.5 * lift_s, "process_on"), (dwell[last].t0_s - 0.5 * lift_s, "process_off")]
+    return OperatorScript(cell, tuple(segs), tremor, seed, tuple(events))
