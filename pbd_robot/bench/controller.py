@@ -27,8 +27,8 @@ import time
 import numpy as np
 
 from ..robot.base import sleep_until
-from ..robot.ur import SERVOJ_GAIN as GAIN
-from ..robot.ur import SERVOJ_LOOKAHEAD_S as LOOKAHEAD_S   # the servoJ settings replay uses
+from ..robot.servo import SERVOJ_GAIN as GAIN
+from ..robot.servo import SERVOJ_LOOKAHEAD_S as LOOKAHEAD_S   # the servoJ settings replay uses
 from . import format_table, write_results
 
 # controller watchdog and stall limit of the URRobot path [s]: above the tens of ms of

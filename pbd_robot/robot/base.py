@@ -59,6 +59,16 @@ class RobotState(str, enum.Enum):
     DISCONNECTED = "disconnected"
 
 
+@dataclass(frozen=True)
+class Settle:
+    """How a stream ends on a backend whose servo lags its target: the last sample is held
+    (sent every period) for at least ``min_s`` [s], then until every measured joint is
+    within ``tolerance_rad`` [rad] of it, for at most ``max_s`` [s] in all."""
+    min_s: float
+    max_s: float
+    tolerance_rad: float
+
+
 @runtime_checkable
 class Robot(Protocol):
     """An arm that can be streamed to.
