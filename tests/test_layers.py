@@ -44,11 +44,6 @@ EXCEPTIONS: dict[tuple[str, str], str] = {
     # model (format tag, loading) belongs in a lower module both use.
     ("pbd_robot.process", "sim"):
         "the cell file's format tag CELL_FORMAT lives in sim/arm.py",
-    # TimedTracker (the free-running cameras' temporal model) wraps a Tracker and returns its
-    # ToolPose: it is a tracker-layer class living in vision/timing.py beside the camera
-    # timing model it uses. It belongs in its own tracker-layer module.
-    ("pbd_robot.vision.timing", "tracker"):
-        "TimedTracker in vision/timing.py wraps the Tracker",
 }
 
 
