@@ -125,7 +125,7 @@ def fit_motion(times_s: np.ndarray, T_cam_tool: np.ndarray, t_s: float, half_win
     tau = times_s[idx] - t_s
     T = np.asarray(T_cam_tool)[idx]
     ref = int(np.argmin(np.abs(tau)))
-    R_ref = T[ref, :3, :3]
+    R_ref = Rotation.from_matrix(T[ref, :3, :3]).as_matrix()   # exactly orthonormal: poses are chained from it
     r = Rotation.from_matrix(np.einsum("ji,njk->nik", R_ref, T[:, :3, :3])).as_rotvec()
     degree = 2 if len(idx) >= 4 else (1 if len(idx) >= 2 else 0)
     if degree > 0 and np.ptp(tau) < 1e-6:
