@@ -70,6 +70,18 @@ def test_fit_motion_recovers_velocity_and_relative_motion():
     assert still.speed_m_s == 0.0 and np.allclose(still.relative([0.01])[0], np.eye(4))
 
 
+def test_fit_motion_is_rigid_from_slightly_non_orthonormal_poses():
+    # poses chained through inv_T (which assumes rigid poses) must not grow an error:
+    # teach refused its 13th sample as not rigid when the reference rotation carried one
+    t = np.arange(0, 0.2, 1 / 30)
+    T = Sweep(0.2).T_cam_tool(t)
+    T[:, :3, :3] *= 1.0 + 1e-6                      # off by a part in a million
+    m = fit_motion(t, T, 0.1, 0.075)
+    for A in (m.T_at([0.0, 0.02]), m.relative([0.02])):
+        R = A[:, :3, :3]
+        assert np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max() < 1e-12
+
+
 @pytest.mark.parametrize("phase_s, line_delay_s", [(0.0167, 0.0), (0.013, 30e-3 / 1080)])
 def test_pose_at_the_left_time_from_outlines_seen_apart(rig_tool, phase_s, line_delay_s):
     rig, tool = rig_tool
