@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pbd_robot.trajectory.events import TrajectoryEvent, command_sample
-from ur_fixtures import ur_standin  # noqa: F401
+from ur_fixtures import approved, rehearse, ur_standin  # noqa: F401
 
 STALL_S = 0.25
 
@@ -30,23 +30,6 @@ def bead_traj(model):
                                    tuple(float(x) for x in P[int(round(t / tr.period_s))]))
                    for n, t, o, v, lead in spec)
     return replace(tr, events=events, trajectory_hash="")
-
-
-def _rehearse(model):
-    from pbd_robot.dryrun import DryRunSettings, dry_run
-    return lambda approach: dry_run(approach, DryRunSettings(tracking=False), model)
-
-
-def _approved(traj, model):
-    from pbd_robot.dryrun import DryRunSettings, dry_run
-    rep = dry_run(traj, DryRunSettings(tracking=False), model)
-    assert rep.passed
-    return rep
-
-
-def _rehearse(model):
-    from pbd_robot.dryrun import DryRunSettings, dry_run
-    return lambda approach: dry_run(approach, DryRunSettings(tracking=False), model)
 
 
 BIT = {"digital_out[0]": 0, "tool_digital_out[1]": 17}
@@ -67,8 +50,8 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
     from pbd_robot.robot import connect_robot, stream
     from pbd_robot.robot.ur import URSettings
     with connect_robot(f"ur://{ur_standin.host}", model, bead_traj.period_s, settings=URSettings(watchdog_s=0.25)) as r:
-        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+        rep = stream(r, bead_traj, approval=approved(bead_traj, model), stall_timeout_s=STALL_S,
+                     rehearse=rehearse(model))
     assert rep.completed, rep.summary()
     changes = json.loads(ur_standin.control("outputs"))["changes"]
     errors = []
@@ -105,8 +88,8 @@ def test_protective_stop_mid_bead_turns_the_dispenser_off(ur_standin, model, bea
             assert ur_standin.control("protective_stop") == "ok protective stop"
 
     with connect_robot(f"ur://{ur_standin.host}", model, bead_traj.period_s, settings=URSettings(watchdog_s=0.25)) as r:
-        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), on_period=inject, stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+        rep = stream(r, bead_traj, approval=approved(bead_traj, model), on_period=inject, stall_timeout_s=STALL_S,
+                     rehearse=rehearse(model))
     assert not rep.completed and "protective stop" in rep.cause, rep.summary()
     out = json.loads(ur_standin.control("outputs"))
     assert out["bits"] & 1 == 0                                   # the dispenser is off

@@ -22,7 +22,7 @@ from pbd_robot.geometry import make_T, matrix_from_rotvec, rotvec_from_matrix
 from pbd_robot.kinematics import load_robot
 from pbd_robot.sim.ur_controller import DASHBOARD_PORT, URController, check_loopback
 from pbd_robot.sim.ur_motion import MotionGenerator, movej_path, trapezoid_progress
-from ur_fixtures import ur_standin  # noqa: F401  (also imported by conftest.py for other test modules)
+from ur_fixtures import approved, rehearse, ur_standin  # noqa: F401  (also imported by conftest.py for other test modules)
 
 DT = 0.002
 
@@ -434,28 +434,15 @@ def _settings():
     return URSettings(watchdog_s=WATCHDOG_S)
 
 
-def _rehearse(model):
-    """The approach's dry run (stream refuses to approach a real arm without one)."""
-    from pbd_robot.dryrun import DryRunSettings, dry_run
-    return lambda approach: dry_run(approach, DryRunSettings(tracking=False), model)
-
-
-def _approved(traj, model):
-    from pbd_robot.dryrun import DryRunSettings, dry_run
-    rep = dry_run(traj, DryRunSettings(tracking=False), model)
-    assert rep.passed
-    return rep
-
-
 def test_replay_through_urrobot_ends_on_the_last_sample(ur_standin, model, short_traj):
     """servoJ lags its target by about the lookahead time: the stream holds the last sample
     until the arm is there, so it ends on it, not ~6 mrad short."""
     from pbd_robot.robot import connect_robot, stream
-    approval = _approved(short_traj, model)
+    approval = approved(short_traj, model)
     settings = _settings()
     with connect_robot(f"ur://{ur_standin.host}", model, short_traj.period_s, settings=settings) as robot:
         rep = stream(robot, short_traj, approval=approval, stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+                     rehearse=rehearse(model))
         assert rep.completed, rep.summary()
         assert len(rep.sample) == len(short_traj)
         # where the last sample was reached, the arm was still short of it by the lag
@@ -489,12 +476,12 @@ def test_watchdog_armed_only_while_the_arm_moves(ur_standin, model, brief_traj, 
     set-up, is harmless); streaming arms it (a stall of the client stops the program on the
     controller's side); at rest after a stream it is relaxed again."""
     from pbd_robot.robot import RobotState, connect_robot, stream
-    approval = _approved(brief_traj, model)
+    approval = approved(brief_traj, model)
     with connect_robot(f"ur://{ur_standin.host}", model, brief_traj.period_s, settings=_settings()) as robot:
         time.sleep(2 * WATCHDOG_S)                     # nothing reaches the controller meanwhile
         assert robot.state() is RobotState.OK, robot.fault()
         rep = stream(robot, brief_traj, approval=approval, stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+                     rehearse=rehearse(model))
         assert rep.completed, rep.summary()
         time.sleep(2 * WATCHDOG_S)                     # at rest after the stream
         assert robot.state() is RobotState.OK, robot.fault()
@@ -504,7 +491,7 @@ def test_watchdog_armed_only_while_the_arm_moves(ur_standin, model, brief_traj, 
             if k == 100:
                 time.sleep(2 * WATCHDOG_S)
         rep = stream(robot, brief_traj, approval=approval, on_period=stall, stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+                     rehearse=rehearse(model))
         assert not rep.completed and rep.stopped_sample == 101, rep.summary()
         assert "control script is not running" in rep.cause, rep.summary()
         assert rep.approach_rad > 0.1                   # it approached the start again (move_joint)
@@ -517,7 +504,7 @@ def test_closed_robot_destroys_its_interfaces_in_close(ur_standin, model, brief_
     while another one streams must not run them then (the stream would stall and trip the
     watchdog), so close() drops both interfaces."""
     from pbd_robot.robot import connect_robot, stream
-    approval = _approved(brief_traj, model)
+    approval = approved(brief_traj, model)
     address = f"ur://{ur_standin.host}"
     holder = [connect_robot(address, model, brief_traj.period_s, settings=_settings())]
     holder[0].close()
@@ -530,7 +517,7 @@ def test_closed_robot_destroys_its_interfaces_in_close(ur_standin, model, brief_
             dropped.append(time.monotonic() - t0)
     with connect_robot(address, model, brief_traj.period_s, settings=_settings()) as robot:
         rep = stream(robot, brief_traj, approval=approval, on_period=drop_the_old_one, stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+                     rehearse=rehearse(model))
     assert rep.completed, rep.summary()
     assert dropped and dropped[0] < 0.05, dropped
 
@@ -539,7 +526,7 @@ def test_protective_stop_mid_replay_stop_report_resume(ur_standin, model, short_
     import dashboard_client
     from pbd_robot.robot import RobotState, connect_robot, resume_from, stream
     host = ur_standin.host
-    approval = _approved(short_traj, model)
+    approval = approved(short_traj, model)
     k_fault = 400
 
     def inject(k, t, dev):
@@ -548,7 +535,7 @@ def test_protective_stop_mid_replay_stop_report_resume(ur_standin, model, short_
 
     with connect_robot(f"ur://{host}", model, short_traj.period_s, settings=_settings()) as robot:
         rep = stream(robot, short_traj, approval=approval, on_period=inject, stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+                     rehearse=rehearse(model))
         assert not rep.completed
         assert "protective stop" in rep.cause, rep.summary()
         # seen within 10 periods as a rule; the stand-in is another process on this shared
@@ -578,8 +565,8 @@ def test_protective_stop_mid_replay_stop_report_resume(ur_standin, model, short_
     res = resume_from(model, short_traj, rep.stopped_sample)
     with connect_robot(f"ur://{host}", model, short_traj.period_s, settings=_settings()) as robot:  # uploads again
         assert robot.state() is RobotState.OK
-        rep2 = stream(robot, res.trajectory, approval=_approved(res.trajectory, model), stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+        rep2 = stream(robot, res.trajectory, approval=approved(res.trajectory, model), stall_timeout_s=STALL_S,
+                     rehearse=rehearse(model))
         assert rep2.completed, rep2.summary()
 
 

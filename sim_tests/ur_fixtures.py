@@ -26,3 +26,17 @@ def ur_standin(tmp_path):
         assert not ctl.running, "controller stand-in still running after stop"
         busy = ports_free(host, PORTS)
         assert not busy, f"ports {busy} still in use after the stand-in stopped"
+
+
+def rehearse(model):
+    """The approach's dry run (stream refuses to approach a real arm without one)."""
+    from pbd_robot.dryrun import DryRunSettings, dry_run
+    return lambda approach: dry_run(approach, DryRunSettings(tracking=False), model)
+
+
+def approved(traj, model):
+    """The passing dry run of ``traj`` that streaming to a real arm requires."""
+    from pbd_robot.dryrun import DryRunSettings, dry_run
+    rep = dry_run(traj, DryRunSettings(tracking=False), model)
+    assert rep.passed
+    return rep
