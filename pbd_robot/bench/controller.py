@@ -35,20 +35,9 @@ from . import format_table, write_results
 # scheduling stalls this shared VM shows now and then, so a stall is measured, not fatal
 WATCHDOG_S = 0.5
 STALL_S = 0.5
-RT_PRIORITY = 10     # SCHED_FIFO priority of the streaming loop, as ur_rtde advises for servo loops
-
-
-def _realtime_priority(priority: int) -> bool:
-    """Run the calling thread at SCHED_FIFO ``priority``; False if not permitted."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-def _normal_priority() -> None:
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+# The client loops run at normal priority, as ``pbd-robot replay`` does: what users meet.
+# (At SCHED_FIFO the loop starved ur_rtde's own receive thread on a 2-core machine until the
+# kernel's real-time throttling stepped in: a 0.95 s stall in one CI run.)
 
 
 def wave_trajectory(q0: np.ndarray, duration_s: float, dt: float) -> np.ndarray:
@@ -66,7 +55,7 @@ def wave_trajectory(q0: np.ndarray, duration_s: float, dt: float) -> np.ndarray:
 
 def stream_urrobot(host: str, traj, model):
     """Dry-run ``traj`` (default cell) and stream it to the stand-in at ``host`` through
-    URRobot, as ``replay`` does; (ExecutionReport, whether the loop ran at real-time priority)."""
+    URRobot, as ``replay`` does; its ExecutionReport."""
     from ..dryrun import DryRunSettings, dry_run, tcp_offset_of
     from ..errors import DryRunFailed
     from ..robot import stream
@@ -77,14 +66,8 @@ def stream_urrobot(host: str, traj, model):
         raise DryRunFailed(f"the trajectory's dry run failed ({approval.first}); nothing streamed")
     settings = URSettings(lookahead_time_s=LOOKAHEAD_S, gain=GAIN, watchdog_s=WATCHDOG_S)
     with URRobot(host, tcp_model, period_s=traj.period_s, settings=settings) as robot:
-        realtime = _realtime_priority(RT_PRIORITY)
-        try:
-            rep = stream(robot, traj, approval=approval, stall_timeout_s=STALL_S,
-                         rehearse=lambda a: dry_run(a, DryRunSettings(), tcp_model))
-        finally:
-            if realtime:
-                _normal_priority()
-    return rep, realtime
+        return stream(robot, traj, approval=approval, stall_timeout_s=STALL_S,
+                      rehearse=lambda a: dry_run(a, DryRunSettings(), tcp_model))
 
 
 def stream_rtde(host: str, duration_s: float, robot: str = "ur5e") -> dict:
@@ -96,7 +79,6 @@ def stream_rtde(host: str, duration_s: float, robot: str = "ur5e") -> dict:
     dt = load_robot(robot).period_s
     r = rtde_receive.RTDEReceiveInterface(host)
     c = rtde_control.RTDEControlInterface(host)
-    realtime = False
     try:
         q0 = np.asarray(r.getActualQ())
         c.moveJ(list(q0), 1.0, 1.0)
@@ -104,7 +86,6 @@ def stream_rtde(host: str, duration_s: float, robot: str = "ur5e") -> dict:
         n = len(Q)
         starts = np.empty(n)
         actual = np.empty((n, 6))
-        realtime = _realtime_priority(RT_PRIORITY)
         for k in range(n):
             t_start = c.initPeriod()
             starts[k] = time.monotonic()
@@ -116,39 +97,30 @@ def stream_rtde(host: str, duration_s: float, robot: str = "ur5e") -> dict:
             t_start = c.initPeriod()
             c.servoJ(list(Q[-1]), 0.0, 0.0, dt, LOOKAHEAD_S, GAIN)
             c.waitPeriod(t_start)
-        if realtime:
-            _normal_priority()
         c.servoStop(10.0)
         time.sleep(0.2)
         q_final = np.asarray(r.getActualQ())
     finally:
-        if realtime:
-            _normal_priority()
         c.stopScript()
         c.disconnect()
         r.disconnect()
     lag = int(round(LOOKAHEAD_S / dt))
-    return {"dt": dt, "periods_s": np.diff(starts), "client_realtime": realtime, "planned_s": (n - 1) * dt,
+    return {"dt": dt, "periods_s": np.diff(starts), "planned_s": (n - 1) * dt,
             "streamed_s": float(starts[-1] - starts[0]), "final_error_rad": float(np.max(np.abs(q_final - Q[-1]))),
             "tracking_error_rad": float(np.max(np.abs(actual - Q))),
             "tracking_error_lag_comp_rad": float(np.max(np.abs(actual[lag:] - Q[:-lag]))) if lag else float("nan")}
 
 
-def clock_only_lateness(n: int, dt: float, realtime: bool) -> np.ndarray:
+def clock_only_lateness(n: int, dt: float) -> np.ndarray:
     """Lateness [s] of each of ``n`` periods of a loop on an absolute schedule that does
     nothing but wait for its periods (the stream's waiting, same priority): what this
     machine allows, measured in the same run."""
-    rt = realtime and _realtime_priority(RT_PRIORITY)
-    try:
-        late = np.empty(n)
-        t0 = time.monotonic()
-        for k in range(n):
-            start = t0 + k * dt
-            sleep_until(start)
-            late[k] = time.monotonic() - start
-    finally:
-        if rt:
-            _normal_priority()
+    late = np.empty(n)
+    t0 = time.monotonic()
+    for k in range(n):
+        start = t0 + k * dt
+        sleep_until(start)
+        late[k] = time.monotonic() - start
     return late
 
 
@@ -159,25 +131,20 @@ def lateness_figures(lateness_s: np.ndarray, dt: float) -> dict:
             "on_time_fraction": float(np.mean(x <= 0.5 * dt))}
 
 
-def machine_pauses(duration_s: float, dt: float, realtime: bool) -> dict:
+def machine_pauses(duration_s: float, dt: float) -> dict:
     """Gaps in a loop that does nothing but read the clock for ``duration_s`` [s] (same
     priority as the stream): how often and how long this machine pauses a running process.
     Each gap longer than dt / 2 makes at least one control period late, so
     ``best_on_time_fraction`` = 1 - (such gaps) / (periods in the run) bounds what any
     loop can reach here."""
-    rt = realtime and _realtime_priority(RT_PRIORITY)
     gaps = []
-    try:
-        clock = time.perf_counter
-        t0 = prev = clock()
-        while prev - t0 < duration_s:
-            now = clock()
-            if now - prev > 0.5 * dt:
-                gaps.append(now - prev)
-            prev = now
-    finally:
-        if rt:
-            _normal_priority()
+    clock = time.perf_counter
+    t0 = prev = clock()
+    while prev - t0 < duration_s:
+        now = clock()
+        if now - prev > 0.5 * dt:
+            gaps.append(now - prev)
+        prev = now
     g = np.asarray(gaps)
     return {"duration_s": duration_s, "gaps_over_half_period": int(len(g)), "max_gap_s": float(g.max(initial=0.0)),
             "time_lost_s": float(g.sum()), "best_on_time_fraction": 1.0 - len(g) * dt / duration_s}
@@ -216,10 +183,9 @@ def run(duration_s: float = 30.0, robot: str = "ur5e", host: str = "127.0.0.1", 
     with ControllerProcess(robot=robot, host=host) as ctl:
         before = ctl.state()
         if via == "urrobot":
-            rep, realtime = stream_urrobot(ctl.host, traj, model)
+            rep = stream_urrobot(ctl.host, traj, model)
         else:
             res = stream_rtde(ctl.host, duration_s, robot=robot)
-            realtime = res["client_realtime"]
         after = ctl.state()
     ticks = after["ticks"] - before["ticks"]
     late = after["late_ticks"] - before["late_ticks"]
@@ -238,8 +204,8 @@ def run(duration_s: float = 30.0, robot: str = "ur5e", host: str = "127.0.0.1", 
         periods = res["periods_s"]
         lat = None
     n_clock = int(min(planned_s, 10.0) / dt) + 1
-    clock = lateness_figures(clock_only_lateness(n_clock, dt, realtime), dt)
-    pauses = machine_pauses(min(planned_s, 10.0), dt, realtime)
+    clock = lateness_figures(clock_only_lateness(n_clock, dt), dt)
+    pauses = machine_pauses(min(planned_s, 10.0), dt)
     tim = timing_figures(periods, dt)
     ratio = streamed_s / planned_s
     rows = [["streamed / planned duration", f"{streamed_s:.3f} / {planned_s:.3f} s = {ratio:.4f}", "<= 1.005"]]
@@ -258,13 +224,12 @@ def run(duration_s: float = 30.0, robot: str = "ur5e", host: str = "127.0.0.1", 
          f"{pauses['gaps_over_half_period']} over {dt * 500:.0f} ms in {pauses['duration_s']:g} s, "
          f"longest {pauses['max_gap_s'] * 1e3:.1f} ms", ""],
         ["best any loop can be on time here", f"{pauses['best_on_time_fraction'] * 100:.3f} %", ""],
-        ["client loop at real-time priority", "yes" if realtime else "no (not permitted)", ""],
         ["stand-in ticks on time", f"{server['on_time_fraction'] * 100:.3f} % of {ticks}", ">= 99.9 %"],
         ["stand-in max lateness", f"{server['max_lateness_s'] * 1e3:.2f} ms", ""],
     ]
     doc = {"robot": robot, "via": via, "lookahead_s": LOOKAHEAD_S, "gain": GAIN, "planned_s": planned_s,
            "streamed_s": streamed_s, "duration_ratio": ratio, "client": tim, "clock_only": clock,
-           "machine_pauses": pauses, "client_realtime": realtime, "stand_in": server, "load_1min": os.getloadavg()[0]}
+           "machine_pauses": pauses, "stand_in": server, "load_1min": os.getloadavg()[0]}
     if via == "urrobot":
         rows += [["TCP deviation from the plan: path / planned sample", f"{rep.max_path_deviation_m * 1e3:.3f} / "
                                                                        f"{rep.max_deviation_m * 1e3:.3f} mm", ""],
