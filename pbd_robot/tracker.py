@@ -1,6 +1,6 @@
 """Frame pair -> teaching-tool pose, with quality figures.
 
-The per-image measurement is :func:`pbd_robot.vision.detect.measure_markers`: from the
+The per-image measurement is :func:`pbd_robot.vision.outline_fit.measure_markers`: from the
 markers' expected outlines (centre ray and size) to measured ones, each fitted with a
 model of the sphere's image (exact silhouette, smooth shading, limb contrast of either
 sign), reading only the pixels around each expected outline.
@@ -26,8 +26,8 @@ from .geometry import transform_points
 from .pose import identify_markers, kabsch, refine_pose
 from .tool import Tool
 from .vision.camera import RayLookup, StereoRig
-from .vision.detect import (Circle, DetectorConfig, MarkerFit, adapted_to_noise, estimate_noise, hough_candidates,
-                            measure_markers_many, refine_circles)
+from .vision.detect import Circle, DetectorConfig, adapted_to_noise, estimate_noise, hough_candidates, refine_circles
+from .vision.outline_fit import MarkerFit, measure_markers_many
 from .vision.match import MatchConfig, StereoPoint, match_circles, triangulate
 from .errors import TrackingError
 

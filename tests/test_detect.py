@@ -1,4 +1,4 @@
-"""The outline model fit (vision.detect.measure_markers) against the renderer's ground truth."""
+"""The outline model fit (vision.outline_fit.measure_markers) against the renderer's ground truth."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,8 @@ from pbd_robot.geometry import transform_points
 from pbd_robot.sim.stereo_rig import LIGHTING_CONDITIONS, Lighting, Scene, default_rig, random_tool_pose, render_view
 from pbd_robot.tool import load_tool
 from pbd_robot.vision.camera import RayLookup
-from pbd_robot.vision.detect import estimate_noise, measure_markers
+from pbd_robot.vision.detect import estimate_noise
+from pbd_robot.vision.outline_fit import measure_markers
 
 
 @pytest.fixture(scope="module")

@@ -121,7 +121,8 @@ def test_teach_settings_refuse_bad_values(kw, message):
 def test_light_warnings_name_the_camera_and_what_to_change():
     from pbd_robot.teach import light_warnings
     from pbd_robot.tracker import TrackDetails
-    from pbd_robot.vision.detect import Circle, MarkerFit
+    from pbd_robot.vision.detect import Circle
+    from pbd_robot.vision.outline_fit import MarkerFit
 
     def fit(contrast, saturated):
         c = Circle(np.zeros(2), 10.0, np.array([0.0, 0.0, 1.0]), 0.01, 0.05, 1.0, 0.9, 50, 40.0, contrast, contrast,

@@ -1,0 +1,400 @@
+"""The outline model fit: from a marker's expected outline to the measured one.
+
+Each marker's image is fitted with a model of it: inside the known-size sphere's exact
+silhouette (the cone of rays at angle alpha from the centre ray, whatever the
+perspective and the lens distortion) a smooth shading profile in the sphere's surface
+normal (Lambert under any directional light is linear in the normal; quadratic terms
+take the ambient fall-off and broad highlights, one more the terminator, Lambert's clamp
+at the light's direction found on the previous pass); outside, a background
+plane; the whole blurred by the optics and the pixel's area. Nothing constrains the sign
+of any contrast, so a bright disc on a dark background, a dark limb on a bright one and
+a back-lit crescent are the same fit. The blur is analytic: across the outline the
+silhouette becomes Phi(-s / sigma) (s: signed distance to the outline [px]) and the
+normal's steep rise at the limb, sqrt(1 - rho^2) ~ sqrt(-2 s / r), becomes
+sqrt(sigma / r) h(s / sigma) sqrt(1 + rho), with h the Gaussian blur of sqrt(-t)+
+(tabulated once). For a given outline the model is linear in its 12 intensity
+coefficients (weighted least squares); the outline (centre ray, and the size when it is
+free) follows by Gauss-Newton with variable projection, under Tukey weights that drop
+what the model does not describe (a sharp highlight, the rod carrying the sphere, a
+neighbour, an occluder); saturated pixels are left out. All markers of an image are
+fitted together, as flat arrays: no per-pixel Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.special import ndtr
+
+from .detect import Circle, DetectorConfig
+
+_N_SHADE, _N_BG = 9, 3
+_PIXEL_SIGMA = 0.29    # a pixel's area as a Gaussian footprint (a 1-px box has sigma 0.29) [px]
+#: means of the shading basis (1, q1, q2, nz, rho^2, q1^2 - q2^2, q1 q2, q1 nz, q2 nz) over
+#: the disc and around the limb (rho = 0.9): contrast figures from the coefficients
+_DISC_MEAN = np.array([1.0, 0, 0, 2.0 / 3.0, 0.5, 0, 0, 0, 0])
+_LIMB_MEAN = np.array([1.0, 0, 0, np.sqrt(1 - 0.81), 0.81, 0, 0, 0, 0])
+
+
+_LIMB_T0, _LIMB_DT, _LIMB_N = -12.0, 0.01, 2001
+
+
+def _limb_table() -> tuple[np.ndarray, np.ndarray]:
+    """h(t) = (sqrt(-t)+ * unit Gaussian)(t) and h'(t) tabulated on t in [-12, 8], step 0.01."""
+    step = 0.0025
+    y = np.arange(-60.0, 12.0, step)
+    g = np.arange(-8.0, 8.0 + step / 2, step)
+    kernel = np.exp(-0.5 * g ** 2)
+    kernel /= kernel.sum()
+    h = np.convolve(np.sqrt(np.maximum(-y, 0.0)), kernel, mode="same")
+    t = _LIMB_T0 + _LIMB_DT * np.arange(_LIMB_N)
+    ht = np.interp(t, y, h)
+    return ht, np.gradient(ht, t)
+
+
+_LIMB_H, _LIMB_DH = _limb_table()
+
+
+def _limb(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(h(t), h'(t)): the blurred sqrt(-t)+ and its slope; asymptotic below the table."""
+    x = (t - _LIMB_T0) / _LIMB_DT
+    i = np.clip(x.astype(np.int64), 0, _LIMB_N - 2)
+    w = np.clip(x - i, 0.0, 1.0)
+    h = _LIMB_H[i] * (1 - w) + _LIMB_H[i + 1] * w
+    dh = _LIMB_DH[i] * (1 - w) + _LIMB_DH[i + 1] * w
+    far = t < _LIMB_T0
+    if far.any():
+        tf = -t[far]
+        h[far] = np.sqrt(tf) * (1.0 - 1.0 / (8.0 * tf * tf))
+        dh[far] = -0.5 / np.sqrt(tf)
+    return h, dh
+
+
+@dataclass(frozen=True)
+class MarkerFit:
+    """The model fit of one expected marker (see :func:`measure_markers`).
+
+    circle : the outline (None when the fit was rejected, see ``reason``)
+    snr : how much better the sphere model explains the crop than the background alone,
+        as an amplitude in noise sigmas (square root of the drop of chi-square)
+    contrast : mean of the disc minus the background [noise sigmas], signed
+    limb_contrast : the disc near its limb (rho = 0.9) minus the background [noise sigmas]
+    saturated : share of the disc's pixels at 255
+    """
+
+    circle: Circle | None
+    snr: float
+    contrast: float
+    limb_contrast: float
+    saturated: float
+    reason: str = ""
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def _tangent_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (K, 3) each, orthogonal to the unit rays a (K, 3) and to each other."""
+    ref = np.where(np.abs(a[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = _unit(np.cross(a, ref))
+    return e1, np.cross(a, e1)
+
+
+class _Crops:
+    """The pixels around each expected outline of one or more images, one row per outline
+    (padded with zero weight): a ring from ``inner`` to ``reach`` [px] around the expected
+    centre, clipped to the image, every other pixel (a checkerboard) where ``sparse``."""
+
+    def __init__(self, jobs: list, extra_blur: float):
+        rows = []
+        for image, grid, uv, reach, inner, sparse, strips in jobs:
+            H, W = image.shape
+            for (u, v), m, m0, sp, strip in zip(uv, reach, inner, sparse, strips):
+                x0, x1 = max(int(np.floor(u - m)), 0), min(int(np.ceil(u + m)) + 1, W)
+                y0, y1 = max(int(np.floor(v - m)), 0), min(int(np.ceil(v + m)) + 1, H)
+                if x1 - x0 < 3 or y1 - y0 < 3:
+                    rows.append(None)
+                    continue
+                crop = image[y0:y1, x0:x1]
+                yy, xx = np.mgrid[y0:y1, x0:x1]
+                d2 = (xx - u) ** 2 + (yy - v) ** 2
+                sel = (d2 <= m * m) & (d2 >= m0 * m0)
+                if sp:
+                    sel &= (xx + yy) % 2 == 0
+                blurred = (cv2.GaussianBlur(crop.astype(np.float32), (0, 0), extra_blur, borderType=cv2.BORDER_REPLICATE)[sel]
+                           if extra_blur > 0 else None)
+                keep = np.ones(int(sel.sum()), bool)
+                if strip[2] > 0:               # a strip to leave out: the rod that carries the sphere
+                    ox, oy = xx[sel] - u, yy[sel] - v
+                    keep = ~((ox * strip[0] + oy * strip[1] > 0) & (np.abs(ox * strip[1] - oy * strip[0]) < strip[2]))
+                rows.append((crop[sel], blurred, xx[sel], yy[sel], grid[y0:y1, x0:x1][sel], keep))
+        K = len(rows)
+        n = max([len(q[0]) for q in rows if q is not None] + [1])
+        self.d = np.zeros((K, n), np.float32)
+        self.d_blurred = np.zeros((K, n), np.float32) if extra_blur > 0 else self.d
+        self.x = np.zeros((K, n))
+        self.y = np.zeros((K, n))
+        xy = np.zeros((K, n, 2))
+        self.valid = np.zeros((K, n), np.float32)
+        self.present = np.zeros((K, n), bool)
+        self.count = np.zeros(K, int)
+        for k, q in enumerate(rows):
+            if q is None:
+                continue
+            m = len(q[0])
+            self.count[k] = m
+            self.d[k, :m] = q[0]
+            if extra_blur > 0:
+                self.d_blurred[k, :m] = q[1]
+            self.x[k, :m], self.y[k, :m], xy[k, :m] = q[2], q[3], q[4]
+            self.present[k, :m] = True
+        self.U = _unit(np.concatenate([xy, np.ones((K, n, 1))], axis=2))
+        self.U[~self.present] = (0.0, 0.0, 1.0)
+        self.saturated = self.present & (self.d >= 254.5)
+        keep = np.zeros((K, n), bool)
+        for k, q in enumerate(rows):
+            if q is not None:
+                keep[k, :len(q[5])] = q[5]
+        self.valid = (self.present & keep & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
+
+
+def measure_markers(image: np.ndarray, camera, axes: np.ndarray, alphas: np.ndarray, noise: float,
+                    config: DetectorConfig = DetectorConfig(), fit_size: bool = False, coarse: bool = False,
+                    gate_px: float | None = None, strips: np.ndarray | None = None) -> list[MarkerFit]:
+    """Fit the outline model (see above) to each expected marker of a grey uint8 image:
+    the per-image measurement of the tracker, from expected outlines to measured ones.
+
+    axes : (K, 3) expected centre rays (camera frame); alphas : (K,) expected outline
+        half-angles [rad] (arcsin of the sphere's radius over its distance)
+    noise : the image's noise sigma [grey levels] (:func:`estimate_noise`); the
+        acceptance thresholds are in units of it
+    fit_size : also fit alpha (a candidate of unknown distance); else it stays as given
+    coarse : the expected outlines may be a few pixels off (a coarse pose, a candidate):
+        read twice as far around them and start with a blurred pass
+    gate_px : a fit ending further than this from where it started is rejected [px]
+        (default: the margin read around the outline)
+    strips : (K, 3) optional per marker (unit image direction dx, dy, half-width [px]):
+        pixels from the centre along that direction within the half-width are left out
+        (the rod that carries the sphere; half-width 0: none)
+    camera : a :class:`~pbd_robot.vision.camera.RayLookup` (``f_px``, ``project``, ``grid()``)
+    Only the pixels within a ring around each expected outline are read.
+    """
+    return measure_markers_many([(image, camera, axes, alphas, noise, strips)], config, fit_size, coarse, gate_px)[0]
+
+
+def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), fit_size: bool = False,
+                         coarse: bool = False, gate_px: float | None = None) -> list[list[MarkerFit]]:
+    """:func:`measure_markers` of several images at once (one set of array operations for
+    all their markers): ``jobs`` = [(image, camera, axes, alphas, noise[, strips]), ...];
+    a list of fits per job."""
+    prepared, f_all, ax_all, al_all, uv_all, noise_all, sizes = [], [], [], [], [], [], []
+    widen = 2.0 if coarse else 1.0
+    for job in jobs:
+        image, camera, axes, alphas, noise = job[:5]
+        strips = job[5] if len(job) > 5 and job[5] is not None else np.zeros((len(axes), 3))
+        axes = _unit(np.asarray(axes, np.float64).reshape(-1, 3))
+        alphas = np.asarray(alphas, np.float64).reshape(-1)
+        f = camera.f_px
+        uv = camera.project(axes / axes[:, 2:3]) if len(axes) else np.zeros((0, 2))
+        r = alphas * f
+        margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * r)
+        inner = np.maximum(0.0, r - widen * np.maximum(config.fit_inside_px, config.fit_inside_rel * r))
+        prepared.append((image, camera.grid(), uv, r + margin, inner, r > config.fit_sparse_radius_px,
+                         np.asarray(strips, float).reshape(-1, 3)))
+        f_all.append(np.full(len(axes), f))
+        ax_all.append(axes)
+        al_all.append(alphas)
+        uv_all.append(uv)
+        noise_all.append(np.full(len(axes), max(float(noise), 0.3)))
+        sizes.append(len(axes))
+    K = sum(sizes)
+    if K == 0:
+        return [[] for _ in jobs]
+    crops = _Crops(prepared, config.fit_coarse_blur_px if coarse else 0.0)
+    f = np.concatenate(f_all)
+    cam_of = np.repeat(np.arange(len(jobs)), sizes)
+    fits = _fit(crops, [j[1] for j in jobs], cam_of, np.concatenate(ax_all), np.concatenate(al_all).copy(),
+                np.concatenate(uv_all), f, np.concatenate(noise_all), config, fit_size, coarse, gate_px, widen)
+    out, i = [], 0
+    for n in sizes:
+        out.append(fits[i:i + n])
+        i += n
+    return out
+
+
+def _project_all(cameras, cam_of, axes):
+    uv = np.zeros((len(axes), 2))
+    for c, cam in enumerate(cameras):
+        sel = cam_of == c
+        if sel.any():
+            uv[sel] = cam.project(axes[sel] / axes[sel, 2:3])
+    return uv
+
+
+def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen):
+    K, n = crops.d.shape
+    U, X, Y = crops.U, crops.x, crops.y
+    fk = f[:, None]
+    r = alphas * f
+    uv0 = uv.copy()
+    margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * r)
+    gate = margin if gate_px is None else np.full(K, float(gate_px))
+    wts = crops.valid.copy()
+    done = crops.count < 12
+    nparam = 3 if fit_size else 2
+    NB = _N_SHADE + _N_BG + 1
+    NJ = np.tile(np.eye(nparam), (K, 1, 1))
+    coef = np.zeros((K, NB))
+    scale = noise.copy()
+    sig0 = float(np.hypot(config.blur_px, _PIXEL_SIGMA))
+    extra = config.fit_coarse_blur_px if coarse else 0.0
+    passes = ([extra] if extra > 0 else []) + [0.0] * config.fit_iterations
+    reweight = {0, 1} if extra <= 0 else {0, 1, 2}
+    e = np.zeros((K, n), np.float32)
+    s = np.zeros((K, n))
+    eye_nb = np.eye(NB)
+    for it, blur_extra in enumerate(passes):
+        sigma = float(np.hypot(sig0, blur_extra))
+        d = crops.d_blurred if blur_extra > 0 else crops.d
+        e1, e2 = _tangent_basis(axes)
+        p = U @ np.stack([e1, e2, axes], axis=2)                     # (K, n, 3)
+        p1, p2, p3 = p[..., 0], p[..., 1], p[..., 2]
+        sin_t = np.hypot(p1, p2)
+        theta = np.arctan2(sin_t, p3)
+        al = alphas[:, None]
+        rk = r[:, None]
+        s = (theta - al) * fk                                       # signed distance to the outline [px]
+        t = s / sigma
+        C = ndtr(-t)
+        dC = np.exp(-0.5 * t * t) * (-1.0 / (np.sqrt(2 * np.pi) * sigma))
+        sa = np.sin(al)
+        rho_raw = sin_t / sa
+        inside = rho_raw < 1.0
+        rho = np.minimum(rho_raw, 1.0)
+        shrink = np.where(inside, 1.0, 1.0 / np.maximum(rho_raw, 1e-12))
+        q1, q2 = p1 / sa * shrink, p2 / sa * shrink
+        h, dh = _limb(t)
+        rootr = np.sqrt(sigma / rk)
+        root1 = np.sqrt(1.0 + rho)
+        nz = rootr * root1 * h
+        dx, dy = (X - uv[:, :1]) / rk, (Y - uv[:, 1:]) / rk
+        out = 1.0 - C
+        # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), with the light's
+        # direction l from the linear terms of the previous pass
+        if it <= max(reweight):          # then held, like the weights: the model must stay put to converge
+            lam = coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)
+        g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
+        shadow = np.minimum(g, 0.0)
+        A = np.stack([C, C * q1, C * q2, nz, C * rho * rho, C * (q1 * q1 - q2 * q2), C * q1 * q2,
+                      nz * q1, nz * q2, out, out * dx, out * dy, C * shadow], axis=2).astype(np.float32)   # (K, n, 13)
+        Aw = A * wts[..., None]
+        AwT = Aw.transpose(0, 2, 1)
+        Nm = (AwT @ A).astype(np.float64)
+        Nm += eye_nb * (1e-6 * np.trace(Nm, axis1=1, axis2=2) / NB + 1e-9)[:, None, None]
+        coef = np.linalg.solve(Nm, (AwT @ d[..., None]).astype(np.float64))[..., 0]
+        c = coef.astype(np.float32)
+        e = d - (A @ c[..., None])[..., 0]
+        # d(model)/d(parameter) per pixel: the chain through s, q1, q2 and rho for a tangent
+        # turn of the axis by delta_1, delta_2 (and alpha, when free)
+        cc = [coef[:, j:j + 1] for j in range(NB)]
+        cs = cc[0] + cc[1] * q1 + cc[2] * q2 + cc[4] * rho * rho + cc[5] * (q1 * q1 - q2 * q2) + cc[6] * q1 * q2 \
+            - cc[9] - cc[10] * dx - cc[11] * dy + cc[12] * shadow     # times dC
+        in_shadow = (g < 0) * cc[12] * C                                # times dg
+        cn = cc[3] + cc[7] * q1 + cc[8] * q2                          # times d nz
+        sin_safe = np.maximum(sin_t, 1e-9)
+        dnz_ds = rootr * root1 * dh / sigma
+        dnz_drho = rootr * h * 0.5 / root1
+        mask = inside.astype(np.float64)
+        cols = []
+        for pi, first in ((p1, True), (p2, False)):
+            ds_i = -fk * pi / sin_safe
+            dq = -p3 / sa * mask
+            drho = -pi * p3 / (sin_safe * sa) * mask
+            dq1, dq2 = (dq, 0.0) if first else (0.0, dq)
+            dnz_i = dnz_ds * ds_i + dnz_drho * drho
+            cols.append(cs * dC * ds_i + cn * dnz_i
+                        + C * (cc[1] * dq1 + cc[2] * dq2 + cc[4] * 2 * rho * drho
+                               + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
+                        + nz * (cc[7] * dq1 + cc[8] * dq2)
+                        + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_i))
+        if fit_size:
+            ca = np.cos(al)
+            dq1, dq2 = -q1 * ca / sa * mask, -q2 * ca / sa * mask
+            drho = -rho * ca / sa * mask
+            dnz_a = -dnz_ds * fk + dnz_drho * drho - 0.5 * nz / al
+            cols.append(-cs * dC * fk + cn * dnz_a
+                        + C * (cc[1] * dq1 + cc[2] * dq2 + cc[4] * 2 * rho * drho
+                               + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
+                        + nz * (cc[7] * dq1 + cc[8] * dq2)
+                        + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_a))
+        J = np.stack(cols, axis=2).astype(np.float32)               # (K, n, nparam)
+        # variable projection: only what the intensity coefficients cannot absorb moves the outline
+        J = J - A @ np.linalg.solve(Nm, (AwT @ J).astype(np.float64)).astype(np.float32)
+        Jw = J * wts[..., None]
+        NJ = (Jw.transpose(0, 2, 1) @ J).astype(np.float64) + 1e-12 * np.eye(nparam)
+        step = np.linalg.solve(NJ, (Jw.transpose(0, 2, 1) @ e[..., None]).astype(np.float64))[..., 0]
+        scale = np.sqrt((wts * e * e).sum(axis=1) / np.maximum(wts.sum(axis=1), 1.0))
+        scale = np.maximum(scale, 0.5 * noise * (sig0 / sigma))
+        if it in reweight:      # Tukey weights; reweighting on every pass would make the centre oscillate
+            tukey = 4.685 * scale[:, None]
+            wts = crops.valid * np.where(np.abs(e) < tukey, (1.0 - (e / tukey) ** 2) ** 2, 0.0).astype(np.float32)
+        # the step: turn the axis, change the size; at most 0.3 radii at once
+        step_px = np.linalg.norm(step[:, :2], axis=1) * f
+        step *= np.minimum(1.0, 0.3 * r / np.maximum(step_px, 1e-12))[:, None]
+        step[done] = 0.0
+        axes = _unit(axes + step[:, :1] * e1 + step[:, 1:2] * e2)
+        if fit_size:
+            alphas = np.clip(alphas + step[:, 2], 1e-4, 0.5)
+            r = alphas * f
+        uv = _project_all(cameras, cam_of, axes)
+        if blur_extra <= 0 and it >= max(reweight):
+            done |= np.abs(step).max(axis=1) * f < config.fit_tol_px
+            if done.all():
+                break
+    # a fit still creeping by less than a few tolerances at the end is kept (noise can
+    # keep a pass's step above the tolerance, not the outline's place)
+    converged = (done | (np.abs(step).max(axis=1) * f < 5 * config.fit_tol_px)) & (crops.count >= 12)
+    # the background alone (a plane over the crop), against the sphere model: the signal
+    d = crops.d
+    ssr_model = (wts * e * e).sum(axis=1)
+    P = np.stack([np.ones_like(dx), dx, dy], axis=2)
+    Pw = P * wts[..., None]
+    cb = np.linalg.solve(Pw.transpose(0, 2, 1) @ P + 1e-9 * np.eye(3), Pw.transpose(0, 2, 1) @ d[..., None].astype(np.float64))
+    eb = d - (P @ cb)[..., 0]
+    ssr_bg = (wts * eb * eb).sum(axis=1)
+    snr = np.sqrt(np.maximum(ssr_bg - ssr_model, 0.0)) / np.maximum(scale, 1e-6)
+    contrast = (coef[:, :_N_SHADE] @ _DISC_MEAN - coef[:, 9]) / noise
+    limb = (coef[:, :_N_SHADE] @ _LIMB_MEAN - coef[:, 9]) / noise
+    disc = (s < 0) & crops.present
+    saturated = (crops.saturated & disc).sum(axis=1) / np.maximum(disc.sum(axis=1), 1)
+    band = (np.abs(s) < 1.5) & crops.present
+    coverage = (wts * band).sum(axis=1) / np.maximum(band.sum(axis=1), 1)
+    cov_c = np.linalg.inv(NJ)[:, :2, :2] * (scale ** 2)[:, None, None]
+    sigma_px = np.sqrt(np.maximum(0.5 * np.trace(cov_c, axis1=1, axis2=2), 1e-12)) * f
+    moved = np.hypot(*(uv - uv0).T)
+    out = []
+    for k in range(K):
+        reason = ""
+        if crops.count[k] < 12:
+            reason = "outside the image"
+        elif not converged[k]:
+            reason = "the fit did not converge"
+        elif moved[k] > gate[k]:
+            reason = f"the outline is {moved[k]:.1f} px from where it was expected"
+        elif not config.r_min_px * 0.7 <= r[k] <= config.r_max_px * 1.3:
+            reason = f"outline radius {r[k]:.1f} px out of range"
+        elif snr[k] < config.min_snr:
+            reason = f"too faint (signal {snr[k]:.1f} x noise)"
+        elif coverage[k] < config.min_coverage:
+            reason = f"only {coverage[k] * 100:.0f} % of the outline fits"
+        circle = None
+        if not reason:
+            circle = Circle(uv=uv[k].copy(), radius_px=float(r[k]), axis=axes[k].copy(), alpha=float(alphas[k]),
+                            sigma_px=float(sigma_px[k]), rms_px=float(scale[k] / noise[k]), coverage=float(coverage[k]),
+                            n_edges=int(band[k].sum()), snr=float(snr[k]), contrast=float(contrast[k]),
+                            limb_contrast=float(limb[k]), saturated=float(saturated[k]))
+        out.append(MarkerFit(circle, float(snr[k]), float(contrast[k]), float(limb[k]), float(saturated[k]), reason))
+    return out
