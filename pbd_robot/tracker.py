@@ -26,7 +26,8 @@ from .geometry import transform_points
 from .pose import identify_markers, kabsch, refine_pose
 from .tool import Tool
 from .vision.camera import RayLookup, StereoRig
-from .vision.detect import Circle, DetectorConfig, adapted_to_noise, estimate_noise, hough_candidates, refine_circles
+from .vision.detect import (Circle, DetectorConfig, adapted_to_noise, estimate_noise, hough_candidates, polar_circles,
+                            refine_circles)
 from .vision.outline_fit import MarkerFit, measure_markers_many
 from .vision.match import MatchConfig, StereoPoint, match_circles, triangulate
 from .errors import TrackingError
@@ -233,19 +234,28 @@ class Tracker:
         ids = tuple(self.tool.markers[k].id for k in markers_used)
         return ToolPose(T, ids, residual, reproj)
 
-    def _coarse_circles(self, images, noise) -> tuple[list[Circle], list[Circle]]:
-        """Per image, circle candidates of the reduced image (Hough), each refined from its
-        edge to a sub-pixel outline (RANSAC over edge points); those the edge supports."""
+    def _coarse_circles(self, images, noise, thorough: bool) -> tuple[list[Circle], list[Circle]]:
+        """Per image, circle candidates of the reduced image (Hough), each checked and
+        located by its coherent edge (:func:`~pbd_robot.vision.detect.polar_circles`, all
+        at once) or, ``thorough``, refined from its edge one by one (RANSAC over edge points)."""
         out = []
         for c, img in enumerate(images):
             cfg = adapted_to_noise(self._detector, noise[c])
-            out.append(refine_circles(img, self._lookup[c], hough_candidates(img, cfg), cfg))
+            candidates = hough_candidates(img, cfg if thorough else replace(cfg, hough_param2=cfg.polar_hough_param2))
+            out.append(refine_circles(img, self._lookup[c], candidates, cfg) if thorough
+                       else polar_circles(img, self._lookup[c], candidates, cfg))
         return tuple(out)
 
     def _track_from_scratch(self, images, noise) -> ToolPose:
+        """Coarse to fine: the fast check of the circle candidates first, the thorough
+        refinement of each only when that finds no pose (dim light, clutter)."""
+        pose = self._search(images, noise, thorough=False)
+        return pose if pose.valid else self._search(images, noise, thorough=True)
+
+    def _search(self, images, noise, thorough: bool) -> ToolPose:
         cfg = self.config
         tool_P, tool_r = self.tool.P_tool, self.tool.radii_m
-        circles = self._coarse_circles(images, noise)
+        circles = self._coarse_circles(images, noise, thorough)
         matches = match_circles(self.rig, circles[0], circles[1], tool_r, cfg.match)
         self.last_details = TrackDetails(circles, matches, [], False, {}, {}, noise)
         if len(matches) < cfg.min_markers:
@@ -258,4 +268,10 @@ class Tracker:
             return ToolPose(None, reason="no set of spheres matches the tool's geometry")
         ks = sorted(assignment)
         T0 = kabsch(tool_P[ks], P[[assignment[k] for k in ks]])
-        return self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
+        # the located circles put the markers within a pixel or so: the narrow measurement
+        # first, the wide one when that fails
+        for coarse in ((True,) if thorough else (False, True)):
+            pose = self._track_from(images, noise, T0, local=False, coarse=coarse, matches=matches, candidates=circles)
+            if pose.valid:
+                break
+        return pose

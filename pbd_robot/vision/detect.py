@@ -79,6 +79,10 @@ class DetectorConfig:
     fit_iterations: int = 8           # passes at the sharp scale, at most
     fit_tol_px: float = 0.02          # converged when no step exceeds this [px]
     min_snr: float = 8.0              # a marker must explain the crop this much better than background [noise]
+    # the polar check of circle candidates (polar_circles)
+    polar_min_f: float = 6.0          # coherent edge energy over the incoherent rest, per angular degree of freedom
+    polar_max_circles: int = 24       # candidates located precisely, the most coherent first
+    polar_hough_param2: float = 12.0  # the accumulator threshold before the fast check (the thorough search: hough_param2)
 
 
 def estimate_noise(image: np.ndarray) -> float:
@@ -122,9 +126,11 @@ def hough_candidates(image: np.ndarray, config: DetectorConfig = DetectorConfig(
         small = cv2.GaussianBlur(small, (0, 0), config.hough_blur_sigma)
     # The Canny threshold follows the strongest edges of this image: a dim image has
     # weaker edges, not fewer spheres. (Sobel magnitude, as Canny inside HoughCircles.)
-    gx = cv2.Sobel(small, cv2.CV_32F, 1, 0)
-    gy = cv2.Sobel(small, cv2.CV_32F, 0, 1)
-    strong = float(np.percentile(cv2.magnitude(gx, gy)[::2, ::2], 99.9))
+    gx = np.ascontiguousarray(cv2.Sobel(small, cv2.CV_32F, 1, 0)[::2, ::2])
+    gy = np.ascontiguousarray(cv2.Sobel(small, cv2.CV_32F, 0, 1)[::2, ::2])
+    mag = cv2.magnitude(gx, gy).ravel()
+    k = int(0.999 * (mag.size - 1))
+    strong = float(np.partition(mag, k)[k])          # the 99.9th percentile
     param1 = float(np.clip(0.4 * strong, 10.0, config.hough_param1))
     r_min = max(2, int(np.floor(config.r_min_px * s)))
     r_max = max(r_min + 1, int(np.ceil(config.r_max_px * s)))
@@ -387,3 +393,147 @@ def merge_duplicates(circles: list[Circle]) -> list[Circle]:
         if all(np.hypot(*(c.uv - k.uv)) > 1.5 or abs(c.radius_px - k.radius_px) > 1.5 for k in kept):
             kept.append(c)
     return kept
+
+
+# ------------------------------------------------------------ the polar check of candidates
+def _polar_edges(image: np.ndarray, u: np.ndarray, v: np.ndarray, s: np.ndarray, n_angles: int, order: int,
+                 span: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Radial profiles of the image around each centre (u, v) (M,) at distances s (M, J)
+    [px] along ``n_angles`` directions, their outward differences over +-``span`` samples
+    (M, A, J - 2 span), those differences kept to angular orders <= ``order`` (the coherent
+    part of an outline: its contrast and its distance vary smoothly around it, whatever
+    the light), and the noise variance of a difference (M, J - 2 span) from the orders above."""
+    M, J = s.shape
+    theta = np.linspace(0.0, 2 * np.pi, n_angles, endpoint=False)
+    cos, sin = np.cos(theta)[None, :, None], np.sin(theta)[None, :, None]
+    mx = (u[:, None, None] + cos * s[:, None, :]).astype(np.float32).reshape(M * n_angles, J)
+    my = (v[:, None, None] + sin * s[:, None, :]).astype(np.float32).reshape(M * n_angles, J)
+    prof = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    prof = prof.reshape(M, n_angles, J).astype(np.float32)
+    diff = prof[:, :, 2 * span:] - prof[:, :, :-2 * span]
+    B = _angular_basis(n_angles, order)                       # (A, 2 order + 1), orthonormal columns
+    low = B @ (B.T @ diff)
+    high = ((diff - low) ** 2).sum(axis=1) / max(n_angles - B.shape[1], 1)
+    return low, high, theta
+
+
+def _angular_basis(n_angles: int, order: int) -> np.ndarray:
+    """Orthonormal Fourier basis (A, 2 order + 1) of the angular orders <= order."""
+    theta = np.linspace(0.0, 2 * np.pi, n_angles, endpoint=False)
+    cols = [np.full(n_angles, 1.0 / np.sqrt(n_angles))]
+    for k in range(1, order + 1):
+        cols += [np.cos(k * theta) * np.sqrt(2.0 / n_angles), np.sin(k * theta) * np.sqrt(2.0 / n_angles)]
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
+def _edge_radii(low: np.ndarray, s: np.ndarray, j0: np.ndarray | None, window: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate and direction the outline's edge in the coherent differences ``low``
+    (M, A, J) at distances s (M, J) [px]: near sample j0 (M,), the strongest difference of
+    the sign there within +-window samples; without j0, the outermost difference of
+    either sign at least a quarter of the strongest of that direction (a dark limb makes an
+    inner ring, never an outer one). To sub-sample by a parabola. Returns the edge
+    distances (M, A) [px] and their strength (M, A)."""
+    M, A, J = low.shape
+    if j0 is None:
+        mag = np.abs(low)
+        lo = mag >= 0.25 * mag.max(axis=2, keepdims=True)
+        lo[..., 1:-1] &= (mag[..., 1:-1] >= mag[..., :-2]) & (mag[..., 1:-1] >= mag[..., 2:])
+        lo[..., 0] = lo[..., -1] = False
+        jp = np.where(lo.any(axis=2), J - 1 - np.argmax(lo[..., ::-1], axis=2), J // 2)
+        sign = np.sign(np.take_along_axis(low, jp[..., None], axis=2))
+    else:
+        jj = np.clip(j0[:, None] + np.arange(-window, window + 1)[None, :], 1, J - 2)
+        sign = np.sign(np.take_along_axis(low, np.broadcast_to(j0[:, None, None], (M, A, 1)), axis=2))
+        vals = np.take_along_axis(low, np.broadcast_to(jj[:, None, :], (M, A, jj.shape[1])), axis=2) * sign
+        jp = jj[np.arange(M)[:, None], np.argmax(vals, axis=2)]
+    jp = np.clip(jp, 1, J - 2)
+    g0, g1, g2 = (np.take_along_axis(low, (jp + d)[..., None], axis=2)[..., 0] * sign[..., 0] for d in (-1, 0, 1))
+    den = g0 - 2 * g1 + g2
+    delta = np.clip(np.where(den < 0, 0.5 * (g0 - g2) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
+    step = s[:, 1:2] - s[:, :1]
+    return np.take_along_axis(s, jp, axis=1) + delta * step, np.maximum(g1, 0.0)
+
+
+def _fit_outline(radius: np.ndarray, w: np.ndarray, theta: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The outline through edge distances (M, A) [px] of weights w (M, A) in directions
+    theta (A,): e(theta) = rho + du cos + dv sin + the second order an ellipse adds, by
+    weighted least squares, once more without the edges far off (a neighbour, the rod).
+    Returns (du, dv, rho) (M, 3), the weighted RMS about the fit [px], and the share of
+    directions whose edge supports it."""
+    basis = np.stack([np.ones_like(theta), np.cos(theta), np.sin(theta), np.cos(2 * theta), np.sin(2 * theta)], 1)
+    for _ in range(2):
+        Bw = basis[None] * w[..., None]
+        N = Bw.transpose(0, 2, 1) @ basis[None] + 1e-9 * np.eye(5)
+        coef = np.linalg.solve(N, (Bw.transpose(0, 2, 1) @ radius[..., None]))[..., 0]
+        res = radius - coef @ basis.T
+        rms = np.sqrt((w * res ** 2).sum(axis=1) / np.maximum(w.sum(axis=1), 1e-9))
+        w = np.where(np.abs(res) < np.maximum(3.0 * rms, 0.5)[:, None], w, 0.0)
+    share = (w > 0.25 * np.maximum(w.max(axis=1, keepdims=True), 1e-9)).mean(axis=1)
+    return coef[:, [1, 2, 0]], rms, share
+
+
+def polar_circles(image: np.ndarray, camera, candidates: np.ndarray, config: DetectorConfig = DetectorConfig()
+                  ) -> list[Circle]:
+    """The circle candidates (M, 3: u, v, r [px], from :func:`hough_candidates`) that are
+    outlines, each located to a fraction of a pixel, all candidates at once: radial
+    profiles around each, their outward differences kept to low angular orders (an
+    outline is coherent around its circumference, texture and noise are not), the
+    outline's edge in every direction, and a circle (with an ellipse's second order)
+    through those edges. Twice wide (a candidate can be a few pixels off), then narrow
+    about the fit with more directions. A candidate is kept when its coherent edge
+    stands ``polar_min_f`` times above the incoherent rest (an F ratio, in the image's own
+    noise and clutter) and supports most of the outline. ``camera``: a RayLookup (``rays``,
+    ``f_px``). The result is a coarse outline (the ellipse's centre, ~0.1-0.5 px): the
+    tracker measures the markers it identifies with the model fit."""
+    c = np.asarray(candidates, np.float64).reshape(-1, 3)
+    if len(c) == 0:
+        return []
+    u, v, r = c[:, 0].copy(), c[:, 1].copy(), c[:, 2].copy()
+    t = np.linspace(0.4, 1.6, 36)
+    for it in range(2):
+        s = r[:, None] * t[None, :]
+        low, high, theta = _polar_edges(image, u, v, s, 32, 3, 1)
+        if it == 0:
+            # only the most coherent candidates go on (most of Hough's are texture)
+            F = ((low ** 2).mean(axis=1) / np.maximum(high, 1e-6)).max(axis=1)
+            best = np.argsort(-F)[: 2 * config.polar_max_circles]
+            best = best[F[best] >= config.polar_min_f]
+            u, v, r, s, low = u[best], v[best], r[best], s[best], low[best]
+            if len(u) == 0:
+                return []
+        radius, w = _edge_radii(low, s[:, 1:-1], None, 0)
+        fit, _, _ = _fit_outline(radius, w, theta)
+        ok = np.hypot(fit[:, 0], fit[:, 1]) < 0.6 * r
+        u, v = np.where(ok, u + fit[:, 0], u), np.where(ok, v + fit[:, 1], v)
+        r = np.where(ok, np.clip(fit[:, 2], 0.5 * r, 1.5 * r), r)
+    keep = (r >= config.r_min_px * 0.7) & (r <= config.r_max_px * 1.3)
+    u, v, r = u[keep], v[keep], r[keep]
+    if len(u) == 0:
+        return []
+    # narrow, twice: +-3 px about the fitted outline, 0.5 px apart, differences over +-1 px
+    n_angles = 64
+    for _ in range(2):
+        s = r[:, None] + np.arange(-3.0, 3.01, 0.5)[None, :]
+        low, high, theta = _polar_edges(image, u, v, s, n_angles, 4, 2)
+        s_d = s[:, 2:-2]
+        radius, w = _edge_radii(low, s_d, None, 0)
+        fit, rms, share = _fit_outline(radius, w, theta)
+        u, v, r = u + fit[:, 0], v + fit[:, 1], np.maximum(fit[:, 2], 1.0)
+    j = np.clip(np.round((r[:, None] - s_d[:, :1]) / 0.5).astype(int), 0, s_d.shape[1] - 1)
+    F = np.take_along_axis((low ** 2).mean(axis=1) / np.maximum(high, 1e-6), j, axis=1)[:, 0]
+    out = []
+    f_px = camera.f_px
+    for i in np.argsort(-F)[: config.polar_max_circles]:
+        uv = np.array([u[i], v[i]])
+        radius_px = float(r[i])
+        if not (F[i] >= config.polar_min_f and config.r_min_px * 0.7 <= radius_px <= config.r_max_px * 1.3
+                and share[i] >= config.min_coverage):
+            continue
+        n_edges = int(round(share[i] * n_angles))
+        sigma = max(float(rms[i]), 0.05) * np.sqrt(2.0 / max(n_edges, 1)) / max(share[i], 0.3)
+        out.append(Circle(uv=uv, radius_px=radius_px, axis=camera.rays(uv[None])[0], alpha=radius_px / f_px,
+                          sigma_px=float(sigma), rms_px=float(rms[i]), coverage=float(share[i]), n_edges=n_edges,
+                          snr=float(np.sqrt(F[i]))))
+    return merge_duplicates(out)

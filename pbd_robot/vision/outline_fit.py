@@ -55,15 +55,17 @@ def _limb_table() -> tuple[np.ndarray, np.ndarray]:
 
 
 _LIMB_H, _LIMB_DH = _limb_table()
+_LIMB_H_STEP, _LIMB_DH_STEP = np.diff(_LIMB_H, append=_LIMB_H[-1]), np.diff(_LIMB_DH, append=_LIMB_DH[-1])
 
 
 def _limb(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(h(t), h'(t)): the blurred sqrt(-t)+ and its slope; asymptotic below the table."""
-    x = (t - _LIMB_T0) / _LIMB_DT
-    i = np.clip(x.astype(np.int64), 0, _LIMB_N - 2)
-    w = np.clip(x - i, 0.0, 1.0)
-    h = _LIMB_H[i] * (1 - w) + _LIMB_H[i + 1] * w
-    dh = _LIMB_DH[i] * (1 - w) + _LIMB_DH[i + 1] * w
+    x = (t - _LIMB_T0) * (1.0 / _LIMB_DT)
+    np.clip(x, 0.0, _LIMB_N - 1.0001, out=x)
+    i = x.astype(np.intp)
+    w = x - i
+    h = _LIMB_H[i] + w * _LIMB_H_STEP[i]
+    dh = _LIMB_DH[i] + w * _LIMB_DH_STEP[i]
     far = t < _LIMB_T0
     if far.any():
         tf = -t[far]
@@ -98,67 +100,70 @@ def _unit(x: np.ndarray) -> np.ndarray:
 
 def _tangent_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors (K, 3) each, orthogonal to the unit rays a (K, 3) and to each other."""
-    ref = np.where(np.abs(a[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = _unit(np.cross(a, ref))
-    return e1, np.cross(a, e1)
+    x, y, z = a[:, 0], a[:, 1], a[:, 2]
+    o = np.zeros_like(x)
+    # a x (1, 0, 0) where a is far from the x axis, else a x (0, 1, 0)
+    e1 = _unit(np.where((np.abs(x) < 0.9)[:, None], np.stack([o, z, -y], axis=1), np.stack([-z, o, x], axis=1)))
+    u, v, w = e1[:, 0], e1[:, 1], e1[:, 2]
+    return e1, np.stack([y * w - z * v, z * u - x * w, x * v - y * u], axis=1)
 
 
 class _Crops:
     """The pixels around each expected outline of one or more images, one row per outline
     (padded with zero weight): a ring from ``inner`` to ``reach`` [px] around the expected
-    centre, clipped to the image, every other pixel (a checkerboard) where ``sparse``."""
+    centre, clipped to the image, every other pixel (a checkerboard) where ``sparse``; a
+    strip along the rod that carries the sphere left out."""
 
     def __init__(self, jobs: list, extra_blur: float):
-        rows = []
+        parts = []
         for image, grid, uv, reach, inner, sparse, strips in jobs:
             H, W = image.shape
             for (u, v), m, m0, sp, strip in zip(uv, reach, inner, sparse, strips):
                 x0, x1 = max(int(np.floor(u - m)), 0), min(int(np.ceil(u + m)) + 1, W)
                 y0, y1 = max(int(np.floor(v - m)), 0), min(int(np.ceil(v + m)) + 1, H)
                 if x1 - x0 < 3 or y1 - y0 < 3:
-                    rows.append(None)
+                    parts.append(None)
                     continue
-                crop = image[y0:y1, x0:x1]
-                yy, xx = np.mgrid[y0:y1, x0:x1]
-                d2 = (xx - u) ** 2 + (yy - v) ** 2
+                xs, ys = np.arange(x0, x1)[None, :], np.arange(y0, y1)[:, None]
+                d2 = (xs - u) ** 2 + (ys - v) ** 2
                 sel = (d2 <= m * m) & (d2 >= m0 * m0)
                 if sp:
-                    sel &= (xx + yy) % 2 == 0
-                blurred = (cv2.GaussianBlur(crop.astype(np.float32), (0, 0), extra_blur, borderType=cv2.BORDER_REPLICATE)[sel]
-                           if extra_blur > 0 else None)
-                keep = np.ones(int(sel.sum()), bool)
+                    sel &= (xs + ys) % 2 == 0
+                iy, ix = np.nonzero(sel)
+                yy, xx = iy + y0, ix + x0
+                blurred = None
+                if extra_blur > 0:
+                    crop = image[y0:y1, x0:x1].astype(np.float32)
+                    blurred = cv2.GaussianBlur(crop, (0, 0), extra_blur, borderType=cv2.BORDER_REPLICATE)[iy, ix]
+                keep = None
                 if strip[2] > 0:               # a strip to leave out: the rod that carries the sphere
-                    ox, oy = xx[sel] - u, yy[sel] - v
+                    ox, oy = xx - u, yy - v
                     keep = ~((ox * strip[0] + oy * strip[1] > 0) & (np.abs(ox * strip[1] - oy * strip[0]) < strip[2]))
-                rows.append((crop[sel], blurred, xx[sel], yy[sel], grid[y0:y1, x0:x1][sel], keep))
-        K = len(rows)
-        n = max([len(q[0]) for q in rows if q is not None] + [1])
-        self.d = np.zeros((K, n), np.float32)
-        self.d_blurred = np.zeros((K, n), np.float32) if extra_blur > 0 else self.d
-        self.x = np.zeros((K, n))
-        self.y = np.zeros((K, n))
-        xy = np.zeros((K, n, 2))
-        self.valid = np.zeros((K, n), np.float32)
+                parts.append((image[yy, xx], blurred, xx, yy, grid[yy, xx], keep))
+        K = len(parts)
+        self.count = np.array([0 if q is None else len(q[0]) for q in parts], int)
+        n = max(int(self.count.max()) if K else 0, 1)
+        kk = np.repeat(np.arange(K), self.count)
+        col = np.arange(len(kk)) - np.repeat(np.cumsum(self.count) - self.count, self.count)
+        got = [q for q in parts if q is not None]
+
+        def padded(j, dtype, shape=()):
+            out = np.zeros((K, n) + shape, dtype)
+            if got:
+                out[kk, col] = np.concatenate([q[j] for q in got])
+            return out
         self.present = np.zeros((K, n), bool)
-        self.count = np.zeros(K, int)
-        for k, q in enumerate(rows):
-            if q is None:
-                continue
-            m = len(q[0])
-            self.count[k] = m
-            self.d[k, :m] = q[0]
-            if extra_blur > 0:
-                self.d_blurred[k, :m] = q[1]
-            self.x[k, :m], self.y[k, :m], xy[k, :m] = q[2], q[3], q[4]
-            self.present[k, :m] = True
-        self.U = _unit(np.concatenate([xy, np.ones((K, n, 1))], axis=2))
-        self.U[~self.present] = (0.0, 0.0, 1.0)
+        self.present[kk, col] = True
+        self.d = padded(0, np.float32)
+        self.d_blurred = padded(1, np.float32) if extra_blur > 0 else self.d
+        self.x, self.y = padded(2, np.float64), padded(3, np.float64)
+        xy = padded(4, np.float64, (2,))
+        self.U = _unit(np.concatenate([xy, np.ones((K, n, 1))], axis=2))     # (0, 0, 1) where padded
         self.saturated = self.present & (self.d >= 254.5)
-        keep = np.zeros((K, n), bool)
-        for k, q in enumerate(rows):
-            if q is not None:
-                keep[k, :len(q[5])] = q[5]
-        self.valid = (self.present & keep & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
+        kept = self.present.copy()
+        if got:
+            kept[kk, col] = np.concatenate([np.ones(len(q[0]), bool) if q[5] is None else q[5] for q in got])
+        self.valid = (kept & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
 
 
 def measure_markers(image: np.ndarray, camera, axes: np.ndarray, alphas: np.ndarray, noise: float,
@@ -235,36 +240,47 @@ def _project_all(cameras, cam_of, axes):
 
 
 def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen):
-    K, n = crops.d.shape
-    U, X, Y = crops.U, crops.x, crops.y
-    fk = f[:, None]
-    r = alphas * f
+    K, n_all = crops.d.shape
+    axes, alphas = axes.copy(), alphas.copy()
+    r_all = alphas * f
     uv0 = uv.copy()
-    margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * r)
+    margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * r_all)
     gate = margin if gate_px is None else np.full(K, float(gate_px))
-    wts = crops.valid.copy()
+    wts_all = crops.valid.copy()
     done = crops.count < 12
     nparam = 3 if fit_size else 2
     NB = _N_SHADE + _N_BG + 1
-    NJ = np.tile(np.eye(nparam), (K, 1, 1))
-    coef = np.zeros((K, NB))
-    scale = noise.copy()
+    NJ_all = np.tile(np.eye(nparam), (K, 1, 1))
+    coef_all = np.zeros((K, NB))
+    lam_all = np.zeros((K, 3))
+    scale_all = noise.copy()
     sig0 = float(np.hypot(config.blur_px, _PIXEL_SIGMA))
     extra = config.fit_coarse_blur_px if coarse else 0.0
     passes = ([extra] if extra > 0 else []) + [0.0] * config.fit_iterations
     reweight = {0, 1} if extra <= 0 else {0, 1, 2}
-    e = np.zeros((K, n), np.float32)
-    s = np.zeros((K, n))
+    e_all = np.zeros((K, n_all), np.float32)
+    s_all = np.zeros((K, n_all))
+    step_all = np.zeros((K, nparam))
+    damp = np.ones(K)
     eye_nb = np.eye(NB)
     for it, blur_extra in enumerate(passes):
+        # only the markers still moving, and only as many pixel columns as they have
+        ia = np.nonzero(~done)[0]
+        if len(ia) == 0:
+            break
+        n = int(crops.count[ia].max())
+        U = crops.U[ia, :n]
+        d = (crops.d_blurred if blur_extra > 0 else crops.d)[ia, :n]
+        valid, wts, coef, lam = crops.valid[ia, :n], wts_all[ia, :n], coef_all[ia], lam_all[ia]
+        fk, noise_a = f[ia, None], noise[ia]
+        ax, alphas_a, r = axes[ia], alphas[ia], r_all[ia]
         sigma = float(np.hypot(sig0, blur_extra))
-        d = crops.d_blurred if blur_extra > 0 else crops.d
-        e1, e2 = _tangent_basis(axes)
-        p = U @ np.stack([e1, e2, axes], axis=2)                     # (K, n, 3)
+        e1, e2 = _tangent_basis(ax)
+        p = U @ np.stack([e1, e2, ax], axis=2)                     # (K, n, 3)
         p1, p2, p3 = p[..., 0], p[..., 1], p[..., 2]
         sin_t = np.hypot(p1, p2)
         theta = np.arctan2(sin_t, p3)
-        al = alphas[:, None]
+        al = alphas_a[:, None]
         rk = r[:, None]
         s = (theta - al) * fk                                       # signed distance to the outline [px]
         t = s / sigma
@@ -280,7 +296,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         rootr = np.sqrt(sigma / rk)
         root1 = np.sqrt(1.0 + rho)
         nz = rootr * root1 * h
-        dx, dy = (X - uv[:, :1]) / rk, (Y - uv[:, 1:]) / rk
+        dx, dy = p1 / sa, p2 / sa                # the background plane's coordinates (outline radii)
         out = 1.0 - C
         # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), with the light's
         # direction l from the linear terms of the previous pass
@@ -289,14 +305,13 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
         shadow = np.minimum(g, 0.0)
         A = np.stack([C, C * q1, C * q2, nz, C * rho * rho, C * (q1 * q1 - q2 * q2), C * q1 * q2,
-                      nz * q1, nz * q2, out, out * dx, out * dy, C * shadow], axis=2).astype(np.float32)   # (K, n, 13)
-        Aw = A * wts[..., None]
-        AwT = Aw.transpose(0, 2, 1)
-        Nm = (AwT @ A).astype(np.float64)
+                      nz * q1, nz * q2, out, out * dx, out * dy, C * shadow], axis=1).astype(np.float32)   # (K, 13, n)
+        Aw = A * wts[:, None, :]
+        Nm = (Aw @ A.transpose(0, 2, 1)).astype(np.float64)
         Nm += eye_nb * (1e-6 * np.trace(Nm, axis1=1, axis2=2) / NB + 1e-9)[:, None, None]
-        coef = np.linalg.solve(Nm, (AwT @ d[..., None]).astype(np.float64))[..., 0]
+        coef = np.linalg.solve(Nm, (Aw @ d[..., None]).astype(np.float64))[..., 0]
         c = coef.astype(np.float32)
-        e = d - (A @ c[..., None])[..., 0]
+        e = d - (c[:, None, :] @ A)[:, 0, :]
         # d(model)/d(parameter) per pixel: the chain through s, q1, q2 and rho for a tangent
         # turn of the axis by delta_1, delta_2 (and alpha, when free)
         cc = [coef[:, j:j + 1] for j in range(NB)]
@@ -330,35 +345,43 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
                                + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
                         + nz * (cc[7] * dq1 + cc[8] * dq2)
                         + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_a))
-        J = np.stack(cols, axis=2).astype(np.float32)               # (K, n, nparam)
+        J = np.stack(cols, axis=1).astype(np.float32)               # (K, nparam, n)
         # variable projection: only what the intensity coefficients cannot absorb moves the outline
-        J = J - A @ np.linalg.solve(Nm, (AwT @ J).astype(np.float64)).astype(np.float32)
-        Jw = J * wts[..., None]
-        NJ = (Jw.transpose(0, 2, 1) @ J).astype(np.float64) + 1e-12 * np.eye(nparam)
-        step = np.linalg.solve(NJ, (Jw.transpose(0, 2, 1) @ e[..., None]).astype(np.float64))[..., 0]
+        J = J - np.linalg.solve(Nm, (Aw @ J.transpose(0, 2, 1)).astype(np.float64)).astype(np.float32).transpose(0, 2, 1) @ A
+        Jw = J * wts[:, None, :]
+        NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) + 1e-12 * np.eye(nparam)
+        step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
         scale = np.sqrt((wts * e * e).sum(axis=1) / np.maximum(wts.sum(axis=1), 1.0))
-        scale = np.maximum(scale, 0.5 * noise * (sig0 / sigma))
+        scale = np.maximum(scale, 0.5 * noise_a * (sig0 / sigma))
         if it in reweight:      # Tukey weights; reweighting on every pass would make the centre oscillate
             tukey = 4.685 * scale[:, None]
-            wts = crops.valid * np.where(np.abs(e) < tukey, (1.0 - (e / tukey) ** 2) ** 2, 0.0).astype(np.float32)
+            wts = valid * np.where(np.abs(e) < tukey, (1.0 - (e / tukey) ** 2) ** 2, 0.0).astype(np.float32)
         # the step: turn the axis, change the size; at most 0.3 radii at once
-        step_px = np.linalg.norm(step[:, :2], axis=1) * f
+        step_px = np.linalg.norm(step[:, :2], axis=1) * fk[:, 0]
         step *= np.minimum(1.0, 0.3 * r / np.maximum(step_px, 1e-12))[:, None]
-        step[done] = 0.0
-        axes = _unit(axes + step[:, :1] * e1 + step[:, 1:2] * e2)
+        if it > max(reweight):
+            # a step back against the previous one: the fit straddles a kink of the model
+            # (the clamp at the outline, the terminator); halve its steps from then on
+            damp[ia] *= np.where((step * step_all[ia]).sum(axis=1) < 0, 0.5, 1.0)
+            step *= damp[ia, None]
+        ax = _unit(ax + step[:, :1] * e1 + step[:, 1:2] * e2)
         if fit_size:
-            alphas = np.clip(alphas + step[:, 2], 1e-4, 0.5)
-            r = alphas * f
-        uv = _project_all(cameras, cam_of, axes)
+            alphas_a = np.clip(alphas_a + step[:, 2], 1e-4, 0.5)
+            r_all[ia] = alphas_a * fk[:, 0]
+            alphas[ia] = alphas_a
+        axes[ia] = ax
+        coef_all[ia], lam_all[ia], scale_all[ia], NJ_all[ia], step_all[ia] = coef, lam, scale, NJ, step
+        wts_all[ia, :n], e_all[ia, :n], s_all[ia, :n] = wts, e, s
         if blur_extra <= 0 and it >= max(reweight):
-            done |= np.abs(step).max(axis=1) * f < config.fit_tol_px
-            if done.all():
-                break
+            done[ia] |= np.abs(step).max(axis=1) * fk[:, 0] < config.fit_tol_px
     # a fit still creeping by less than a few tolerances at the end is kept (noise can
     # keep a pass's step above the tolerance, not the outline's place)
+    step, wts, e, s, coef, scale, NJ, r = step_all, wts_all, e_all, s_all, coef_all, scale_all, NJ_all, r_all
+    uv = _project_all(cameras, cam_of, axes)
     converged = (done | (np.abs(step).max(axis=1) * f < 5 * config.fit_tol_px)) & (crops.count >= 12)
     # the background alone (a plane over the crop), against the sphere model: the signal
     d = crops.d
+    dx, dy = (crops.x - uv[:, :1]) / r[:, None], (crops.y - uv[:, 1:]) / r[:, None]
     ssr_model = (wts * e * e).sum(axis=1)
     P = np.stack([np.ones_like(dx), dx, dy], axis=2)
     Pw = P * wts[..., None]
