@@ -142,7 +142,7 @@ def fidelity(executed_base: np.ndarray, drawn_base: np.ndarray, holes_base: np.n
 
 
 def _render_board(rig, T_cam_board, seed: int, index: int):
-    from .sim.stereo_rig import render_chessboard
+    from .sim.chessboard import render_chessboard
     return render_chessboard(rig, T_cam_board, np.random.default_rng([seed, 1000 + index]), supersample=4)
 
 
@@ -199,7 +199,8 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     from .robot.sim import SimRobot
     from .sim.arm import Cell
     from .sim.operator import SyntheticCell, hole_task
-    from .sim.stereo_rig import default_rig, random_board_poses
+    from .sim.stereo_rig import default_rig
+    from .sim.chessboard import random_board_poses
     from .teach import ReachCheck, TeachSettings, teach
     from .tool import load_tool
     from .tracker import Tracker

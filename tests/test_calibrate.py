@@ -15,8 +15,9 @@ import pytest
 from pbd_robot.cli import main
 from pbd_robot.errors import CalibrationError, InputError
 from pbd_robot.geometry import make_T, random_rotation, rotation_angle
-from pbd_robot.vision.calibrate import (
-    align_board_order, board_points, calibrate_stereo, calibrate_stereo_corners, find_board, read_grey)
+from pbd_robot.vision.boards import align_board_order, board_points, find_board
+from pbd_robot.vision.calibrate import calibrate_stereo, calibrate_stereo_corners
+from pbd_robot.vision.images import read_grey
 from pbd_robot.vision.camera import Camera, StereoRig, load_stereo
 
 DATA = Path(__file__).parent / "data" / "opencv_stereo"
@@ -356,7 +357,8 @@ def test_rendered_pairs_recover_the_true_rig():
     edges), detected and calibrated like real images. Measured (seeds 0, 1, 2, 12345):
     focal error <= 0.009 %, baseline error <= 0.06 mm, R error <= 0.03 deg; without the
     joint refinement the R error reaches 0.11 deg."""
-    from pbd_robot.sim.stereo_rig import default_rig, random_board_poses, render_chessboard
+    from pbd_robot.sim.stereo_rig import default_rig
+    from pbd_robot.sim.chessboard import random_board_poses, render_chessboard
 
     rng = np.random.default_rng(12345)
     truth = default_rig()
@@ -378,8 +380,9 @@ def _charuco_scene(n, rng, occluded=3):
     seen by a distortion-free copy of the synthetic rig (2x supersampled, blurred, noisy).
     In the first ``occluded`` pairs a grey card hides part of the board in the right image.
     Returns (left images, right images, board, true rig)."""
-    from pbd_robot.sim.stereo_rig import default_rig, random_board_poses
-    from pbd_robot.vision.calibrate import CharucoBoard
+    from pbd_robot.sim.stereo_rig import default_rig
+    from pbd_robot.sim.chessboard import random_board_poses
+    from pbd_robot.vision.boards import CharucoBoard
 
     full = default_rig()
 
@@ -421,7 +424,8 @@ def _charuco_scene(n, rng, occluded=3):
 
 
 def test_charuco_partial_views_recover_the_true_rig(rng):
-    from pbd_robot.vision.calibrate import calibrate_stereo_charuco, find_charuco
+    from pbd_robot.vision.boards import find_charuco
+    from pbd_robot.vision.calibrate import calibrate_stereo_charuco
 
     left, right, board, truth = _charuco_scene(10, rng)
     ids, uv = find_charuco(left[0], board)

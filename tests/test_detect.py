@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from pbd_robot.geometry import transform_points
-from pbd_robot.sim.stereo_rig import LIGHTING_CONDITIONS, Lighting, Scene, default_rig, random_tool_pose, render_view
+from pbd_robot.sim.stereo_rig import LIGHTING_CONDITIONS, Lighting, Scene, default_rig, render_view
+from pbd_robot.sim.random_scenes import random_tool_pose
 from pbd_robot.tool import load_tool
 from pbd_robot.vision.camera import RayLookup
 from pbd_robot.vision.detect import estimate_noise, measure_markers

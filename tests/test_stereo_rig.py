@@ -19,6 +19,8 @@ import pytest
 
 from pbd_robot.geometry import make_T, transform_points
 from pbd_robot.sim import render as R
+from pbd_robot.sim.chessboard import chessboard_points, random_board_poses, render_chessboard
+from pbd_robot.sim.random_scenes import random_distractors, random_tool_pose
 from pbd_robot.sim.stereo_rig import (
     LIGHTING_CONDITIONS,
     WORK_AXES_CAM,
@@ -30,13 +32,8 @@ from pbd_robot.sim.stereo_rig import (
     Scene,
     T_cami_cam,
     camera_centers,
-    chessboard_points,
     default_rig,
     project_markers,
-    random_board_poses,
-    random_distractors,
-    random_tool_pose,
-    render_chessboard,
     render_stereo,
     render_view,
     sphere_outline,

@@ -8,8 +8,8 @@ from pbd_robot.errors import TrackingError
 from pbd_robot.geometry import pose_error
 from scipy.spatial.transform import Rotation
 
-from pbd_robot.sim.stereo_rig import (LIGHTING_CONDITIONS, Scene, default_rig, random_distractors,
-                                      random_tool_pose, render_stereo)
+from pbd_robot.sim.stereo_rig import LIGHTING_CONDITIONS, Scene, default_rig, render_stereo
+from pbd_robot.sim.random_scenes import random_distractors, random_tool_pose
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import ToolPose, Tracker
 from pbd_robot.vision.camera import save_stereo

@@ -19,9 +19,10 @@ import cv2
 import numpy as np
 
 from ..geometry import make_T
+from ..sim.chessboard import random_board_poses, render_chessboard
+from ..sim.random_scenes import random_distractors, random_tool_pose
 from ..sim.stereo_rig import (LIGHTING_CONDITIONS, Lighting, Occluder, Scene, default_rig, polygon_area_centroid,
-                              project_markers, random_board_poses, random_distractors, random_tool_pose,
-                              render_chessboard, render_stereo, render_view, sphere_outline)
+                              project_markers, render_stereo, render_view, sphere_outline)
 from ..tool import Marker, Tool, load_tool
 from ..vision.camera import StereoRig
 from . import format_table, write_results

@@ -75,7 +75,8 @@ def expand_images(items: list[str], side: str) -> list[str]:
 
 
 def _calibrate_stereo(args) -> int:
-    from ..vision.calibrate import CharucoBoard, calibrate_stereo, calibrate_stereo_charuco
+    from ..vision.boards import CharucoBoard
+    from ..vision.calibrate import calibrate_stereo, calibrate_stereo_charuco
     from ..vision.camera import save_stereo
 
     if not (math.isfinite(args.square_mm) and args.square_mm > 0):

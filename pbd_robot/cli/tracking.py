@@ -72,9 +72,10 @@ def register(commands, groups) -> None:
 
 
 def _bench_tracking(args) -> int:
-    from ..bench import tracking   # renders hundreds of frames; imported only when run
     if args.motion:
-        return tracking.main_motion(args.motion_frames, args.seed, args.out)
+        from ..bench import tracking_motion
+        return tracking_motion.main_motion(args.motion_frames, args.seed, args.out)
+    from ..bench import tracking   # renders hundreds of frames; imported only when run
     only = None
     if args.only:
         only = tuple(x.strip() for x in args.only.split(",") if x.strip())

@@ -2,10 +2,11 @@
 
 Pipeline, each step a plain function:
 
-1. :func:`read_grey` / :func:`find_board` -- load an image, find the chessboard's inner
-   corners (classic detector + ``cornerSubPix`` with a window sized to the board's
-   square size in the image, falling back to ``findChessboardCornersSB``);
-   :func:`find_charuco` for ChArUco boards (any subset of the corners);
+1. :func:`~pbd_robot.vision.images.read_grey` / :func:`~pbd_robot.vision.boards.find_board`
+   -- load an image, find the chessboard's inner corners (classic detector +
+   ``cornerSubPix`` with a window sized to the board's square size in the image, falling
+   back to ``findChessboardCornersSB``); :func:`~pbd_robot.vision.boards.find_charuco`
+   for ChArUco boards (any subset of the corners);
 2. :func:`calibrate_stereo_views` -- mono ``calibrateCamera`` per camera (with
    iterative rejection of outlier views), then ``stereoCalibrate`` with
    ``CALIB_FIX_INTRINSIC``, iterative rejection of outlier pairs, both cameras
@@ -33,21 +34,17 @@ from typing import Callable, Sequence, Union
 import cv2
 import numpy as np
 
-from .images import read_grey  # noqa: F401  (part of this module's interface)
 from ..errors import CalibrationError, InputError
+from .boards import (_MIN_COMMON_POINTS, CharucoBoard, View, _as_grey, _check_inner, _check_square, align_board_order,
+                     board_points, find_board, find_charuco)
 from .camera import Camera, StereoRig
+from .images import read_grey
 
 ImageLike = Union[str, os.PathLike, np.ndarray]
 #: ``progress(done, total, what)``, called after each image is processed.
 ProgressFn = Callable[[int, int, str], None]
 
-_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
 _CALIB_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
-# Largest cornerSubPix half-window [px] and the fraction of the smallest corner spacing
-# it may use: a window that reaches a neighbouring corner pulls the estimate towards
-# it (on OpenCV's 640x480 samples an 11 px half-window moves corners by up to 6 px).
-_SUBPIX_MAX_HALF = 11
-_SUBPIX_SPACING_FRACTION = 0.3
 # A joint refinement that moves a focal length or the principal point by more than this
 # fraction of the image size has wandered off (too few or too similar views): not kept.
 _MAX_REFINE_DRIFT = 0.02
@@ -123,114 +120,6 @@ class StereoCalibration:
         return tuple(p for p in self.pairs if not p.used)
 
 
-# ---------------------------------------------------------------------------- images
-def _as_grey(image: np.ndarray, name: str) -> np.ndarray:
-    image = np.asarray(image)
-    if image.ndim == 3 and image.shape[2] in (3, 4):
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    if image.ndim != 2 or image.size == 0:
-        raise InputError(f"{name}: expected a grey (H, W) or colour (H, W, 3) image, got shape {image.shape}")
-    if image.dtype != np.uint8:
-        if np.issubdtype(image.dtype, np.floating) and image.max(initial=0) <= 1.0:
-            image = image * 255.0
-        image = np.clip(image, 0, 255).astype(np.uint8)
-    return image
-
-
-def _check_inner(inner) -> tuple[int, int]:
-    try:
-        cols, rows = (int(v) for v in inner)
-    except (TypeError, ValueError):
-        raise InputError(f"board inner corners must be two integers (columns, rows), got {inner!r}") from None
-    if cols < 2 or rows < 2 or (cols, rows) != tuple(inner):
-        raise InputError(f"board inner corners must be integers >= 2, got {inner!r}")
-    return cols, rows
-
-
-def _min_spacing_px(corners: np.ndarray, inner: tuple[int, int]) -> float:
-    grid = corners.reshape(inner[1], inner[0], 2)
-    along = np.linalg.norm(np.diff(grid, axis=1), axis=2)
-    across = np.linalg.norm(np.diff(grid, axis=0), axis=2)
-    return float(min(along.min(), across.min()))
-
-
-def find_board(image: np.ndarray, inner: tuple[int, int] = (9, 6), subpix_half_window: int | None = None) -> np.ndarray | None:
-    """Inner corners of a chessboard in ``image``, or None if the board is not found.
-
-    image : (H, W) grey or (H, W, 3) BGR image
-    inner : inner corners (columns, rows), e.g. (9, 6)
-    subpix_half_window : ``cornerSubPix`` half-window [px]; default: 0.3 x the smallest
-        corner spacing in the image, clipped to 2..11 (a window reaching the neighbouring
-        corners biases the result)
-    Returns (columns * rows, 2) float64 pixel coordinates, row by row, in OpenCV's
-    pixel convention (centre of the top-left pixel at (0, 0)).
-    """
-    inner = _check_inner(inner)
-    grey = _as_grey(image, "image")
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    found, corners = cv2.findChessboardCorners(grey, inner, flags=flags)
-    if found:
-        corners = corners.reshape(-1, 1, 2).astype(np.float32)
-        half = subpix_half_window
-        if half is None:
-            spacing = _min_spacing_px(corners.reshape(-1, 2), inner)
-            half = int(np.clip(round(_SUBPIX_SPACING_FRACTION * spacing), 2, _SUBPIX_MAX_HALF))
-        corners = cv2.cornerSubPix(grey, corners, (int(half), int(half)), (-1, -1), _SUBPIX_CRITERIA)
-        return corners.reshape(-1, 2).astype(np.float64)
-    # The sector-based detector finds boards the classic one misses (blur, low
-    # contrast) and is sub-pixel accurate on its own.
-    found, corners = cv2.findChessboardCornersSB(
-        grey, inner, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
-    if found:
-        return corners.reshape(-1, 2).astype(np.float64)
-    return None
-
-
-def board_points(inner: tuple[int, int], square_m: float) -> np.ndarray:
-    """(columns * rows, 3) inner-corner positions in the board frame [m], in the order
-    :func:`find_board` returns them."""
-    cols, rows = _check_inner(inner)
-    P = np.zeros((rows * cols, 3))
-    P[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * float(square_m)
-    return P
-
-
-def _grid_orderings(inner: tuple[int, int]) -> list[np.ndarray]:
-    """Index permutations that map the corner list onto itself under the board's
-    symmetries: identity and 180 deg (and +-90 deg for square grids)."""
-    cols, rows = inner
-    idx = np.arange(cols * rows).reshape(rows, cols)
-    out = [idx.ravel(), idx[::-1, ::-1].ravel()]
-    if cols == rows:
-        out += [np.rot90(idx, 1).ravel(), np.rot90(idx, -1).ravel()]
-    return out
-
-
-def align_board_order(reference: np.ndarray, corners: np.ndarray, inner: tuple[int, int]) -> np.ndarray:
-    """``corners`` (N, 2) re-ordered so that they number the board as ``reference`` (N, 2)
-    does. A chessboard looks the same turned by 180 deg, so two cameras can number it
-    in opposite directions; the ordering whose row and column directions in the image
-    agree best with the reference's is kept (for cameras of a stereo rig, which see the
-    board the same way up)."""
-    cols, rows = inner
-
-    def directions(c):
-        g = c.reshape(rows, cols, 2)
-        u = (g[:, -1] - g[:, 0]).sum(axis=0)
-        v = (g[-1, :] - g[0, :]).sum(axis=0)
-        return u / (np.linalg.norm(u) + 1e-12), v / (np.linalg.norm(v) + 1e-12)
-
-    ru, rv = directions(reference)
-    best, best_score = corners, -np.inf
-    for perm in _grid_orderings(inner):
-        c = corners[perm]
-        u, v = directions(c)
-        score = float(u @ ru + v @ rv)
-        if score > best_score:
-            best, best_score = c, score
-    return best
-
-
 # ---------------------------------------------------------------------------- calibration
 def _per_view_rms(obj, img, rvecs, tvecs, K, dist) -> np.ndarray:
     out = []
@@ -296,16 +185,6 @@ def _stereo(obj, img1, img2, K1, D1, K2, D2, size, flags):
     return float(rms), K1, D1.reshape(-1), K2, D2.reshape(-1), R, T.reshape(3), per_view
 
 
-def _check_square(square_m, what: str = "square size") -> float:
-    try:
-        value = float(square_m)
-    except (TypeError, ValueError):
-        value = float("nan")
-    if not (np.isfinite(value) and value > 0):
-        raise InputError(f"{what} must be a positive number of metres, got {square_m!r}")
-    return value
-
-
 def _check_options(min_pairs: int, outlier_factor: float, outlier_floor_px: float) -> None:
     if int(min_pairs) != min_pairs or min_pairs < 3:
         raise InputError(f"min_pairs must be an integer >= 3, got {min_pairs!r}")
@@ -369,14 +248,6 @@ def _pair_names(names, n: int) -> list[tuple[str, str]]:
     if len(names) != n:
         raise InputError(f"{len(names)} pair names for {n} pairs")
     return names
-
-
-#: A view of a board: (ids (M,) int indices into the board's points, uv (M, 2) pixels).
-View = tuple[np.ndarray, np.ndarray]
-
-# Fewest board points two images of a pair must share to be used (a homography and a
-# pose need 4; a few more keep the pair's error estimate meaningful).
-_MIN_COMMON_POINTS = 6
 
 
 def _spans_board(P_board: np.ndarray) -> bool:
@@ -634,71 +505,6 @@ def calibrate_stereo(
     cl, cr, names, size = _detect_pairs(left_images, right_images,
                                         lambda grey: find_board(grey, inner, subpix_half_window), progress)
     return calibrate_stereo_corners(cl, cr, size, inner, square_m, names=names, **options)
-
-
-# ---------------------------------------------------------------------------- ChArUco
-@dataclass(frozen=True)
-class CharucoBoard:
-    """A ChArUco board (OpenCV's ``cv2.aruco.CharucoBoard``).
-
-    squares : number of chessboard squares (columns, rows)
-    square_m, marker_m : square and marker side [m], marker_m < square_m
-    dictionary : name of an OpenCV predefined dictionary, e.g. "DICT_5X5_100"
-    legacy : the pre-4.6 layout of boards with an even number of rows (calib.io and
-        other generators use it)
-    Board points (ChArUco corners) are the inner chessboard corners, id = row * (columns - 1) + column.
-    """
-
-    squares: tuple[int, int]
-    square_m: float
-    marker_m: float
-    dictionary: str = "DICT_5X5_100"
-    legacy: bool = False
-
-    def __post_init__(self):
-        cols, rows = _check_inner(self.squares)
-        if cols < 3 or rows < 3:
-            raise InputError(f"a ChArUco board needs at least 3x3 squares, got {cols}x{rows}")
-        square = _check_square(self.square_m)
-        marker = _check_square(self.marker_m, "marker size")
-        if marker >= square:
-            raise InputError(f"ChArUco marker size {marker * 1e3:g} mm must be smaller than the square size {square * 1e3:g} mm")
-        if not isinstance(self.dictionary, str) or not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
-            raise InputError(f"unknown ArUco dictionary {self.dictionary!r} (expected an OpenCV name such as DICT_5X5_100)")
-        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        needed = (cols * rows) // 2
-        available = dictionary.bytesList.shape[0]
-        if needed > available:
-            raise InputError(f"a {cols}x{rows} ChArUco board needs {needed} markers, {self.dictionary} has {available}")
-
-    def cv_board(self):
-        """The OpenCV board object."""
-        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        board = cv2.aruco.CharucoBoard(tuple(int(v) for v in self.squares), float(self.square_m), float(self.marker_m), dictionary)
-        if self.legacy:
-            board.setLegacyPattern(True)
-        return board
-
-    def points(self) -> np.ndarray:
-        """(N, 3) ChArUco corner positions in the board frame [m], by id."""
-        return np.asarray(self.cv_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
-
-    def describe(self) -> str:
-        return (f"ChArUco {self.squares[0]}x{self.squares[1]} squares, {self.square_m * 1e3:g} mm squares, "
-                f"{self.marker_m * 1e3:g} mm {self.dictionary} markers")
-
-
-def find_charuco(image: np.ndarray, board: CharucoBoard, detector=None, min_corners: int = _MIN_COMMON_POINTS) -> View | None:
-    """ChArUco corners in ``image``: (ids (M,), uv (M, 2) [px]) or None if fewer than
-    ``min_corners`` are found. ``detector``: a ``cv2.aruco.CharucoDetector`` for
-    ``board`` to reuse across images (made here if None)."""
-    grey = _as_grey(image, "image")
-    if detector is None:
-        detector = cv2.aruco.CharucoDetector(board.cv_board())
-    corners, ids, _, _ = detector.detectBoard(grey)
-    if ids is None or corners is None or len(ids) < min_corners:
-        return None
-    return np.asarray(ids, dtype=np.int64).reshape(-1), np.asarray(corners, dtype=np.float64).reshape(-1, 2)
 
 
 def calibrate_stereo_charuco(

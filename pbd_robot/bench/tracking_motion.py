@@ -1,0 +1,171 @@
+"""``pbd-robot bench tracking --motion``: the tool moving, filmed by free-running cameras.
+
+Each case sweeps the tool at a speed and films it as webcams do (phase between the
+cameras, exposure, rolling shutter, clock offset; :mod:`pbd_robot.sim.filming`); the
+tracker with the time compensation (:mod:`pbd_robot.vision.timing`) is compared with the
+plain one against the sweep's ground truth at the left frame's time. Errors as in
+:mod:`.tracking`: tip per axis of the left camera frame, angles between the true and
+estimated tool axes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from ..sim.stereo_rig import default_rig
+from ..tool import load_tool
+from ..tracker import Tracker
+from . import format_table, write_results
+from .tracking import _Bar, _errors, _summary
+
+
+@dataclass(frozen=True)
+class MotionCase:
+    """One filmed motion: the tool swept at ``speed_m_s``, the cameras as ``filming``
+    films them; ``estimate_offset``: the offset is not told to the tracker;
+    ``model_line_delay``: the tracker knows the rolling shutter's line delay;
+    ``plain``: also track with the plain tracker (both frames taken as at the left time)."""
+
+    name: str
+    speed_m_s: float
+    phase_s: float
+    exposure_s: float
+    line_delay_s: float = 0.0
+    offset_s: float = 0.0
+    plain: bool = False
+
+
+MOTION_CASES = (
+    MotionCase("0.2 m/s, phase 13 ms, exposure 8 ms", 0.2, 0.013, 0.008, plain=True),
+    MotionCase("0.2 m/s, phase 16.7 ms, exposure 8 ms", 0.2, 0.0167, 0.008, plain=True),
+    MotionCase("0.2 m/s, cameras at the same instant, exposure 8 ms", 0.2, 0.0, 0.008),
+    MotionCase("0.2 m/s, phase 11 ms, clock offset 7 ms, exposure 8 ms", 0.2, 0.011, 0.008, offset_s=0.007),
+    MotionCase("0.2 m/s, phase 13 ms, exposure 8 ms, rolling shutter 30 ms", 0.2, 0.013, 0.008,
+               line_delay_s=0.030 / 1080),
+    MotionCase("0.3 m/s, phase 13 ms, exposure 20 ms", 0.3, 0.013, 0.020, plain=True),
+    MotionCase("0.05 m/s, phase 13 ms, exposure 8 ms", 0.05, 0.013, 0.008),
+    MotionCase("0.1 m/s, phase 8 ms, exposure 4 ms", 0.1, 0.008, 0.004),
+    MotionCase("0.3 m/s, phase 16.7 ms, exposure 8 ms", 0.3, 0.0167, 0.008),
+)
+
+
+def _motion_summary(poses, truths, given=None) -> dict:
+    pos, rot = [], []
+    for pose, T in zip(poses, truths):
+        if pose.valid:
+            p, a = _errors(pose.T_cam_tool, T)
+            pos.append(p)
+            rot.append(a)
+    return _summary(pos, rot, len(truths))
+
+
+def run_motion(frames: int = 90, seed: int = 0, cases=MOTION_CASES, workers: int = 2, show_progress: bool = True) -> dict:
+    """The tool moving, filmed by free-running cameras: every case tracked with the
+    compensation (live, as ``teach``, and offline, as ``track``) and, where asked, with
+    the plain tracker; with the offset estimated where the case hides it."""
+    from dataclasses import replace as _replace
+
+    from ..sim.filming import Filming, Sweep, frame_times
+    from ..sim.source import process_pool, render_pair_moving
+    from ..vision.sources import FramePair
+    from ..vision.timing import CameraTiming, TimedTracker, estimate_time_offset, refine_records
+    rig, tool = default_rig(), load_tool()
+    tracker = Tracker(rig, tool)
+    out = {"frames": frames, "seed": seed, "cases": {}}
+    pool = process_pool(workers)
+    try:
+        for case in cases:
+            filming = Filming(phase_s=case.phase_s, exposure_s=case.exposure_s, line_delay_s=case.line_delay_s,
+                              time_offset_s=case.offset_s)
+            sweep = Sweep(case.speed_m_s)
+            t_left, t_right, stamps = frame_times(frames, 30.0, filming)
+            bar = _Bar(f"motion: {case.name}", frames, show_progress)
+            jobs = [(rig, sweep.T_cam_tool, tool, None, seed, k, 2, float(t_left[k]), float(t_right[k]), filming)
+                    for k in range(frames)]
+            rendered = []
+            for k, job in enumerate(jobs):
+                rendered.append(pool.submit(render_pair_moving, *job) if pool else render_pair_moving(*job))
+            pairs = []
+            for k, r in enumerate(rendered):
+                left, right = r.result() if pool else r
+                pairs.append(FramePair(k, float(t_left[k]), left, right, t_right_s=float(stamps[k])))
+                bar.step()
+            bar.close()
+            truths = sweep.T_cam_tool(t_left)
+            res: dict = {"speed_m_s": case.speed_m_s, "phase_ms": case.phase_s * 1e3, "exposure_ms": case.exposure_s * 1e3,
+                         "readout_ms": case.line_delay_s * 1080 * 1e3, "clock_offset_ms": case.offset_s * 1e3}
+
+            def compensated(timing):
+                tt = TimedTracker(tracker, timing)
+                t0 = time.perf_counter()
+                live = [tt.track(p) for p in pairs]
+                per_pair = (time.perf_counter() - t0) / frames
+                return tt, live, per_pair
+
+            timing = CameraTiming(time_offset_s=case.offset_s, line_delay_s=case.line_delay_s)
+            tt, live, per_pair = compensated(timing)
+            res["live"] = _motion_summary(live, truths)
+            res["offline"] = _motion_summary(refine_records(tt.records, tracker, timing), truths)
+            res["compensated_s_per_pair"] = per_pair
+            if case.offset_s:
+                # the offset unknown: tracked with 0, estimated, refined with the estimate
+                tt0, _, _ = compensated(CameraTiming(line_delay_s=case.line_delay_s))
+                try:
+                    est = estimate_time_offset(tt0.records, tracker, tt0.timing)
+                    res["offset_estimated_ms"] = est.offset_s * 1e3
+                    res["offset_sigma_ms"] = est.sigma_s * 1e3
+                    res["offline_estimated_offset"] = _motion_summary(
+                        refine_records(tt0.records, tracker, _replace(tt0.timing, time_offset_s=est.offset_s)), truths)
+                except Exception as e:          # reported, not hidden
+                    res["offset_error"] = str(e)
+            if case.line_delay_s:
+                tt1, live1, _ = compensated(CameraTiming(time_offset_s=case.offset_s))
+                res["offline_line_delay_not_modelled"] = _motion_summary(
+                    refine_records(tt1.records, tracker, tt1.timing), truths)
+            if case.plain:
+                tp = TimedTracker(tracker, timing, compensate=False)
+                previous, plain = None, []
+                for p in pairs:
+                    pose = tp.track(p, previous)
+                    previous = pose if pose.valid else None
+                    plain.append(pose)
+                res["plain"] = _motion_summary(plain, truths)
+            out["cases"][case.name] = res
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return out
+
+
+def _motion_row(label: str, s: dict) -> list:
+    if not s.get("poses"):
+        return [label, "no poses", "", "", ""]
+    return [label, f"{s['pose_rate'] * 100:.1f} %", " / ".join(f"{x:.3f}" for x in s["position_rmse_mm"]),
+            f"{s['position_max_mm']:.2f}", " / ".join(f"{x:.3f}" for x in s["orientation_rmse_deg"])]
+
+
+def report_motion(results: dict) -> str:
+    rows = []
+    for name, r in results["cases"].items():
+        rows.append(_motion_row(f"{name}: compensated, offline (track)", r["offline"]))
+        rows.append(_motion_row("    compensated, live (teach)", r["live"]))
+        if "offline_estimated_offset" in r:
+            rows.append(_motion_row(f"    offset unknown, estimated {r['offset_estimated_ms']:.2f} ms "
+                                    f"(+-{r['offset_sigma_ms']:.2f})", r["offline_estimated_offset"]))
+        if "offset_error" in r:
+            rows.append([f"    offset not estimated: {r['offset_error']}", "", "", "", ""])
+        if "offline_line_delay_not_modelled" in r:
+            rows.append(_motion_row("    rolling shutter not modelled", r["offline_line_delay_not_modelled"]))
+        if "plain" in r:
+            rows.append(_motion_row("    plain tracker (no compensation)", r["plain"]))
+    return format_table(f"Moving tool, free-running cameras ({results['frames']} pairs at 30 fps per case)",
+                        ["case", "pose rate", "tip RMSE x/y/z mm", "tip max mm", "axis RMSE x/y/z deg"], rows)
+
+
+def main_motion(frames: int = 90, seed: int = 0, out: str | None = None) -> int:
+    results = run_motion(frames, seed)
+    print(report_motion(results))
+    path = write_results("tracking_motion", results, out)
+    print(f"\nwritten {path}")
+    return 0
