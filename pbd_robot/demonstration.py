@@ -50,7 +50,8 @@ class Demonstration:
     residual_m : (N,) pose-fit residual (RMS marker distance) [m]
     reproj_px  : (N,) reprojection RMS [px]
     waypoint   : (N,) bool, sample flagged as a waypoint by the operator
-    events     : ((t [s], name), ...) e.g. ("process_on"), sorted by time
+    events     : ((t [s], name), ...) e.g. ("process_on"), sorted by time; events at the same
+                 time keep the order they were recorded in (process_off, process_on at one sample)
     marker_ids : per sample, the ids of the markers used (empty tuple: not recorded)
     metadata   : free-form header values (operator, tool, calibration files, ...; an edited
                  version names its parent: ``parent``, ``edit``)
@@ -105,7 +106,7 @@ class Demonstration:
             residual_m=np.zeros(n) if residual_m is None else np.asarray(residual_m, dtype=np.float64),
             reproj_px=np.zeros(n) if reproj_px is None else np.asarray(reproj_px, dtype=np.float64),
             waypoint=np.zeros(n, dtype=bool) if waypoint is None else np.asarray(waypoint, dtype=bool),
-            events=tuple(sorted((float(t), str(name)) for t, name in events)),
+            events=tuple(sorted(((float(t), str(name)) for t, name in events), key=lambda e: e[0])),  # stable
             marker_ids=tuple(tuple(int(i) for i in ids) for ids in marker_ids),
             metadata=dict(metadata or {}),
             speeds=tuple(sorted((float(a), float(b), float(f)) for a, b, f in speeds)),

@@ -149,7 +149,7 @@ def add_event(demo: Demonstration, t: float, name: str) -> Demonstration:
         raise InputError(f"event name must be a word (letters, digits, _ . -), got {name!r}")
     if not demo.times[0] <= t <= demo.times[-1]:
         raise InputError(f"event at {t:g} s is outside the demonstration ({demo.times[0]:.3f} .. {demo.times[-1]:.3f} s)")
-    return replace(demo, events=tuple(sorted(demo.events + ((float(t), str(name)),))))
+    return replace(demo, events=tuple(sorted(demo.events + ((float(t), str(name)),), key=lambda e: e[0])))
 
 
 def _event(demo: Demonstration, index: int):

@@ -296,10 +296,17 @@ def urscript_io_call(e) -> str:
     return f"{fn}({o.index}, {value})"
 
 
-# ur_robot_driver's io_and_status_controller: ur_msgs/srv/SetIO (fun 1 digital out, 3 analog
-# out; pins 0-7 standard digital outputs, 16-17 tool digital outputs, 0-1 analog outputs)
+# ur_msgs/srv/SetIO as the UR ROS 2 driver's io_and_status_controller serves it: ``fun`` is
+# one of the request's constants FUN_SET_DIGITAL_OUT = 1, FUN_SET_FLAG = 2,
+# FUN_SET_ANALOG_OUT = 3, FUN_SET_TOOL_VOLTAGE = 4. Digital ``pin`` 0-17 is the controller's
+# digital output bit: 0-7 standard, 8-15 configurable, 16-17 tool; analog ``pin`` 0-1 the
+# standard analog outputs, ``state`` a fraction 0..1 of the range (as the driver's RTDE
+# writer takes it); a digital ``state`` is 0.0 / 1.0 (STATE_OFF / STATE_ON).
 ROS_SET_IO_SERVICE = "/io_and_status_controller/set_io"
-_ROS_FUN = {"digital_out": 1, "tool_digital_out": 1, "analog_out": 3}
+ROS_FUN_SET_DIGITAL_OUT = 1
+ROS_FUN_SET_ANALOG_OUT = 3
+_ROS_FUN = {"digital_out": ROS_FUN_SET_DIGITAL_OUT, "tool_digital_out": ROS_FUN_SET_DIGITAL_OUT,
+            "analog_out": ROS_FUN_SET_ANALOG_OUT}
 _ROS_PIN_OFFSET = {"digital_out": 0, "tool_digital_out": 16, "analog_out": 0}
 
 EVENTS_CSV_HEADER = ("event,output,value,sample,command_t_s,t_s,lead_s,path_s_m,x_m,y_m,z_m")

@@ -409,7 +409,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     meta = {"source": source.name, "mode": settings.mode, "trigger": settings.trigger,
             "image_size": [width, height], **dict(metadata or {})}
     dwell = _DwellDetector(settings.dwell_s, settings.dwell_m) if settings.trigger == "dwell" else None
-    script_events = sorted((float(t), str(n)) for t, n in scripted_events)
+    script_events = sorted(((float(t), str(n)) for t, n in scripted_events), key=lambda e: e[0])   # stable
     fired_count = 0
     frames = samples = lost_frames = waypoints = events = unreachable = 0
     lost_spans: list[list] = []

@@ -256,3 +256,67 @@ def test_live_speed_override_switches_outputs_at_their_place(plans, robot):
         # the place reached lead_s later at this rate: within 0.5 mm of the event's place
         reached = at_time(P, tr.period_s, (s_target * tr.period_s) + rate * e.lead_s)
         assert np.linalg.norm(reached - at_time(P, tr.period_s, e.t)) < 0.5e-3
+
+
+def test_events_on_one_sample_keep_their_recorded_order(tmp_path, robot, taught):
+    """A pedal pressed twice between two frames records process_on and process_off at one
+    sample: reading the file, editing it and planning keep them in that order (sorting by
+    name would put process_off first and leave the dispenser on)."""
+    from pbd_robot.demonstration import DemoRecorder, read_demo, save_demo
+    from pbd_robot.edit import add_event
+    from pbd_robot.trajectory.events import output_states
+    sd, demo, _ = taught
+    t_a, t_b = float(demo.times[150]), float(demo.times[420])
+    path = tmp_path / "demo.jsonl"
+    with DemoRecorder(path, {}) as rec:
+        for i in range(len(demo)):
+            if demo.times[i] == t_a:
+                rec.event(t_a, "process_on")
+                rec.event(t_a, "process_off")        # same sample, recorded after
+            if demo.times[i] == t_b:
+                rec.event(t_b, "process_on")
+            rec.add(demo.times[i], demo.T_cam_tool[i], markers=5, residual_m=0.0, reproj_px=0.0)
+    back = read_demo(path).demo
+    assert back.events == ((t_a, "process_on"), (t_a, "process_off"), (t_b, "process_on"))
+    save_demo(back, tmp_path / "copy.jsonl")
+    assert read_demo(tmp_path / "copy.jsonl").demo.events == back.events
+    # an added event at a time that has one already goes after it
+    edited = add_event(back, t_b, "process_off")
+    assert edited.events[-2:] == ((t_b, "process_on"), (t_b, "process_off"))
+    tr = plan(PlanRequest(edited, robot, sd.T_base_cam, process=process_map_from(PROCESS, "cell"))).trajectory
+    assert [e.name for e in tr.events] == ["process_on", "process_off", "process_on", "process_off"]
+    assert output_states(tr.events, tr.duration_s + 1.0)["digital_out[0]"] is False
+
+
+def test_ros_sidecar_uses_ur_msgs_setio_numbers_for_every_output():
+    """Every output kind and index as ur_msgs/srv/SetIO encodes it for the UR ROS 2 driver
+    (FUN_SET_DIGITAL_OUT = 1, FUN_SET_ANALOG_OUT = 3; digital pins 0-7 standard, 16-17 tool),
+    and the same output, value and sample as the URScript export's call."""
+    from types import SimpleNamespace
+    from pbd_robot.export import ros_io_calls, urscript_io_call
+    from pbd_robot.process import OUTPUT_KINDS
+    from pbd_robot.trajectory.events import TrajectoryEvent
+    events = []
+    for kind, n in OUTPUT_KINDS.items():
+        for i in range(n):
+            value = 0.25 + 0.5 * i if kind == "analog_out" else bool(i % 2 == 0)
+            k = len(events)
+            events.append(TrajectoryEvent(f"e{k}", 0.1 * k + 0.05, 50 * k + 3, f"{kind}[{i}]", value, 0.0, 0.0,
+                                          (0.0, 0.0, 0.0)))
+    traj = SimpleNamespace(events=tuple(events), period_s=0.002, trajectory_hash="h")
+    doc = ros_io_calls(traj)
+    assert doc["type"] == "ur_msgs/srv/SetIO" and doc["service"] == "/io_and_status_controller/set_io"
+    expected = {"digital_out": (1, 0), "tool_digital_out": (1, 16), "analog_out": (3, 0)}
+    pins = {}
+    for e, call in zip(events, doc["calls"]):
+        o = Output.parse(e.output)
+        fun, base = expected[o.kind]
+        assert (call["fun"], call["pin"]) == (fun, base + o.index)
+        assert call["state"] == (float(e.value) if not o.digital else (1.0 if e.value else 0.0))
+        assert call["sample"] == e.sample and call["t_s"] == pytest.approx(e.sample * 0.002)
+        pins.setdefault(call["fun"], set()).add(call["pin"])
+        # the URScript call names the same output and value
+        fn, args, _ = re.match(r"(\w+)\((\d+), (\S+)\)", urscript_io_call(e)).groups()
+        assert fn == {"digital_out": "set_standard_digital_out", "tool_digital_out": "set_tool_digital_out",
+                      "analog_out": "set_standard_analog_out"}[o.kind] and int(args) == o.index
+    assert pins == {1: set(range(8)) | {16, 17}, 3: {0, 1}}
