@@ -31,3 +31,9 @@ markers:
   - {id: 3, radius_m: 0.010, center_m: [-0.051069, 0.024908, -0.072505]}
   - {id: 4, radius_m: 0.012, center_m: [-0.063426, -0.018187, -0.048634]}
   - {id: 5, radius_m: 0.014, center_m: [-0.012357, -0.043095, -0.086791]}
+# The switch sphere (optional): a 8 mm matt white ball on a rod from the hub, beside the
+# shaft where the thumb of the hand holding the tool rests. The thumb covers it to switch
+# the process on and lifts off it to switch it off (`teach --switch-events process_on,process_off`).
+# It is never used for the pose: smaller than 0.8 x the smallest marker (so the marker
+# search never takes it for one), >= 5 mm from every marker.
+switch: {radius_m: 0.004, center_m: [-0.020, 0.014, -0.034]}

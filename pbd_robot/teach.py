@@ -12,7 +12,10 @@ the path so far) atomically.
 Triggers mark the current sample: in ``waypoints`` mode a trigger flags it as a waypoint,
 in ``continuous`` mode it records an event ``mark``. A trigger is Enter or space on the
 terminal (:class:`KeyTrigger`, when stdin is a TTY) or a dwell (the tool held within
-``dwell_m`` for ``dwell_s``; once per dwell).
+``dwell_m`` for ``dwell_s``; once per dwell). Process events come from the triggers in turn
+(``trigger_events``), from a script (the synthetic operator's), and from the tool's switch
+sphere (``switch``: a :class:`~pbd_robot.vision.switch.SwitchWatch`; the thumb covers it for
+process on, lifts off for off), each at its own time.
 
 The loop ends at the end of the source, on Ctrl-C (the recording ends cleanly: every
 sample written so far is in the file, which is complete), or on a camera fault
@@ -385,7 +388,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
           on_message: Callable[[str], None] | None = None,
           on_pose: Callable[[FramePair, ToolPose], None] | None = None,
           timing: CameraTiming | None = None, estimate_offset: bool = False,
-          scripted_events: tuple[tuple[float, str], ...] = ()) -> TeachResult:
+          scripted_events: tuple[tuple[float, str], ...] = (), switch=None) -> TeachResult:
     """Record a demonstration from ``source`` into ``out_path`` (see the module docstring).
 
     The source must be opened by the caller (``with source: teach(source, ...)``).
@@ -395,6 +398,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     offset from the moving tool once enough of it was seen, and uses it from then on.
     ``scripted_events`` ((t [s], name), ...): events a script marks (the synthetic cell's
     operator), recorded at their own times as the recording passes them.
+    ``switch`` : a :class:`~pbd_robot.vision.switch.SwitchWatch` reading the tool's switch
+    sphere in every tracked pair; each event it confirms is recorded at its own time (a few
+    frames back).
     Raises InputError before recording when the first pair does not fit the calibration;
     camera faults and Ctrl-C end the recording and are reported in the result.
     """
@@ -408,6 +414,8 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     width, height = rig.left.width, rig.left.height
     meta = {"source": source.name, "mode": settings.mode, "trigger": settings.trigger,
             "image_size": [width, height], **dict(metadata or {})}
+    if switch is not None:
+        meta["switch_events"] = list(switch.events.names)
     dwell = _DwellDetector(settings.dwell_s, settings.dwell_m) if settings.trigger == "dwell" else None
     script_events = sorted(((float(t), str(n)) for t, n in scripted_events), key=lambda e: e[0])   # stable
     fired_count = 0
@@ -503,6 +511,13 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                         while script_events and script_events[0][0] <= pair.t_s:
                             rec.event(*script_events.pop(0))
                             events += 1
+                        if switch is not None:
+                            ev = switch.update(pair.t_s, pair.left, pair.right, pose.T_cam_tool, timed.last_details)
+                            if ev is not None:
+                                rec.event(*ev)
+                                events += 1
+                                say(f"switch {'covered' if switch.events.covered else 'uncovered'}: {ev[1]} "
+                                    f"at t = {ev[0]:.3f} s")
                         rec.add(pair.t_s, pose.T_cam_tool, markers=len(pose.markers), residual_m=pose.residual_m,
                                 reproj_px=pose.reproj_px, waypoint=flag, marker_ids=pose.markers)
                         samples += 1
@@ -516,6 +531,8 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                         history.clear()
                         if dwell is not None:
                             dwell.update(pair.t_s, None)
+                        if switch is not None:
+                            switch.update(pair.t_s)
                         if key_trigger is not None and key_trigger.poll():
                             say(f"trigger at t = {pair.t_s:.2f} s ignored: the tool is not tracked")
                         if lost_since is None:

@@ -1,5 +1,7 @@
 """The teaching tool: five spheres of distinct radii whose centres lie on an imaginary
-sphere (radius 67 mm), and a pointer tip 37 mm from that sphere's centre (paper, 3.1).
+sphere (radius 67 mm), and a pointer tip 37 mm from that sphere's centre (paper, 3.1);
+optionally a switch sphere (:class:`Switch`) that the operator's thumb covers and uncovers
+to mark process on / off (:mod:`pbd_robot.vision.switch`): it is never used for the pose.
 
 Tool frame: origin at the pointer tip, z along the pointer towards the work.
 """
@@ -31,9 +33,21 @@ class Marker:
 
 
 @dataclass(frozen=True)
+class Switch:
+    """The switch sphere: a small sphere the thumb covers (process on) and uncovers (off).
+    Not a marker: the pose never rests on it.
+
+    radius_m : sphere radius [m]; center_m : (3,) its centre in the tool frame [m]
+    """
+    radius_m: float
+    center_m: np.ndarray
+
+
+@dataclass(frozen=True)
 class Tool:
     markers: tuple[Marker, ...]
     name: str = "teaching tool"
+    switch: Switch | None = None
 
     @property
     def P_tool(self) -> np.ndarray:
@@ -83,15 +97,28 @@ class Tool:
         for (i, j), dij in zip(pairs, d):
             if dij <= radii[i] + radii[j]:
                 problems.append(f"spheres {self.markers[i].id} and {self.markers[j].id} overlap")
+        if self.switch is not None:
+            gap = np.linalg.norm(P - self.switch.center_m, axis=1) - radii - self.switch.radius_m
+            for m, g in zip(self.markers, gap):
+                if g < 5e-3:
+                    problems.append(f"the switch sphere is {g * 1e3:.1f} mm from marker {m.id} (keep >= 5 mm apart)")
+            if self.switch.radius_m > 0.8 * radii.min():
+                problems.append(f"the switch sphere (radius {self.switch.radius_m * 1e3:.1f} mm) must be smaller than "
+                                f"0.8 x the smallest marker ({radii.min() * 1e3:.1f} mm): the marker search would take it "
+                                "for one")
         return problems
 
     def to_dict(self) -> dict:
-        return {
+        doc = {
             "format": FORMAT,
             "version": VERSION,
             "markers": [{"id": m.id, "radius_m": float(m.radius_m), "center_m": [float(x) for x in m.center_m]}
                         for m in self.markers],
         }
+        if self.switch is not None:
+            doc["switch"] = {"radius_m": float(self.switch.radius_m),
+                             "center_m": [float(x) for x in self.switch.center_m]}
+        return doc
 
 
 def tool_from_dict(doc: dict, path: str | os.PathLike = "<tool>") -> Tool:
@@ -115,7 +142,16 @@ def tool_from_dict(doc: dict, path: str | os.PathLike = "<tool>") -> Tool:
     if len({m.id for m in markers}) != len(markers):
         raise InputError(f"{path}: marker ids must be unique")
     name = doc.get("name", "teaching tool")
-    return Tool(tuple(markers), str(name))
+    switch = None
+    if doc.get("switch") is not None:
+        sw = doc["switch"]
+        if not isinstance(sw, dict) or set(sw) != {"radius_m", "center_m"}:
+            raise InputError(f"{path}: switch must be a mapping with radius_m and center_m, got {sw!r:.60}")
+        radius = as_float(sw["radius_m"], path, "switch.radius_m", positive=True)
+        if radius > 0.1:
+            raise InputError(f"{path}: switch.radius_m is {radius} m; radii are in metres (expected < 0.1)")
+        switch = Switch(radius, as_array(sw["center_m"], (3,), path, "switch.center_m"))
+    return Tool(tuple(markers), str(name), switch)
 
 
 def load_tool(path: str | os.PathLike | None = None) -> Tool:

@@ -18,6 +18,10 @@ def register(commands, groups) -> None:
     p.add_argument("--trigger-events", default="mark", metavar="NAMES",
                    help="continuous mode: the events a trigger records in turn, comma-separated (default mark; "
                         "a pedal switching a dispenser: process_on,process_off)")
+    p.add_argument("--switch-events", metavar="ON,OFF",
+                   help="read the tool's switch sphere: covering it with the thumb records ON, uncovering it OFF "
+                        "(e.g. process_on,process_off; the tool file needs a switch; sim: the operator's thumb "
+                        "switches the dispenser instead of the pedal)")
     p.add_argument("--dwell-s", type=float, default=0.5, help="dwell trigger: still for this long [s] (default 0.5)")
     p.add_argument("--dwell-tolerance-mm", type=float, default=1.5, help="dwell trigger: within this [mm] (default 1.5)")
     p.add_argument("--calib", help="stereo calibration (default: calib/stereo.yaml)")
@@ -53,7 +57,8 @@ def _source(args, rig):
         from ..sim.operator import hole_task
         from ..sim.filming import WEBCAMS
         from ..sim.source import SimSource
-        return SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed, filming=WEBCAMS), True
+        task = hole_task(seed=args.seed, process_by="switch" if args.switch_events else "pedal")
+        return SimSource(task, fps=args.fps, seed=args.seed, filming=WEBCAMS), True
     if kind == "cameras":
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
@@ -105,6 +110,14 @@ def _teach(args) -> int:
         if he.T_flange_tool is not None:
             model = model.with_tcp(he.T_flange_tool)
         reach = ReachCheck(model, he.T_base_cam)
+    switch = None
+    if args.switch_events:
+        from ..vision.switch import SwitchWatch
+        names = tuple(n.strip() for n in args.switch_events.split(","))
+        if len(names) != 2:
+            raise InputError(f"--switch-events needs two names, ON,OFF (e.g. process_on,process_off), "
+                             f"got {args.switch_events!r}")
+        switch = SwitchWatch(rig, tool, names)
     source, _ = _source(args, rig)
     scripted = tuple(getattr(getattr(source, "script", None), "events", ()) or ())   # the sim operator's pedal
     from dataclasses import replace
@@ -137,11 +150,13 @@ def _teach(args) -> int:
                 with KeyTrigger() as keys:
                     result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
                                    preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message,
-                                   timing=timing, estimate_offset=estimate, scripted_events=scripted)
+                                   timing=timing, estimate_offset=estimate, scripted_events=scripted,
+                                   switch=switch)
             else:
                 result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
                                preview=preview, on_status=on_status, on_message=on_message,
-                               timing=timing, estimate_offset=estimate, scripted_events=scripted)
+                               timing=timing, estimate_offset=estimate, scripted_events=scripted,
+                               switch=switch)
     print(result.summary())
     if preview is not None:
         print(f"preview: {preview.path}")

@@ -96,6 +96,10 @@ def _tool_show(args) -> int:
     print(f"{'id':>3} {'diameter mm':>12} {'x mm':>9} {'y mm':>9} {'z mm':>9}")
     for m in tool.markers:
         print(f"{m.id:>3} {2*m.radius_m*1e3:>12.1f} {m.center_m[0]*1e3:>9.3f} {m.center_m[1]*1e3:>9.3f} {m.center_m[2]*1e3:>9.3f}")
+    if tool.switch is not None:
+        c = tool.switch.center_m * 1e3
+        print(f"switch sphere (not used for the pose): diameter {2 * tool.switch.radius_m * 1e3:.1f} mm at "
+              f"({c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}) mm")
     for problem in tool.check_design():
         print(f"warning: {problem}")
     return 0

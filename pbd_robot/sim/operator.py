@@ -176,6 +176,7 @@ class OperatorScript:
 
     dwells : ((t0 [s], t1 [s], hole index), ...) the times the tip rests in each hole
     events : ((t [s], name), ...) process events the operator marks (a foot pedal), by time
+    thumb : ((t0 [s], t1 [s]), ...) spans the thumb covers the tool's switch sphere
     """
 
     cell: SyntheticCell
@@ -183,6 +184,15 @@ class OperatorScript:
     tremor: Tremor
     seed: int = 0
     events: tuple[tuple[float, str], ...] = ()
+    thumb: tuple[tuple[float, float], ...] = ()
+
+    def thumb_on(self, t) -> np.ndarray:
+        """(N,) bool: the thumb covers the switch sphere at times t [s]."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        out = np.zeros(len(t), dtype=bool)
+        for t0, t1 in self.thumb:
+            out |= (t >= t0) & (t < t1)
+        return out
 
     @property
     def duration_s(self) -> float:
@@ -257,7 +267,7 @@ def hole_task(cell: SyntheticCell | None = None, *, dwell_s: float = 0.6, move_s
               lift_m: float = 0.015, lift_s: float = 0.35, approach_m: float = 0.05, still_s: float = 0.4,
               pause_s: float = 0.3, spin_rad: float = math.radians(-60.0), tremor: Tremor = Tremor(), seed: int = 0,
               holes: int | None = None, leave_view: tuple[float, float] | None = None,
-              process_row: int | None = 0) -> OperatorScript:
+              process_row: int | None = 0, process_by: str = "pedal") -> OperatorScript:
     """The operator's script for the hole task (see the module docstring).
 
     dwell_s : time in each hole [s] (0.5-1 s is what an operator does)
@@ -275,7 +285,12 @@ def hole_task(cell: SyntheticCell | None = None, *, dwell_s: float = 0.6, move_s
     process_row : along this row of holes (0 or 1; None: none) the operator switches a
         dispenser on and off: ``process_on`` halfway up out of the row's first hole (the
         tool moving), ``process_off`` halfway down into its last hole
+    process_by : "pedal" (the script's ``events``) or "switch": the thumb covers the tool's
+        switch sphere from the process_on time to the process_off time (``thumb``; no
+        ``events``: teach finds them in the images)
     """
+    if process_by not in ("pedal", "switch"):
+        raise InputError(f"hole_task: process_by must be pedal or switch, got {process_by!r}")
     cell = cell or SyntheticCell()
     P, N = cell.body.holes()
     if holes is not None:
@@ -338,4 +353,7 @@ def hole_task(cell: SyntheticCell | None = None, *, dwell_s: float = 0.6, move_s
         dwell = {s.hole: s for s in segs if s.kind == "dwell"}
         if first < last and first in dwell and last in dwell:
             events = [(dwell[first].t1_s + 0.5 * lift_s, "process_on"), (dwell[last].t0_s - 0.5 * lift_s, "process_off")]
+    if process_by == "switch":
+        thumb = ((events[0][0], events[1][0]),) if events else ()
+        return OperatorScript(cell, tuple(segs), tremor, seed, (), thumb)
     return OperatorScript(cell, tuple(segs), tremor, seed, tuple(events))

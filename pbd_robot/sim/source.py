@@ -52,8 +52,9 @@ def _watch_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="watch-parent", daemon=True).start()
 
 
-def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int):
-    """Worker: one rendered pair (picklable arguments; the noise drawn from (seed, index))."""
+def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int, thumb: bool = False):
+    """Worker: one rendered pair (picklable arguments; the noise drawn from (seed, index));
+    ``thumb``: the thumb covers the tool's switch sphere."""
     from .stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, Scene, render_stereo
     lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
     rng = np.random.default_rng([seed, index])
@@ -62,19 +63,19 @@ def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersam
         T[:3, 3] = (0.0, 0.0, 1000.0)            # a kilometre away: far below a pixel
         scene = Scene(T, tool=tool, lighting=lighting, body=False)
     else:
-        scene = Scene(T_cam_tool, tool=tool, lighting=lighting)
+        scene = Scene(T_cam_tool, tool=tool, lighting=lighting, thumb=thumb)
     return render_stereo(rig, scene, rng, supersample)
 
 
 def render_pair_moving(rig, pose_at, tool, lighting, seed: int, index: int, supersample: int, t_left: float,
-                       t_right: float, filming):
+                       t_right: float, filming, thumb: bool = False):
     """Worker: one pair of a moving tool filmed by free-running cameras
     (:func:`.filming.render_view_moving`); ``pose_at(times) -> (n, 4, 4)``."""
     from .filming import render_view_moving
     from .stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, Scene
     lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
     rng = np.random.default_rng([seed, index])
-    scene = Scene(np.eye(4), tool=tool, lighting=lighting)
+    scene = Scene(np.eye(4), tool=tool, lighting=lighting, thumb=thumb)
     return (render_view_moving(rig, scene, 0, rng, pose_at, t_left, filming, supersample),
             render_view_moving(rig, scene, 1, rng, pose_at, t_right, filming, supersample))
 
@@ -136,6 +137,8 @@ class SimSource:
         T = script.T_cam_tool(self.times)
         away = script.away(self.times)
         self._truth = [None if a else T[k] for k, a in enumerate(away)]
+        thumb_on = getattr(script, "thumb_on", None)        # the thumb on the switch sphere
+        self._thumb = thumb_on(self.times) if thumb_on is not None else np.zeros(len(self.times), dtype=bool)
 
     def truth(self, index: int) -> np.ndarray | None:
         """True T_cam_tool (4, 4) of pair ``index`` [m] (None: the tool is out of view)."""
@@ -157,10 +160,13 @@ class SimSource:
 
     def _job(self, k: int):
         """(worker, its arguments) for pair k."""
+        thumb = bool(self._thumb[k])
         if self.filming.still or self._truth[k] is None:
-            return render_pair, (self.rig, self._truth[k], self.tool, self.lighting, self.seed, k, self.supersample)
+            return render_pair, (self.rig, self._truth[k], self.tool, self.lighting, self.seed, k, self.supersample,
+                                 thumb)
         return render_pair_moving, (self.rig, self.script.T_cam_tool, self.tool, self.lighting, self.seed, k,
-                                    self.supersample, float(self.times[k]), float(self._t_right[k]), self.filming)
+                                    self.supersample, float(self.times[k]), float(self._t_right[k]), self.filming,
+                                    thumb)
 
     def read(self) -> FramePair | None:
         k = self._n

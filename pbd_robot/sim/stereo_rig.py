@@ -237,6 +237,7 @@ class Scene:
     tool : the tool's geometry (None = ``load_tool()``, the default tool)
     background_seed : texture seed (None = plain grey background)
     body : render the tool's body (shaft, hub, rods) as well as its spheres
+    thumb : the operator's thumb covers the tool's switch sphere (if it has one)
     """
 
     T_cam_tool: np.ndarray
@@ -246,6 +247,7 @@ class Scene:
     occluders: tuple[Occluder, ...] = ()
     background_seed: int | None = 0
     body: bool = True
+    thumb: bool = False
 
     def __post_init__(self):
         T = np.asarray(self.T_cam_tool, dtype=np.float64)
@@ -293,23 +295,37 @@ HUB_RADIUS_M = 0.006
 ROD_RADIUS_M = 0.0015
 _BODY_LABEL = 100      # hub 100, shaft 101, tip ball 102, rods 110 + k
 _OCCLUDER_LABEL = 200
+SWITCH_LABEL = 90      # the switch sphere; its rod 91, the thumb 92 (tip) and 93
+SKIN_ALBEDO = 0.35
+THUMB_RADIUS_M = 0.009
 
 
 def _marker_label(k: int) -> int:
     return k + 1
 
 
-def tool_primitives(tool: Tool, T_c_tool: np.ndarray, body: bool = True) -> list:
+def tool_primitives(tool: Tool, T_c_tool: np.ndarray, body: bool = True, thumb: bool = False) -> list:
     """Ray-castable primitives of the tool in a camera frame c: the marker spheres first
     (label k + 1 for marker index k), then, with ``body``, the hub (a ball at the imaginary
     sphere's centre), the shaft (tip -> hub, with a ball at the tip) and the rods (hub ->
-    each marker)."""
+    each marker). A tool with a switch sphere: that sphere (marker white) and its rod from
+    the hub, and with ``thumb`` the operator's thumb over it (:func:`thumb_primitives`)."""
     R, p = T_c_tool[:3, :3], T_c_tool[:3, 3]
     prims: list = []
     for k, m in enumerate(tool.markers):
         prims.append(_r.Sphere(R @ m.center_m + p, float(m.radius_m), _marker_label(k), MARKER_ALBEDO, 1.0))
+    if tool.switch is not None:
+        prims.append(_r.Sphere(R @ tool.switch.center_m + p, float(tool.switch.radius_m), SWITCH_LABEL,
+                               MARKER_ALBEDO, 1.0))
+        if thumb:
+            prims += thumb_primitives(tool, T_c_tool)
     if not body:
         return prims
+    if tool.switch is not None:
+        hub_c = R @ tool.sphere()[0] + p
+        rod = R @ tool.switch.center_m + p - hub_c
+        Lr = float(np.linalg.norm(rod))
+        prims.append(_r.Cylinder(hub_c, rod / Lr, Lr, ROD_RADIUS_M, SWITCH_LABEL + 1, BODY_ALBEDO))
     hub_tool, _ = tool.sphere()
     hub = R @ hub_tool + p
     prims.append(_r.Sphere(hub, HUB_RADIUS_M, _BODY_LABEL, BODY_ALBEDO, 0.2))
@@ -323,6 +339,22 @@ def tool_primitives(tool: Tool, T_c_tool: np.ndarray, body: bool = True) -> list
         Lr = float(np.linalg.norm(rod))
         prims.append(_r.Cylinder(hub, rod / Lr, Lr, ROD_RADIUS_M, _BODY_LABEL + 10 + k, BODY_ALBEDO))
     return prims
+
+
+def thumb_primitives(tool: Tool, T_c_tool: np.ndarray) -> list:
+    """The operator's thumb pressed on the switch sphere, in a camera frame c: a round tip
+    (radius THUMB_RADIUS_M, skin) that encloses the sphere, pushed 2 mm out from the hub,
+    and the thumb's first joint running from it along the shaft towards the tip."""
+    R, p = T_c_tool[:3, :3], T_c_tool[:3, 3]
+    c_tool = tool.switch.center_m
+    out = c_tool - tool.sphere()[0]
+    out = out / np.linalg.norm(out)
+    tip_tool = c_tool + 2e-3 * out
+    along = np.array([0.0, 0.0, 1.0]) - 0.5 * out          # towards the work, leaning off the shaft
+    along /= np.linalg.norm(along)
+    tip = R @ tip_tool + p
+    return [_r.Sphere(tip, THUMB_RADIUS_M, SWITCH_LABEL + 2, SKIN_ALBEDO, 0.3),
+            _r.Cylinder(tip, R @ along, 0.035, THUMB_RADIUS_M, SWITCH_LABEL + 3, SKIN_ALBEDO, 0.3)]
 
 
 def _circle_points(center: np.ndarray, normal: np.ndarray, radius: float, n: int) -> np.ndarray:
@@ -481,7 +513,7 @@ def _view(rig: StereoRig, scene: Scene, index: int) -> _View:
     T_c_cam = T_cami_cam(rig, index)
     T_c_tool = T_c_cam @ scene.T_cam_tool
     shading = scene.lighting.shading(T_c_cam[:3, :3])
-    prims = tool_primitives(scene.tool, T_c_tool, scene.body)
+    prims = tool_primitives(scene.tool, T_c_tool, scene.body, scene.thumb)
     patches = []
     for occ in scene.occluders:
         if occ.camera != index:
