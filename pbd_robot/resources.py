@@ -1,7 +1,10 @@
-"""Where the default files (calib/, robots/) are, installed or from a checkout.
+"""Where the default files are: the user's ``./calib/`` first, else the copies shipped in the package.
 
-The repository keeps them at its top level; the wheel ships them as the packages
-``pbd_robot.calib`` and ``pbd_robot.robots`` (see pyproject.toml).
+The shipped defaults (the synthetic cell's calibration, the supported arms) live in
+``pbd_robot/defaults/calib/`` and ``pbd_robot/defaults/robots/`` and go into the wheel as
+package data (pyproject.toml). The top-level ``calib/`` of a working folder is the user's:
+commands look there first and ``calibrate ... --out calib/NAME`` writes there, so a
+calibration never overwrites a shipped default.
 """
 
 from __future__ import annotations
@@ -11,26 +14,20 @@ from pathlib import Path
 
 from .errors import InputError
 
-_CHECKOUT = Path(__file__).resolve().parent.parent
+FOLDERS = ("calib", "robots")
 
 
 def packaged_file(folder: str, name: str) -> Path:
     """Path of a default file shipped with pbd-robot, e.g. ``packaged_file("calib", "tool.yaml")``.
 
-    folder : "calib" or "robots"
+    folder : "calib" or "robots" (``pbd_robot/defaults/<folder>/``)
     """
-    if folder not in ("calib", "robots"):
+    if folder not in FOLDERS:
         raise ValueError(f"unknown resource folder {folder!r}")
-    candidates = []
-    try:
-        candidates.append(Path(str(resources.files(f"pbd_robot.{folder}").joinpath(name))))
-    except (ModuleNotFoundError, TypeError):
-        pass
-    candidates.append(_CHECKOUT / folder / name)
-    for path in candidates:
-        if path.is_file():
-            return path
-    raise InputError(f"default file {folder}/{name} is not installed (looked in {', '.join(map(str, candidates))})")
+    path = Path(str(resources.files("pbd_robot").joinpath("defaults", folder, name)))
+    if not path.is_file():
+        raise InputError(f"default file {folder}/{name} is not installed (looked in {path})")
+    return path
 
 
 def default_file(folder: str, name: str) -> Path:

@@ -1,6 +1,6 @@
-"""Generate the robot descriptions in ``robots/`` (URDF + YAML) from UR's DH parameters.
+"""Generate the shipped robot descriptions (URDF + YAML) from UR's DH parameters.
 
-Run ``python3 -m pbd_robot.robots_gen [OUT_DIR]`` (default: the checkout's ``robots/``).
+Run ``python3 -m pbd_robot.robots_gen [OUT_DIR]`` (default: ``pbd_robot/defaults/robots/``).
 The generated files are committed; ``tests/test_robots.py`` checks they are up to date.
 
 Frames. The URDF root link ``base`` is the controller's base frame (the frame in which
@@ -398,7 +398,7 @@ def generate(out_dir: str | Path) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    out = Path(argv[0]) if argv else Path(__file__).resolve().parent.parent / "robots"
+    out = Path(argv[0]) if argv else Path(__file__).resolve().parent / "defaults" / "robots"
     for p in generate(out):
         print(p)
     return 0

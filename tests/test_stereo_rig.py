@@ -11,7 +11,6 @@ never by re-running the renderer's own code.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -42,10 +41,10 @@ from pbd_robot.sim.stereo_rig import (
     sphere_outline,
     polygon_area_centroid,
 )
+from pbd_robot.resources import packaged_file
 from pbd_robot.tool import Marker, Tool, load_tool
 from pbd_robot.vision.camera import Camera, StereoRig, load_stereo
 
-REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -57,14 +56,14 @@ def rig() -> StereoRig:
 
 
 def test_calib_file_is_the_default_rig(rig):
-    stored = load_stereo(REPO / "calib" / "stereo.yaml")
+    stored = load_stereo(packaged_file("calib", "stereo.yaml"))
     for a, b in ((stored.left, rig.left), (stored.right, rig.right)):
         assert (a.width, a.height) == (b.width, b.height) == (1920, 1080)
         np.testing.assert_allclose(a.K, b.K, rtol=0, atol=1e-12)
         np.testing.assert_allclose(a.dist, b.dist, rtol=0, atol=1e-15)
     np.testing.assert_allclose(stored.R, rig.R, rtol=0, atol=1e-14)
     np.testing.assert_allclose(stored.T, rig.T, rtol=0, atol=1e-14)
-    assert "synthetic" in (REPO / "calib" / "stereo.yaml").read_text().lower()
+    assert "synthetic" in (packaged_file("calib", "stereo.yaml")).read_text().lower()
 
 
 def test_default_rig_geometry(rig):
