@@ -2,6 +2,7 @@
 ---
 format: "pbd-robot.stereo"
 version: 1
+method: "synthetic-truth"
 image_width: 1920
 image_height: 1080
 K1: !!opencv-matrix

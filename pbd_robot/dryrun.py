@@ -151,17 +151,20 @@ def _plain(v):
 
 def tcp_offset_of(model, traj: Trajectory) -> np.ndarray:
     """T_flange_tcp (4, 4) the trajectory's TCP poses were computed with: from sample 0,
-    checked on every sample (InputError if one disagrees by more than 1e-6 in any matrix
-    entry: the trajectory is not of this robot description, or was changed)."""
+    checked on every sample and against the TCP the trajectory records (InputError if one
+    disagrees by more than 1e-6 in any matrix entry: the trajectory is not of this robot
+    description, or was changed). ``model``: the robot description (any TCP)."""
     T_fl = np.stack([model.fk(q) for q in traj.q])
     T_flange_tcp = inv_T(T_fl[0]) @ traj.T_base_tcp[0]
     err = np.abs(T_fl @ T_flange_tcp - traj.T_base_tcp).max(axis=(1, 2))
     if err.max() > 1e-6:
         k = int(np.argmax(err > 1e-6))
-        err = float(err[k])
-        if True:
-            raise InputError(f"trajectory sample {k}: T_base_tcp does not match {model.name}'s forward kinematics "
-                             f"of q (off by {err:.2e}); planned for another robot description?")
+        raise InputError(f"trajectory sample {k}: T_base_tcp does not match {model.name}'s forward kinematics "
+                         f"of q (off by {float(err[k]):.2e}); planned for another robot description?")
+    recorded = getattr(traj, "provenance", None)
+    if recorded is not None and np.abs(recorded.T_flange_tcp - T_flange_tcp).max() > 1e-6:
+        raise InputError(f"the trajectory records the TCP T_flange_tcp {recorded.T_flange_tcp[:3, 3].tolist()} m but "
+                         f"its poses are of {T_flange_tcp[:3, 3].tolist()} m; it was changed after planning")
     return T_flange_tcp
 
 

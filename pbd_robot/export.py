@@ -2,7 +2,9 @@
 
 - JSON, ``format: pbd-robot.trajectory``, ``version: 1``: robot, period, limits, speed
   factor, mode, knots and segment kinds, arrays ``t`` (M,), ``q``, ``qd``, ``qdd`` (M, 6),
-  ``T_base_tcp`` (M, 4, 4), the source demonstration's hash and the trajectory's own hash.
+  ``T_base_tcp`` (M, 4, 4), the source demonstration's hash and the trajectory's own hash;
+  ``T_flange_tcp`` (4, 4), ``tcp_source`` and ``calibrations`` (see :mod:`.provenance`)
+  when the planner recorded them.
   Floats are written with Python's shortest round-trip repr, so reading gives the same
   trajectory bit for bit; :func:`load_trajectory` checks every shape and the hash.
 - CSV: a header ``t,q0,...,q5`` then one sample a line (seconds, radians).
@@ -47,6 +49,7 @@ def trajectory_to_dict(traj: Trajectory) -> dict:
         "joint_names": list(UR_JOINT_NAMES),
         "t": traj.t.tolist(), "q": traj.q.tolist(), "qd": traj.qd.tolist(), "qdd": traj.qdd.tolist(),
         "T_base_tcp": traj.T_base_tcp.tolist(),
+        **({} if traj.provenance is None else traj.provenance.to_dict()),
     }
 
 
@@ -67,6 +70,23 @@ def _limits_from(doc: dict, path) -> Limits:
         if np.any(a <= 0):
             raise InputError(f"{path}: limits.{k} must be positive")
     return Limits(*arrays, tcp_speed_max=tcp)
+
+
+def _provenance_from(doc: dict, path):
+    """The Provenance of a trajectory file (None when it records none: an older file)."""
+    from .geometry import is_rigid
+    from .provenance import CalibrationRecord, Provenance
+    if "T_flange_tcp" not in doc:
+        return None
+    T = as_array(doc["T_flange_tcp"], (4, 4), path, "T_flange_tcp")
+    if not is_rigid(T, 1e-6):
+        raise InputError(f"{path}: T_flange_tcp must be a 4x4 rigid transform")
+    source = field(doc, "tcp_source", path)
+    records = doc.get("calibrations", [])
+    if not isinstance(source, str) or not isinstance(records, list):
+        raise InputError(f"{path}: tcp_source must be a string and calibrations a list")
+    return Provenance(T, source, tuple(CalibrationRecord.from_dict(r, f"{path}: calibrations[{i}]")
+                                       for i, r in enumerate(records)))
 
 
 def load_trajectory(path: str | os.PathLike) -> Trajectory:
@@ -108,7 +128,7 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
     if len(segments) != max(len(knots) - 1, 0):
         raise InputError(f"{path}: {len(knots)} knots need {max(len(knots) - 1, 0)} segments, got {len(segments)}")
     stored = field(doc, "trajectory_hash", path)
-    traj = Trajectory(robot=robot, period_s=period, t=t, q=q, qd=qd, qdd=qdd, T_base_tcp=T,
+    traj = Trajectory(provenance=_provenance_from(doc, path), robot=robot, period_s=period, t=t, q=q, qd=qd, qdd=qdd, T_base_tcp=T,
                       limits=_limits_from(doc, path), speed=speed, mode=mode,
                       demo_hash=str(field(doc, "demo_hash", path)), knots=np.asarray(knots, dtype=int),
                       segments=tuple(segments))

@@ -97,7 +97,8 @@ class HandEyeResult:
     """A camera-to-robot calibration and the figures to judge it.
 
     T_base_cam : (4, 4) left camera optical frame in the robot base frame [m]
-    T_flange_tool : (4, 4) teaching tool on the flange [m] (robot-held method), else None
+    T_flange_tool : (4, 4) teaching tool on the flange [m] (robot-held method; synthetic-truth: the
+        synthetic cell's tool mount), else None
     residuals : one per input sample, dropped ones included (``used=False``)
     rms_position_m, rms_rotation_rad : RMS over the used samples [m], [rad] (rotation None for touch)
     loo_spread_m, loo_spread_rad : largest change of T_base_cam when one used sample is
@@ -660,7 +661,11 @@ def load_handeye(path: str | os.PathLike) -> HandEyeResult:
     if method not in METHODS:
         raise InputError(f"{path}: method must be one of {', '.join(METHODS)}, got {method!r}")
     T_base_cam = _rigid_field(doc, "T_base_cam", path)
-    T_flange_tool = _rigid_field(doc, "T_flange_tool", path) if method == METHOD_ROBOT_HELD else None
+    # robot-held: the teaching tool on the flange, part of the solution; synthetic-truth: the
+    # synthetic cell's tool mount, optional; touch points: none
+    T_flange_tool = None
+    if method == METHOD_ROBOT_HELD or (method == METHOD_SYNTHETIC and "T_flange_tool" in doc):
+        T_flange_tool = _rigid_field(doc, "T_flange_tool", path)
     rms = field(doc, "rms", path)
     loo = field(doc, "leave_one_out_spread", path)
     samples = field(doc, "samples", path)

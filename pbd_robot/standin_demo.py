@@ -193,6 +193,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     from .dryrun import DryRunSettings, dry_run, save_report
     from .export import save_trajectory
     from .handeye import calibrate_robot_held, generate_calibration_poses, save_handeye
+    from .provenance import SYNTHETIC_SOURCE, demo_metadata, demo_records, handeye_record, stereo_record
     from .kinematics import load_robot
     from .robot.sim import SimRobot
     from .sim.arm import Cell
@@ -303,7 +304,9 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     n_frames = len(source.times)
     with source:
         taught = teach(source, tracker, demo_path, TeachSettings(mode="continuous", trigger="dwell"),
-                       metadata={"operator": "scripted (pbd_robot.sim.operator.hole_task)", "robot": st.robot},
+                       metadata={"operator": "scripted (pbd_robot.sim.operator.hole_task)", "robot": st.robot,
+                                 **demo_metadata(SYNTHETIC_SOURCE, [stereo_record(files["stereo"]),
+                                                                    handeye_record(files["handeye"], he.method)])},
                        reach=ReachCheck(tcp_model, he.T_base_cam), on_message=say, on_pose=on_pose,
                        on_status=(lambda s: progress("teach", s.index + 1, n_frames)) if progress else None)
     files["demo"] = demo_path
@@ -320,7 +323,10 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     # wrist, so knots at most 5 deg apart keep the IK's joint steps small
     q_seed = _natural_seed(tcp_model, he.T_base_cam @ demo.T_cam_tool[0])
     result = plan(PlanRequest(demo=demo, robot=tcp_model, T_base_cam=he.T_base_cam, mode="continuous", speed=st.speed,
-                              q_seed=q_seed, path=PathSettings(max_step_rad=math.radians(5.0))))
+                              q_seed=q_seed, path=PathSettings(max_step_rad=math.radians(5.0)),
+                              tcp_source=f"T_flange_tool of {files['handeye'].name} ({he.method})",
+                              calibrations=tuple(demo_records(demo.metadata)[:1])
+                              + (handeye_record(files["handeye"], he.method),)))
     traj = result.trajectory
     files["trajectory"] = save_trajectory(traj, out / "trajectory.json")
     figures["plan"] = {"duration_s": result.duration_s, "knots": len(traj.knots),

@@ -133,8 +133,13 @@ def test_cli_plan_and_export(tmp_path, robot, capsys):
     P_cam = transform_points(np.linalg.inv(sd.T_base_cam), P_base)
     he = save_handeye(calibrate_touch_points(P_base, P_cam), tmp_path / "handeye.yaml")
     out = tmp_path / "traj.json"
+    # a touch-point calibration does not know the robot's tool: the TCP must be given
+    assert main(["plan", str(demo), "--handeye", str(he), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--tcp x,y,z,rx,ry,rz" in err and "not made with the teaching tool" in err
+    assert not out.exists()
     code = main(["plan", str(demo), "--robot", "ur5e", "--handeye", str(he), "--mode", "waypoints",
-                 "--speed", "0.5", "--out", str(out)])
+                 "--speed", "0.5", "--tcp", "0,0,0,0,0,0", "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0, text
     assert "reachability of the waypoints:" in text and "peak joint speed" in text and "waypoints reached" in text
@@ -146,7 +151,7 @@ def test_cli_plan_and_export(tmp_path, robot, capsys):
     assert load_trajectory(tmp_path / "t2.json").trajectory_hash == tr.trajectory_hash
     # errors: one line, non-zero exit
     capsys.readouterr()
-    assert main(["plan", str(demo), "--robot", "ur5e", "--handeye", str(he), "--speed", "2",
+    assert main(["plan", str(demo), "--robot", "ur5e", "--handeye", str(he), "--speed", "2", "--tcp", "0,0,0,0,0,0",
                  "--out", str(tmp_path / "x.json")]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "speed" in err
@@ -154,6 +159,6 @@ def test_cli_plan_and_export(tmp_path, robot, capsys):
     far[0, 3] += 3.0          # cameras calibrated 3 m off: the demonstration is out of reach
     bad = tmp_path / "far.yaml"
     save_handeye(calibrate_touch_points(P_base + [3.0, 0, 0], P_cam), bad)
-    assert main(["plan", str(demo), "--handeye", str(bad), "--out", str(tmp_path / "y.json")]) == 1
+    assert main(["plan", str(demo), "--handeye", str(bad), "--tcp", "0,0,0,0,0,0", "--out", str(tmp_path / "y.json")]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "reach" in err

@@ -19,8 +19,10 @@ def register(commands, groups) -> None:
     p.add_argument("--speed", type=float, default=0.5, help="speed factor in (0, 1] on the robot's limits (default 0.5)")
     p.add_argument("--tcp-speed-mm-s", type=float, default=250.0, help="TCP speed limit at speed 1 [mm/s] (default 250)")
     p.add_argument("--keep-timing", action="store_true", help="take at least as long as demonstrated (divided by --speed)")
+    tcp_options(p)
     p.add_argument("--tool-tcp-mm", nargs=3, type=float, metavar=("X", "Y", "Z"),
-                   help="robot TCP in the teaching tool's frame [mm] (default: the pointer tip)")
+                   help="where on the taught tool the robot's TCP goes, in the teaching tool's frame [mm] "
+                        "(default: the pointer tip)")
     p.add_argument("--tool-tcp-rotvec-deg", nargs=3, type=float, metavar=("RX", "RY", "RZ"),
                    help="rotation of the robot TCP in the tool frame, rotation vector [deg]")
     p.add_argument("--q-start-rad", nargs=6, type=float, metavar="Q",
@@ -51,21 +53,37 @@ def register(commands, groups) -> None:
     p.set_defaults(run=_bench)
 
 
+def tcp_options(p) -> None:
+    """--tcp / --tcp-file: the robot's TCP (``plan`` and ``replay DEMO``)."""
+    p.add_argument("--tcp", metavar="X,Y,Z,RX,RY,RZ",
+                   help="the robot's TCP as on the pendant: flange to TCP [m] and rotation vector [rad] "
+                        "(default: the hand-eye file's T_flange_tool, when calibrated with the teaching tool "
+                        "on the flange)")
+    p.add_argument("--tcp-file", type=input_path, help="the robot's TCP from a file (pbd-robot.tcp: xyz_m, rotvec_rad)")
+
+
+def plan_robot(name: str, inputs):
+    """The robot description ``name`` with the TCP of ``inputs`` (PlanInputs); prints the TCP."""
+    from ..kinematics import load_robot
+    from ..tcp import describe
+    print(f"robot TCP: {describe(inputs.T_flange_tcp)} (from {inputs.tcp_source})")
+    for note in inputs.notes:
+        print(note)
+    return load_robot(name).with_tcp(inputs.T_flange_tcp)
+
+
 def _plan(args) -> int:
     from ..demonstration import read_demo
     from ..errors import InputError
     from ..export import save_trajectory
     from ..geometry import make_T, matrix_from_rotvec
-    from ..handeye import load_handeye
-    from ..kinematics import load_robot
-    from ..resources import default_file
+    from ..provenance import plan_inputs
     from ..trajectory import PathSettings, PlanRequest, WaypointSettings, plan
 
     read = read_demo(args.demo)
     if read.dropped:
         print(f"warning: {read.summary(args.demo)}")
-    handeye_path = args.handeye or default_file("calib", "handeye.yaml")
-    T_base_cam = load_handeye(handeye_path).T_base_cam
+    inputs = plan_inputs(read.demo.metadata, str(args.demo), args.handeye, args.tcp, args.tcp_file)
     T_tool_tcp = None
     if args.tool_tcp_mm or args.tool_tcp_rotvec_deg:
         p = np.array(args.tool_tcp_mm or (0.0, 0.0, 0.0)) * 1e-3
@@ -75,7 +93,8 @@ def _plan(args) -> int:
         raise InputError(f"--speed must be in (0, 1], got {args.speed}")
     if not args.hold_s >= 0:
         raise InputError(f"--hold-s must not be negative, got {args.hold_s}")
-    req = PlanRequest(demo=read.demo, robot=load_robot(args.robot), T_base_cam=T_base_cam, T_tool_tcp=T_tool_tcp,
+    req = PlanRequest(demo=read.demo, robot=plan_robot(args.robot, inputs), T_base_cam=inputs.T_base_cam,
+                      T_tool_tcp=T_tool_tcp, tcp_source=inputs.tcp_source, calibrations=inputs.calibrations,
                       mode=args.mode, segment=args.segments, speed=args.speed,
                       tcp_speed_max_m_s=args.tcp_speed_mm_s * 1e-3, keep_timing=args.keep_timing,
                       q_seed=None if args.q_start_rad is None else np.array(args.q_start_rad),

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..robot.ur import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from . import input_path
+from .planning import plan_robot, tcp_options
 
 
 def register(commands, groups) -> None:
@@ -27,15 +28,21 @@ def register(commands, groups) -> None:
 
     p = commands.add_parser("replay", help="dry-run, then replay a trajectory (or plan a demonstration first) on "
                                            "the simulated or a real arm")
-    p.add_argument("input", type=input_path, help="trajectory file (JSON) or demonstration (JSON Lines, needs --handeye)")
+    p.add_argument("input", type=input_path, help="trajectory file (JSON) or demonstration (JSON Lines: planned "
+                                                  "first, as 'plan' does)")
     p.add_argument("--robot", dest="address", default="sim", help="sim (default) or ur://HOST")
     p.add_argument("--speed", type=float, help="speed factor in (0, 1]: a demonstration is planned with it "
                                                "(default 0.5), a trajectory is slowed down by it (default 1)")
     p.add_argument("--yes", action="store_true", help="do not ask for confirmation before moving a real arm")
     p.add_argument("--resume", action="store_true", help="continue a replay that stopped, from where it stopped, "
                                                          "after a soft approach")
-    p.add_argument("--handeye", help="hand-eye calibration (T_base_cam) for planning a demonstration")
+    p.add_argument("--handeye", help="hand-eye calibration (T_base_cam) for planning a demonstration "
+                                     "(default: calib/handeye.yaml)")
     p.add_argument("--plan-robot", default="ur5e", help="robot to plan a demonstration for (default ur5e)")
+    tcp_options(p)
+    p.add_argument("--tcp-mismatch-ok", action="store_true",
+                   help="UR: move even when the controller's active TCP differs from the trajectory's (says what "
+                        "differs)")
     p.add_argument("--lookahead-s", type=float, default=SERVOJ_LOOKAHEAD_S,
                    help=f"UR servoJ lookahead time [s] (0.03..0.2, default {SERVOJ_LOOKAHEAD_S:g})")
     p.add_argument("--gain", type=float, default=SERVOJ_GAIN, help=f"UR servoJ gain (100..2000, default {SERVOJ_GAIN:g})")
@@ -96,7 +103,9 @@ def _replay(args) -> int:
     from ..export import load_trajectory, save_trajectory
     from ..kinematics import load_robot
     from ..robot import connect_robot, parse_address, resume_from, save_execution, slow_down
+    from ..provenance import refuse_synthetic_for_robot
     from ..robot.ur import URSettings
+    from ..tcp import check_active_tcp
 
     kind, _ = parse_address(args.address)
     if args.speed is not None and not (0 < args.speed <= 1):
@@ -120,10 +129,18 @@ def _replay(args) -> int:
         print(f"planned {traj_path} (trajectory {traj.trajectory_hash[:12]}, {traj.duration_s:.2f} s)")
         speed = 1.0
     else:
+        if args.tcp is not None or args.tcp_file is not None:
+            raise InputError(f"{src}: --tcp and --tcp-file are for planning a demonstration; a trajectory has its "
+                             f"TCP (plan the demonstration again for another)")
         traj_path = src
         traj = load_trajectory(src)
         speed = 1.0 if args.speed is None else args.speed
-    model = load_robot(traj.robot)
+    refuse_synthetic_for_robot(traj, args.address, str(traj_path))
+    if kind != "sim" and traj.provenance is None:
+        print(f"warning: {traj_path} records no TCP or calibrations (planned by an older version?): the TCP is "
+              f"taken from its poses, and where its calibrations come from is unknown")
+    plain = load_robot(traj.robot)
+    model = plain.with_tcp(_tcp(plain, traj))
     state_path = traj_path.with_name(traj_path.stem + ".replay.json")
 
     # what will be streamed, and the original time of each of its samples
@@ -152,8 +169,13 @@ def _replay(args) -> int:
     if kind == "sim":
         options["cell"] = settings.cell
         options["q0"] = _sim_start(traj, streamed, args.resume, state_path)
-    robot_model = model.with_tcp(_tcp(model, streamed))
+    robot_model = model.with_tcp(_tcp(plain, streamed))
     with connect_robot(args.address, robot_model, streamed.period_s, **options) as robot:
+        if kind != "sim":
+            warning = check_active_tcp(robot.active_tcp(), robot_model.T_flange_tcp, args.address,
+                                       args.tcp_mismatch_ok)
+            if warning:
+                print(warning)
         result = _stream_with_progress(robot, streamed, report, stall_s)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
     save_execution(result, streamed, csv_path)
@@ -178,14 +200,15 @@ def _tcp(model, traj):
 def _plan_demo(path: Path, args):
     from ..demonstration import read_demo
     from ..errors import InputError
-    from ..handeye import load_handeye
-    from ..kinematics import load_robot
+    from ..provenance import plan_inputs
     from ..trajectory import PlanRequest, plan
-    if not args.handeye:
-        raise InputError(f"{path}: replaying a demonstration plans it first, which needs --handeye (T_base_cam)")
     read = read_demo(path)
-    req = PlanRequest(demo=read.demo, robot=load_robot(args.plan_robot), T_base_cam=load_handeye(args.handeye).T_base_cam,
-                      speed=0.5 if args.speed is None else args.speed)
+    if read.dropped:
+        print(f"warning: {read.summary(path)}")
+    inputs = plan_inputs(read.demo.metadata, str(path), args.handeye, args.tcp, args.tcp_file)
+    req = PlanRequest(demo=read.demo, robot=plan_robot(args.plan_robot, inputs), T_base_cam=inputs.T_base_cam,
+                      speed=0.5 if args.speed is None else args.speed, tcp_source=inputs.tcp_source,
+                      calibrations=inputs.calibrations)
     result = plan(req)
     print(result.summary())
     return result.trajectory

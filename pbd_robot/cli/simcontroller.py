@@ -16,6 +16,8 @@ def register(commands, groups) -> None:
     p.add_argument("--host", default="127.0.0.1", help="loopback address to listen on (127.0.0.0/8; default 127.0.0.1)")
     p.add_argument("--unlock-delay-s", type=float, default=5.0,
                    help="the dashboard refuses 'unlock protective stop' this long after the stop (default 5, as a real controller)")
+    p.add_argument("--tcp", metavar="X,Y,Z,RX,RY,RZ",
+                   help="its active TCP, as set on a pendant [m, rad] (default: the robot description's)")
     p.set_defaults(run=_serve)
 
     b = groups["bench"].add_parser("controller", help="servoJ streaming through the real ur_rtde client and the stand-in: "
@@ -34,7 +36,9 @@ def _serve(args) -> int:
     if not args.unlock_delay_s >= 0:
         from ..errors import InputError
         raise InputError(f"--unlock-delay-s must be >= 0, got {args.unlock_delay_s}")
-    return serve(robot=args.robot, host=args.host, unlock_delay_s=args.unlock_delay_s)
+    from ..tcp import parse_tcp
+    tcp = None if args.tcp is None else parse_tcp(args.tcp)
+    return serve(robot=args.robot, host=args.host, unlock_delay_s=args.unlock_delay_s, T_flange_tcp=tcp)
 
 
 def _bench(args) -> int:

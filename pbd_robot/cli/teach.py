@@ -20,7 +20,8 @@ def register(commands, groups) -> None:
     p.add_argument("--calib", help="stereo calibration (default: calib/stereo.yaml)")
     p.add_argument("--tool", help="tool file (default: calib/tool.yaml)")
     p.add_argument("--robot", help="check each pose for this robot (e.g. ur5e; needs --handeye or calib/handeye.yaml)")
-    p.add_argument("--handeye", help="camera-to-robot calibration for the reachability check")
+    p.add_argument("--handeye", help="camera-to-robot calibration for the reachability check (recorded in the "
+                                     "demonstration; default: calib/handeye.yaml)")
     p.add_argument("--preview", metavar="DIR", help="rewrite DIR/preview.png (annotated frames + path) as you teach")
     p.add_argument("--preview-every", type=int, default=10, help="preview every N frame pairs (default 10)")
     p.add_argument("--fps", type=float, default=30.0, help="images/sim: frame rate [1/s] (default 30)")
@@ -74,7 +75,10 @@ def _teach(args) -> int:
     from ..tracker import Tracker
     from ..vision.camera import load_stereo
 
-    rig = load_stereo(args.calib or default_file("calib", "stereo.yaml"))
+    from ..provenance import SYNTHETIC_SOURCE, demo_metadata, handeye_record, stereo_record
+    stereo_path = args.calib or default_file("calib", "stereo.yaml")
+    rig = load_stereo(stereo_path)
+    records = [stereo_record(stereo_path)]
     tool = load_tool(args.tool)
     trigger = args.trigger
     if trigger == "auto":
@@ -85,15 +89,18 @@ def _teach(args) -> int:
                              dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3,
                              preview_every=args.preview_every, max_duration_s=args.max_duration_s)
     reach = None
+    from ..handeye import load_handeye
+    handeye_path = args.handeye or default_file("calib", "handeye.yaml")
+    he = load_handeye(handeye_path)
+    records.append(handeye_record(handeye_path, he.method))
     if args.robot:
-        from ..handeye import load_handeye
         from ..kinematics import load_robot
-        he = load_handeye(args.handeye or default_file("calib", "handeye.yaml"))
         model = load_robot(args.robot)
         if he.T_flange_tool is not None:
             model = model.with_tcp(he.T_flange_tool)
         reach = ReachCheck(model, he.T_base_cam)
-    source, _ = _source(args, rig)
+    source, synthetic = _source(args, rig)
+    metadata = demo_metadata(SYNTHETIC_SOURCE if synthetic else args.source[0], records)
     preview = PreviewWriter(args.preview, rig, tool) if args.preview else None
     console = Console(stderr=True)
     tracker = Tracker(rig, tool)
@@ -114,11 +121,11 @@ def _teach(args) -> int:
         with source:
             if trigger == "key":
                 with KeyTrigger() as keys:
-                    result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
-                                   preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message)
+                    result = teach(source, tracker, args.out, settings, metadata=metadata, overwrite=args.overwrite,
+                                   reach=reach, preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message)
             else:
-                result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
-                               preview=preview, on_status=on_status, on_message=on_message)
+                result = teach(source, tracker, args.out, settings, metadata=metadata, overwrite=args.overwrite,
+                               reach=reach, preview=preview, on_status=on_status, on_message=on_message)
     print(result.summary())
     if preview is not None:
         print(f"preview: {preview.path}")

@@ -414,7 +414,7 @@ def _resample(robot_model, traj: Trajectory, sigma: np.ndarray, sigma_d: np.ndar
     segs = tuple(traj.segments[:len(knots) - 1]) if len(traj.segments) >= len(knots) - 1 else ("path",) * (len(knots) - 1)
     return Trajectory(robot=traj.robot, period_s=traj.period_s, t=np.arange(n) * traj.period_s, q=q, qd=qd, qdd=qdd,
                       T_base_tcp=T, limits=traj.limits, speed=speed, mode=traj.mode,
-                      demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs)
+                      demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs, provenance=traj.provenance)
 
 
 def slow_down(robot_model, traj: Trajectory, factor: float) -> Trajectory:

@@ -196,6 +196,16 @@ class URRobot(RobotBase):
             raise RobotFault(f"{self.address}: cannot read the TCP pose: {e}") from None
         return make_T(matrix_from_rotvec(x[3:6]), x[:3])
 
+    def active_tcp(self) -> np.ndarray:
+        """T_flange_tcp (4, 4) [m]: the TCP active on the controller (``getTCPOffset``, as
+        the pendant's TCP setting shows it)."""
+        from ..tcp import tcp_from_pose
+        try:
+            x = self._ctrl.getTCPOffset()
+        except Exception as e:
+            raise RobotFault(f"{self.address}: cannot read the active TCP: {e}") from None
+        return tcp_from_pose(x, f"{self.address}: the active TCP")
+
     # -- watchdog
     def _arm(self) -> bool:
         """Arm the watchdog at 1 / watchdog_s (no-op if armed); False (and the robot marked

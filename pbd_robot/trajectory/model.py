@@ -12,6 +12,7 @@ import numpy as np
 
 from ..demonstration import demo_hash
 from ..errors import InputError
+from ..provenance import Provenance
 
 
 DOF = 6
@@ -71,6 +72,8 @@ class Trajectory:
     knots     : (K,) sample indices of the path's knots (waypoints, or decimated points)
     segments  : (K-1,) kind of each knot-to-knot segment: "joint", "linear" or "path"
     limits    : the (speed-scaled) limits the trajectory was planned for
+    provenance: the robot TCP it was planned for and the calibrations it rests on
+                (:class:`~pbd_robot.provenance.Provenance`; None: not recorded)
     """
 
     robot: str
@@ -86,6 +89,7 @@ class Trajectory:
     demo_hash: str
     knots: np.ndarray
     segments: tuple[str, ...]
+    provenance: Provenance | None = None
     trajectory_hash: str = ""
 
     def __post_init__(self):
@@ -111,7 +115,7 @@ class Trajectory:
 
 def trajectory_hash(traj: Trajectory) -> str:
     """SHA-256 (hex) of a trajectory's content (robot, period, samples, limits, speed, mode,
-    source demonstration, knots). Exact: JSON keeps every float bit for bit."""
+    source demonstration, knots, provenance when recorded). Exact: JSON keeps every float bit for bit."""
     h = hashlib.sha256(b"pbd-robot.trajectory/1\0")
     h.update(f"{traj.robot}\0{traj.period_s!r}\0{traj.speed!r}\0{traj.mode}\0{traj.demo_hash}\0".encode())
     for a in (traj.t, traj.q, traj.qd, traj.qdd, traj.T_base_tcp):
@@ -121,6 +125,8 @@ def trajectory_hash(traj: Trajectory) -> str:
         h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
     h.update(np.asarray(traj.knots, dtype="<i8").tobytes())
     h.update(",".join(traj.segments).encode())
+    if traj.provenance is not None:
+        h.update(b"\0provenance\0" + traj.provenance.hash_bytes())
     return h.hexdigest()
 
 

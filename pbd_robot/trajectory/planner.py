@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from ..demonstration import Demonstration, demo_hash
 from ..errors import InputError, PlanError, UnreachableError
 from ..geometry import closest_on_polyline, pose_error
+from ..provenance import Provenance
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
 from .timing import Timed, concatenate, time_path, time_ptp
@@ -48,7 +49,10 @@ class PlanRequest:
     frame (identity: the TCP is the pointer tip). ``speed`` scales the joint limits (see
     :meth:`Limits.scaled`); ``tcp_speed_max_m_s`` caps the TCP speed before that scaling.
     ``keep_timing``: segments take at least as long as demonstrated (divided by speed).
-    ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home)."""
+    ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home).
+    The robot's own TCP is ``robot.T_flange_tcp`` (``load_robot(...).with_tcp(T)``);
+    ``tcp_source`` says where it came from and ``calibrations`` (CalibrationRecord, ...)
+    what the plan rests on: both go into the trajectory's provenance."""
 
     demo: Demonstration
     robot: Any
@@ -63,6 +67,8 @@ class PlanRequest:
     filter: FilterSettings = FilterSettings()
     waypoint: WaypointSettings = WaypointSettings()
     path: PathSettings = PathSettings()
+    tcp_source: str = "robot description"
+    calibrations: tuple = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -427,7 +433,9 @@ def plan(req: PlanRequest) -> PlanResult:
     traj = Trajectory(robot=str(robot.name), period_s=period, t=np.arange(len(timed.q)) * period,
                       q=timed.q, qd=timed.qd, qdd=timed.qdd, T_base_tcp=T_traj, limits=limits,
                       speed=float(req.speed), mode=req.mode, demo_hash=demo_hash(demo),
-                      knots=np.asarray(timed.knot), segments=segments)
+                      knots=np.asarray(timed.knot), segments=segments,
+                      provenance=Provenance(np.array(robot.T_flange_tcp, dtype=float), req.tcp_source,
+                                            tuple(req.calibrations)))
     if req.mode == "waypoints":
         errs = [pose_error(T_traj[k], w.T_base_tcp) for k, w in zip(traj.knots, wps)]
         waypoint_errors = np.asarray(errs)

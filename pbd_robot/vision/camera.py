@@ -126,9 +126,10 @@ class StereoRig:
 _NODES = ("image_width", "image_height", "K1", "D1", "K2", "D2", "R", "T")
 
 
-def save_stereo(rig: StereoRig, path: str | os.PathLike, comment: str | None = None) -> Path:
-    """Write ``rig`` as OpenCV FileStorage YAML (nodes image_width, image_height, K1, D1,
-    K2, D2, R, T [m], rms_px), atomically."""
+def save_stereo(rig: StereoRig, path: str | os.PathLike, comment: str | None = None, method: str = "chessboard") -> Path:
+    """Write ``rig`` as OpenCV FileStorage YAML (nodes method, image_width, image_height, K1,
+    D1, K2, D2, R, T [m], rms_px), atomically. ``method``: how it was made ("chessboard":
+    ``calibrate stereo``; "synthetic-truth": the synthetic rig's truth, the shipped file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix or '.yaml'}")
@@ -138,6 +139,7 @@ def save_stereo(rig: StereoRig, path: str | os.PathLike, comment: str | None = N
     try:
         fs.write("format", "pbd-robot.stereo")
         fs.write("version", 1)
+        fs.write("method", str(method))
         fs.write("image_width", int(rig.left.width))
         fs.write("image_height", int(rig.left.height))
         fs.write("K1", np.asarray(rig.left.K, np.float64))

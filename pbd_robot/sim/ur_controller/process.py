@@ -18,10 +18,11 @@ from .servers import check_loopback
 
 
 def serve(robot: str = "ur5e", host: str = "127.0.0.1", unlock_delay_s: float = 5.0,
-          on_ready: Callable[[URController], None] | None = None) -> int:
+          on_ready: Callable[[URController], None] | None = None, T_flange_tcp=None) -> int:
     """Run the stand-in in the foreground until SIGINT/SIGTERM (or ``shutdown`` on the test
-    channel); every port is closed before returning. SIGUSR1 injects a protective stop."""
-    ctl = URController(robot=robot, host=host, unlock_delay_s=unlock_delay_s)
+    channel); every port is closed before returning. SIGUSR1 injects a protective stop.
+    ``T_flange_tcp`` (4, 4): its active TCP (default: the robot description's)."""
+    ctl = URController(robot=robot, host=host, unlock_delay_s=unlock_delay_s, T_flange_tcp=T_flange_tcp)
     old = {}
 
     def _term(signum, frame):
@@ -89,8 +90,9 @@ class ControllerProcess:
     GIL, so the stand-in must never run in a thread of the client's process."""
 
     def __init__(self, robot: str = "ur5e", host: str = "127.0.0.1", unlock_delay_s: float = 0.5,
-                 start_timeout_s: float = 30.0, stop_timeout_s: float = 5.0, log_path=None):
+                 start_timeout_s: float = 30.0, stop_timeout_s: float = 5.0, log_path=None, tcp: str | None = None):
         self.robot, self.host = robot, check_loopback(host)
+        self.tcp = tcp                      # its active TCP, "x,y,z,rx,ry,rz" [m, rad] (None: the description's)
         self.unlock_delay_s = unlock_delay_s
         self.start_timeout_s, self.stop_timeout_s = start_timeout_s, stop_timeout_s
         self.log_path = log_path
@@ -103,7 +105,7 @@ class ControllerProcess:
         if busy:
             raise InputError(f"{self.host}: ports {busy} are in use; is another controller stand-in running?")
         cmd = [sys.executable, "-m", "pbd_robot", "sim-controller", "--robot", self.robot, "--host", self.host,
-               "--unlock-delay-s", str(self.unlock_delay_s)]
+               "--unlock-delay-s", str(self.unlock_delay_s)] + (["--tcp", self.tcp] if self.tcp else [])
         self._log_file = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log_file,
                                      stderr=subprocess.STDOUT)
