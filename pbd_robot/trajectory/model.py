@@ -13,6 +13,7 @@ import numpy as np
 from ..demonstration import demo_hash
 from ..errors import InputError
 from ..provenance import Provenance
+from .events import TrajectoryEvent, events_hash_bytes
 
 
 DOF = 6
@@ -74,6 +75,7 @@ class Trajectory:
     limits    : the (speed-scaled) limits the trajectory was planned for
     provenance: the robot TCP it was planned for and the calibrations it rests on
                 (:class:`~pbd_robot.provenance.Provenance`; None: not recorded)
+    events    : the process events on it (:class:`~.events.TrajectoryEvent`), sorted by time
     """
 
     robot: str
@@ -91,6 +93,7 @@ class Trajectory:
     segments: tuple[str, ...]
     provenance: Provenance | None = None
     trajectory_hash: str = ""
+    events: tuple[TrajectoryEvent, ...] = ()
 
     def __post_init__(self):
         m = len(self.t)
@@ -102,6 +105,7 @@ class Trajectory:
         if len(self.segments) != max(len(self.knots) - 1, 0):
             raise InputError(f"trajectory: {len(self.knots)} knots need {len(self.knots) - 1} segment kinds, "
                              f"got {len(self.segments)}")
+        object.__setattr__(self, "events", tuple(sorted(self.events, key=lambda e: e.t)))
         if not self.trajectory_hash:
             object.__setattr__(self, "trajectory_hash", trajectory_hash(self))
 
@@ -115,7 +119,8 @@ class Trajectory:
 
 def trajectory_hash(traj: Trajectory) -> str:
     """SHA-256 (hex) of a trajectory's content (robot, period, samples, limits, speed, mode,
-    source demonstration, knots, provenance when recorded). Exact: JSON keeps every float bit for bit."""
+    source demonstration, knots, process events when there are any, provenance when
+    recorded). Exact: JSON keeps every float bit for bit."""
     h = hashlib.sha256(b"pbd-robot.trajectory/1\0")
     h.update(f"{traj.robot}\0{traj.period_s!r}\0{traj.speed!r}\0{traj.mode}\0{traj.demo_hash}\0".encode())
     for a in (traj.t, traj.q, traj.qd, traj.qdd, traj.T_base_tcp):
@@ -127,6 +132,8 @@ def trajectory_hash(traj: Trajectory) -> str:
     h.update(",".join(traj.segments).encode())
     if traj.provenance is not None:
         h.update(b"\0provenance\0" + traj.provenance.hash_bytes())
+    if traj.events:
+        h.update(b"\0events\0" + events_hash_bytes(traj.events))
     return h.hexdigest()
 
 
