@@ -344,9 +344,9 @@ def test_trajectory_hash_tracks_content(robot):
     q = tr.q.copy()
     q[5, 1] += 1e-12
     other = Trajectory(tr.robot, tr.period_s, tr.t, q, tr.qd, tr.qdd, tr.T_base_tcp, tr.limits, tr.speed,
-                       tr.mode, tr.demo_hash, tr.knots, tr.segments)
+                       tr.mode, tr.demo_hash, tr.knots, tr.segments, provenance=tr.provenance)
     same = Trajectory(tr.robot, tr.period_s, tr.t, tr.q.copy(), tr.qd, tr.qdd, tr.T_base_tcp, tr.limits,
-                      tr.speed, tr.mode, tr.demo_hash, tr.knots, tr.segments)
+                      tr.speed, tr.mode, tr.demo_hash, tr.knots, tr.segments, provenance=tr.provenance)
     assert other.trajectory_hash != tr.trajectory_hash and same.trajectory_hash == tr.trajectory_hash
     assert len(tr.demo_hash) == 64
 
