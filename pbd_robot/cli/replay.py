@@ -170,13 +170,14 @@ def _replay(args) -> int:
         options["cell"] = settings.cell
         options["q0"] = _sim_start(traj, streamed, args.resume, state_path)
     robot_model = model.with_tcp(_tcp(plain, streamed))
+    safe = _safe_outputs(args)
     with connect_robot(args.address, robot_model, streamed.period_s, **options) as robot:
         if kind != "sim":
             warning = check_active_tcp(robot.active_tcp(), robot_model.T_flange_tcp, args.address,
                                        args.tcp_mismatch_ok)
             if warning:
                 print(warning)
-        result = _stream_with_progress(robot, streamed, report, stall_s)
+        result = _stream_with_progress(robot, streamed, report, stall_s, safe)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
     save_execution(result, streamed, csv_path)
     stopped_at = None
@@ -200,7 +201,9 @@ def _tcp(model, traj):
 def _plan_demo(path: Path, args):
     from ..demonstration import read_demo
     from ..errors import InputError
+    from ..process import load_process_map
     from ..provenance import plan_inputs
+    from ..resources import default_file
     from ..trajectory import PlanRequest, plan
     read = read_demo(path)
     if read.dropped:
@@ -208,7 +211,8 @@ def _plan_demo(path: Path, args):
     inputs = plan_inputs(read.demo.metadata, str(path), args.handeye, args.tcp, args.tcp_file)
     req = PlanRequest(demo=read.demo, robot=plan_robot(args.plan_robot, inputs), T_base_cam=inputs.T_base_cam,
                       speed=0.5 if args.speed is None else args.speed, tcp_source=inputs.tcp_source,
-                      calibrations=inputs.calibrations)
+                      calibrations=inputs.calibrations,
+                      process=load_process_map(args.cell or default_file("calib", "cell.yaml")))
     result = plan(req)
     print(result.summary())
     return result.trajectory
@@ -227,7 +231,15 @@ def _confirm(args, traj) -> None:
         raise DryRunFailed("not confirmed; the arm was not moved")
 
 
-def _stream_with_progress(robot, traj, approval, stall_s=None):
+def _safe_outputs(args) -> dict:
+    """The safe state of every process output, from the cell file's process section."""
+    from ..process import load_process_map
+    from ..resources import default_file
+    pm = load_process_map(args.cell or default_file("calib", "cell.yaml"))
+    return {o.name: v for o, v in pm.safe.items()}
+
+
+def _stream_with_progress(robot, traj, approval, stall_s=None, safe_outputs=None):
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn
     from ..robot import stream
@@ -243,7 +255,8 @@ def _stream_with_progress(robot, traj, approval, stall_s=None):
             if k % every == 0 or k == len(traj) - 1:
                 bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
                                                        f"worst tracking {worst[0] * 1e3:.3f} mm")
-        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s)
+        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s,
+                      safe_outputs=safe_outputs)
 
 
 def _sim_start(traj, streamed, resume: bool, state_path: Path):
