@@ -196,7 +196,7 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     from .provenance import SYNTHETIC_SOURCE, demo_metadata, demo_records, handeye_record, stereo_record
     from .kinematics import load_robot
     from .robot.sim import SimRobot
-    from .sim.arm import Cell
+    from .sim.arm import Cell, ToolShape
     from .sim.operator import SyntheticCell, hole_task
     from .sim.stereo_rig import default_rig, random_board_poses
     from .teach import ReachCheck, TeachSettings, teach
@@ -337,7 +337,10 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     lap("plan")
 
     # 5. dry run in the cell (table + the body)
-    dcell = Cell(boxes=(body_box(cell.body),), name="synthetic cell (table, half-cylinder)")
+    # the tool: the teaching tool's pointer, 10 mm thick; its last 40 mm go into the holes
+    # (the body is checked as its bounding box)
+    dcell = Cell(boxes=(body_box(cell.body),), tool=ToolShape(radius_m=0.01, tip_m=0.04),
+                 name="synthetic cell (table, half-cylinder)")
     rehearsal = dry_run(traj, DryRunSettings(cell=dcell), tcp_model)
     files["dryrun"] = save_report(rehearsal, out / "trajectory.dryrun.json")
     figures["dryrun"] = {"passed": rehearsal.passed, "summary": rehearsal.summary()}

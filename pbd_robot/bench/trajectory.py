@@ -1,6 +1,8 @@
 """``pbd-robot bench trajectory``: planned duration against the time-optimal duration of
-the same joint path (TOPP-RA, velocity + acceleration limits only), and the time per
-stage of planning a continuous demonstration end to end.
+the same joint path (TOPP-RA, velocity + acceleration limits only), the share of random
+demonstrations in the default cell (some near the table) whose plans pass their dry run,
+and the time per stage of planning a continuous demonstration end to end, with and
+without stops. Every figure is computed on plans that pass their dry run only.
 
 The synthetic demonstrations are built here (tests use the same generator on small
 sets): a smooth path in front of the robot, tool pointing down with a slowly varying
@@ -56,7 +58,7 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
                    rate_hz: float = 60.0, noise_m: float = 0.15e-3, noise_rad: float = math.radians(0.1),
                    sway_m: float = 0.15e-3, idle_s: float = 1.0, n_waypoints: int = 4, dwell_s: float = 1.0,
                    n_outliers: int = 0, n_poor: int = 0, size_m: float = 0.12,
-                   curviness: float = 1.0) -> SyntheticDemo:
+                   curviness: float = 1.0, centre_m=WORK_CENTRE_M) -> SyntheticDemo:
     """A noisy demonstration with its ground truth.
 
     form "continuous": idle, one smooth closed-form curve (random sinusoids, amplitude
@@ -73,14 +75,14 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
         f = rng.uniform(0.6, 1.3, 3) * curviness
         ph = rng.uniform(0, 2 * np.pi, 3)
         amp = size_m * np.array([1.0, 1.2, 0.4]) * rng.uniform(0.7, 1.0, 3)
-        P = WORK_CENTRE_M + amp * (np.sin(2 * np.pi * f * s[:, None] + ph) - np.sin(ph))
+        P = np.asarray(centre_m, dtype=float) + amp * (np.sin(2 * np.pi * f * s[:, None] + ph) - np.sin(ph))
         yaw = math.radians(25) * np.sin(2 * np.pi * 0.7 * s + rng.uniform(0, 6))
         tx = math.radians(12) * np.sin(2 * np.pi * 0.5 * s + rng.uniform(0, 6))
         ty = math.radians(12) * np.sin(2 * np.pi * 0.9 * s + rng.uniform(0, 6))
         R = _tool_down(yaw, tx, ty)
         W = np.zeros((0, 4, 4))
     elif form == "waypoints":
-        Pw = WORK_CENTRE_M + rng.uniform(-1, 1, (n_waypoints, 3)) * np.array([0.12, 0.15, 0.06])
+        Pw = np.asarray(centre_m, dtype=float) + rng.uniform(-1, 1, (n_waypoints, 3)) * np.array([0.12, 0.15, 0.06])
         Rw = _tool_down(rng.uniform(-0.6, 0.6, n_waypoints), rng.uniform(-0.3, 0.3, n_waypoints),
                         rng.uniform(-0.3, 0.3, n_waypoints))
         W = np.stack([make_T(r, p) for r, p in zip(Rw, Pw)])
@@ -189,14 +191,59 @@ CASES = (
 )
 
 
+def random_cell_demo(seed: int, n_samples: int = 300):
+    """A random small continuous demonstration around a UR5e (the base frame's x -0.5..0.5 m,
+    |y| 0.25..0.55 m), in every third case 7-12 cm above the table, else 15-40 cm."""
+    rng = np.random.default_rng(seed)
+    low = seed % 3 == 0
+    c = np.array([rng.uniform(-0.5, 0.5), rng.uniform(0.25, 0.55) * rng.choice([-1, 1]),
+                  rng.uniform(0.07, 0.12) if low else rng.uniform(0.15, 0.4)])
+    return synthetic_demo(rng, "continuous", n_samples=n_samples, size_m=0.08, centre_m=c), low
+
+
+def cell_sweep(robot, n: int, cell=None) -> dict:
+    """Plan ``n`` random demonstrations (:func:`random_cell_demo`) in ``cell`` (default: the
+    default Cell, a table at z = 0) and dry-run each plan: counts of plans passing, failing,
+    refused because no configuration is clear (or for another reason, named), and the
+    TOPP-RA ratio of the passing ones."""
+    from ..dryrun import DryRunSettings, dry_run
+    from ..errors import PlanError
+    from ..sim.arm import Cell
+    from ..trajectory import PlanRequest, plan
+    cell = Cell() if cell is None else cell
+    out = {"n": n, "passed": 0, "failed": [], "no_clear_configuration": [], "refused_other": [], "ratios": [],
+           "near_table": 0, "near_table_passed": 0}
+    for seed in range(n):
+        sd, low = random_cell_demo(seed)
+        out["near_table"] += int(low)
+        try:
+            tr = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, cell=cell)).trajectory
+        except PlanError as e:
+            key = "no_clear_configuration" if "no configuration" in str(e) else "refused_other"
+            out[key].append((seed, str(e)[:300]))
+            continue
+        rep = dry_run(tr, DryRunSettings(cell=cell), robot)
+        if rep.passed:
+            out["passed"] += 1
+            out["near_table_passed"] += int(low)
+            out["ratios"].append(tr.duration_s / reference_duration(tr))
+        else:
+            out["failed"].append((seed, str(rep.first)))
+    return out
+
+
 def main(args) -> int:
     import time
 
+    from ..dryrun import DryRunSettings, dry_run
     from ..kinematics import load_robot
+    from ..sim.arm import Cell
     from ..trajectory import PlanRequest, check_limits, plan
 
     robot = load_robot(args.robot)
+    cell = Cell()
     rows, per_case = [], []
+    failed_dry_runs = []
     for name, gen, plan_kw in CASES:
         ratios, durations, topps, devs, rdevs = [], [], [], [], []
         for seed in range(args.seeds):
@@ -204,9 +251,13 @@ def main(args) -> int:
             n = args.samples if gen["form"] == "continuous" else 0
             sd = synthetic_demo(rng, n_samples=max(n, 10), n_outliers=10, n_poor=5, **gen)
             for speed in (1.0, 0.5):
-                res = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, speed=speed, **plan_kw))
+                res = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, speed=speed, cell=cell, **plan_kw))
                 tr = res.trajectory
                 assert not check_limits(tr)
+                rep = dry_run(tr, DryRunSettings(cell=cell), robot)
+                if not rep.passed:      # figures only on plans that pass their dry run
+                    failed_dry_runs.append(f"{name}, seed {seed}, speed {speed}: {rep.first}")
+                    continue
                 ref = reference_duration(tr)
                 ratios.append(tr.duration_s / ref)
                 durations.append(tr.duration_s)
@@ -220,40 +271,75 @@ def main(args) -> int:
                          "worst_deviation_m": devs, "worst_deviation_rad": rdevs})
     print(format_table(f"trajectory duration vs TOPP-RA (same joint path, same v/a/TCP limits; {args.seeds} demos x speed 1.0, 0.5)",
                        ["case", "ours s (mean)", "TOPP-RA s", "ratio max", "ratio mean", "worst dev mm", "deg"], rows))
-    worst = max(max(c["ratios"]) for c in per_case)
-    print(f"worst ratio {worst:.3f} (required <= {TOPP_RATIO_BOUND:g}): {'met' if worst <= TOPP_RATIO_BOUND else 'NOT met'}")
+    worst = max(max(c["ratios"]) for c in per_case if c["ratios"])
+    print(f"worst ratio {worst:.3f} (required <= {TOPP_RATIO_BOUND:g}): {'met' if worst <= TOPP_RATIO_BOUND else 'NOT met'}"
+          f"; {len(failed_dry_runs)} plan(s) failed their dry run and are not counted"
+          + "".join(f"\n  {x}" for x in failed_dry_runs))
 
-    # end to end: a continuous demonstration of args.samples samples
-    stage_rows, totals, yard = [], [], []
-    stage_sum: dict[str, list[float]] = {}
-    for seed in range(args.seeds):
-        sd = synthetic_demo(np.random.default_rng(100 + seed), "continuous", n_samples=args.samples,
-                            n_outliers=10, n_poor=5)
-        req = PlanRequest(sd.demo, robot, sd.T_base_cam, speed=0.5)
-        t0 = time.perf_counter()
-        res = plan(req)
-        totals.append(time.perf_counter() - t0)
-        for k, v in res.stage_s.items():
-            stage_sum.setdefault(k, []).append(v)
-        # yardstick: IK of every raw demonstration pose (what a planner without decimation does)
-        T_base = sd.T_base_cam @ sd.demo.T_cam_tool
-        t0 = time.perf_counter()
-        robot.ik_path(T_base, robot.ik(T_base[0]))
-        yard.append(time.perf_counter() - t0)
-    for k, v in stage_sum.items():
-        stage_rows.append([k, f"{np.median(v) * 1e3:.0f}"])
-    stage_rows.append(["total (end to end)", f"{np.median(totals) * 1e3:.0f}"])
-    stage_rows.append([f"yardstick: ik_path of all {args.samples} raw poses", f"{np.median(yard) * 1e3:.0f}"])
+    # random demonstrations in the default cell, some near the table
+    sweep = cell_sweep(robot, args.cell_demos, cell)
+    clear = sweep["n"] - len(sweep["no_clear_configuration"]) - len(sweep["refused_other"])
+    r = np.asarray(sweep["ratios"])
     print()
-    print(format_table(f"planning a {args.samples}-sample continuous demonstration (median of {args.seeds})",
-                       ["stage", "ms"], stage_rows))
-    print(f"end to end {np.median(totals):.3f} s (required <= 1 s); "
-          f"{np.median(totals) / np.median(yard):.2f} x the yardstick")
+    print(format_table(f"{sweep['n']} random demonstrations in the default cell ({sweep['near_table']} of them "
+                       f"7-12 cm above the table)", ["", "count"],
+                       [["planned and passed the dry run", sweep["passed"]],
+                        ["... of those near the table", sweep["near_table_passed"]],
+                        ["planned, failed the dry run", len(sweep["failed"])],
+                        ["refused: no configuration clear of the cell", len(sweep["no_clear_configuration"])],
+                        ["refused for another reason", len(sweep["refused_other"])],
+                        ["TOPP-RA ratio of the passing plans, max / mean",
+                         f"{r.max():.3f} / {r.mean():.3f}" if len(r) else "-"]]))
+    print(f"share passing their dry run where a configuration is clear: {sweep['passed']}/{clear}"
+          + "".join(f"\n  failed: seed {k}: {w}" for k, w in sweep["failed"])
+          + "".join(f"\n  refused: seed {k}: {w}" for k, w in sweep["no_clear_configuration"] + sweep["refused_other"]))
+
+    # end to end: a continuous demonstration of about args.samples samples, without and with stops
+    timing = {}
+    for kind in ("no stops", "with stops"):
+        stage_rows, totals, yard, samples = [], [], [], []
+        stage_sum: dict[str, list[float]] = {}
+        for seed in range(args.seeds):
+            rng = np.random.default_rng(100 + seed)
+            if kind == "no stops":
+                sd = synthetic_demo(rng, "continuous", n_samples=args.samples, n_outliers=10, n_poor=5)
+            else:   # dwells of 1 s at 8 poses, moves between them, at the rate that gives about args.samples
+                sd = synthetic_demo(rng, "waypoints", n_waypoints=8, rate_hz=args.samples / 16.0, n_outliers=10,
+                                    n_poor=5)
+            req = PlanRequest(sd.demo, robot, sd.T_base_cam, speed=0.5, cell=cell)
+            t0 = time.perf_counter()
+            res = plan(req)
+            elapsed = time.perf_counter() - t0
+            if not dry_run(res.trajectory, DryRunSettings(cell=cell), robot).passed:
+                failed_dry_runs.append(f"planning time, {kind}, seed {seed}")
+                continue
+            totals.append(elapsed)
+            samples.append(len(sd.demo))
+            for k, v in res.stage_s.items():
+                stage_sum.setdefault(k, []).append(v)
+            # yardstick: IK of every raw demonstration pose (what a planner without decimation does)
+            T_base = sd.T_base_cam @ sd.demo.T_cam_tool
+            t0 = time.perf_counter()
+            robot.ik_path(T_base, robot.ik(T_base[0]))
+            yard.append(time.perf_counter() - t0)
+        if not totals:
+            print(f"planning time, {kind}: no plan passed its dry run")
+            continue
+        for k, v in stage_sum.items():
+            stage_rows.append([k, f"{np.median(v) * 1e3:.0f}"])
+        stage_rows.append(["total (end to end)", f"{np.median(totals) * 1e3:.0f}"])
+        stage_rows.append([f"yardstick: ik_path of all raw poses", f"{np.median(yard) * 1e3:.0f}"])
+        print()
+        print(format_table(f"planning a continuous demonstration, {kind} ({int(np.median(samples))} samples, "
+                           f"median of {len(totals)})", ["stage", "ms"], stage_rows))
+        print(f"end to end {np.median(totals):.3f} s (required <= 1 s for 2,000 samples); "
+              f"{np.median(totals) / np.median(yard):.2f} x the yardstick")
+        timing[kind] = {"samples": samples, "plan_total_s": totals, "plan_stage_s": stage_sum,
+                        "yardstick_ik_path_s": yard, "plan_over_yardstick": float(np.median(totals) / np.median(yard))}
     path = write_results("trajectory", {
         "robot": args.robot, "samples": args.samples, "seeds": args.seeds,
         "topp_ratio": per_case, "topp_ratio_max": worst, "topp_ratio_bound": TOPP_RATIO_BOUND,
-        "plan_total_s": totals, "plan_stage_s": stage_sum, "yardstick_ik_path_s": yard,
-        "plan_over_yardstick": float(np.median(totals) / np.median(yard)),
+        "failed_dry_runs": failed_dry_runs, "cell_sweep": sweep, "planning_time": timing,
     }, args.output)
     print(f"wrote {path}")
     return 0

@@ -35,7 +35,8 @@ def register(commands, groups) -> None:
                    help="continuous mode: rest this long at each dwell [s] (--keep-timing: as long as shown; default 0.2)")
     p.add_argument("--no-stops", action="store_true", help="continuous mode: pass the dwells without stopping")
     p.add_argument("--cell", type=input_path,
-                   help="cell file whose process section maps the demonstration's events to outputs "
+                   help="cell file: the arm's configuration is chosen to stay clear of its table and boxes, and "
+                        "its process section maps the demonstration's events to outputs "
                         "(default ./calib/cell.yaml or the shipped one)")
     p.add_argument("--out", required=True, help="trajectory file to write (JSON)")
     p.set_defaults(run=_plan)
@@ -51,6 +52,8 @@ def register(commands, groups) -> None:
     p = groups["bench"].add_parser("trajectory", help="duration vs TOPP-RA time-optimal; end-to-end planning time per stage")
     p.add_argument("--samples", type=int, default=2000, help="samples of the continuous demonstration (default 2000)")
     p.add_argument("--seeds", type=int, default=8, help="random demonstrations per case (default 8)")
+    p.add_argument("--cell-demos", type=int, default=50,
+                   help="random demonstrations in the default cell, some near the table, each dry-run (default 50)")
     p.add_argument("--robot", default="ur5e")
     p.add_argument("--output", help="JSON file (default bench_results/trajectory.json)")
     p.set_defaults(run=_bench)
@@ -82,6 +85,7 @@ def _plan(args) -> int:
     from ..geometry import make_T, matrix_from_rotvec
     from ..provenance import plan_inputs
     from ..process import load_process_map
+    from ..dryrun import load_cell_or_default
     from ..resources import default_file
     from ..trajectory import PathSettings, PlanRequest, WaypointSettings, plan
 
@@ -105,7 +109,8 @@ def _plan(args) -> int:
                       q_seed=None if args.q_start_rad is None else np.array(args.q_start_rad),
                       waypoint=WaypointSettings(dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3),
                       path=PathSettings(stop_at_dwells=not args.no_stops, hold_s=args.hold_s),
-                      process=load_process_map(args.cell or default_file("calib", "cell.yaml")))
+                      process=load_process_map(args.cell or default_file("calib", "cell.yaml")),
+                      cell=load_cell_or_default(args.cell))
     result = plan(req)
     what = "the waypoints" if args.mode == "waypoints" else "the path's knots"
     print(f"reachability of {what}: " + result.reachability.summary())

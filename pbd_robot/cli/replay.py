@@ -211,7 +211,7 @@ def _plan_demo(path: Path, args):
     inputs = plan_inputs(read.demo.metadata, str(path), args.handeye, args.tcp, args.tcp_file)
     req = PlanRequest(demo=read.demo, robot=plan_robot(args.plan_robot, inputs), T_base_cam=inputs.T_base_cam,
                       speed=0.5 if args.speed is None else args.speed, tcp_source=inputs.tcp_source,
-                      calibrations=inputs.calibrations,
+                      calibrations=inputs.calibrations, cell=_settings(args).cell,
                       process=load_process_map(args.cell or default_file("calib", "cell.yaml")))
     result = plan(req)
     print(result.summary())

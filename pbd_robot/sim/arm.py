@@ -51,6 +51,24 @@ class Box:
 
 
 @dataclass(frozen=True, eq=False)
+class ToolShape:
+    """The tool on the flange as a collision body, checked against the table and the boxes.
+
+    kind "cylinder": along the line from the flange to the TCP, ``radius_m``, ending
+    ``tip_m`` short of the TCP (the working end, which the taught path puts on the work);
+    kind "box": ``size_m`` (3,) full edge lengths, centred at ``T_flange_box`` (4, 4) [m];
+    kind "none": no tool body."""
+    kind: str = "cylinder"
+    radius_m: float = 0.02
+    tip_m: float = 0.01
+    size_m: np.ndarray | None = None
+    T_flange_box: np.ndarray | None = None
+
+
+TOOL = "tool"      # the tool body's name in contacts
+
+
+@dataclass(frozen=True, eq=False)
 class Cell:
     """The robot's surroundings for collision checks.
 
@@ -60,6 +78,8 @@ class Cell:
     boxes : box obstacles
     clearance_m : an arm link closer than this to the table or a box is a collision [m]
     self_clearance_m : two non-adjacent arm links closer than this are a collision [m]
+    tool : the tool on the flange (:class:`ToolShape`; default a 20 mm radius cylinder
+        from the flange to 10 mm short of the TCP)
     name : where the cell came from (file name), for messages
     """
     table_z_m: float | None = 0.0
@@ -67,6 +87,7 @@ class Cell:
     boxes: tuple[Box, ...] = ()
     clearance_m: float = 0.005
     self_clearance_m: float = 0.0
+    tool: ToolShape = ToolShape()
     name: str = "default cell"
 
 
@@ -111,14 +132,39 @@ def load_cell(path: str | os.PathLike) -> Cell:
         xyz = as_array(field(b, "xyz_m", path, f"boxes[{i}]: "), (3,), path, f"boxes[{i}].xyz_m")
         rv = as_array(b.get("rotvec_rad", [0.0, 0.0, 0.0]), (3,), path, f"boxes[{i}].rotvec_rad")
         boxes.append(Box(name, make_T(matrix_from_rotvec(rv), xyz), size))
+    tool = _tool_shape(doc.get("tool", {}), path)
     names = [b.name for b in boxes]
     dup = [n for n in names if names.count(n) > 1]
     if dup:
         raise InputError(f"{path}: box name {dup[0]!r} is used twice")
-    if "table" in names:
-        raise InputError(f"{path}: 'table' is reserved for the table plane; rename the box")
+    if "table" in names or TOOL in names:
+        raise InputError(f"{path}: 'table' and '{TOOL}' are reserved names; rename the box")
     return Cell(table_z_m=table_z, table_ignore=ignore, boxes=tuple(boxes), clearance_m=clearance,
-                self_clearance_m=self_clearance, name=str(path))
+                self_clearance_m=self_clearance, tool=tool, name=str(path))
+
+
+def _tool_shape(doc, path) -> ToolShape:
+    """The cell file's ``tool`` section: {shape: cylinder, radius_m, tip_m} (the default),
+    {shape: box, size_m, xyz_m, rotvec_rad} in the flange frame, or null (no tool body)."""
+    if doc is None:
+        return ToolShape(kind="none")
+    if not isinstance(doc, dict):
+        raise InputError(f"{path}: tool must be a mapping with shape (cylinder or box), or null")
+    kind = doc.get("shape", "cylinder")
+    if kind == "cylinder":
+        r = as_float(doc.get("radius_m", 0.02), path, "tool.radius_m", positive=True)
+        tip = as_float(doc.get("tip_m", 0.01), path, "tool.tip_m")
+        if tip < 0:
+            raise InputError(f"{path}: tool.tip_m must not be negative")
+        return ToolShape("cylinder", radius_m=r, tip_m=tip)
+    if kind == "box":
+        size = as_array(field(doc, "size_m", path, "tool: "), (3,), path, "tool.size_m")
+        if np.any(size <= 0):
+            raise InputError(f"{path}: tool.size_m must be positive, got {size.tolist()}")
+        xyz = as_array(field(doc, "xyz_m", path, "tool: "), (3,), path, "tool.xyz_m")
+        rv = as_array(doc.get("rotvec_rad", [0.0, 0.0, 0.0]), (3,), path, "tool.rotvec_rad")
+        return ToolShape("box", size_m=size, T_flange_box=make_T(matrix_from_rotvec(rv), xyz))
+    raise InputError(f"{path}: tool.shape must be cylinder or box, got {kind!r}")
 
 
 @dataclass(frozen=True)
@@ -218,16 +264,55 @@ class PyBulletArm:
             self._cell_bodies[box.name] = p.createMultiBody(
                 0.0, shape, basePosition=T[:3, 3].tolist(), baseOrientation=xyzw_from_matrix(T[:3, :3]).tolist(),
                 physicsClientId=cid)
+        self._tool, self._T_flange_toolbody, tool_extent = self._build_tool()
         unknown = [x for x in c.table_ignore if x not in self.link_names.values()]
         if unknown:
             raise InputError(f"{c.name}: table.ignore_links: {unknown[0]!r} is not a link of {self.model.name} "
                              f"(links: {', '.join(self.link_names.values())})")
         self._table_ignore = {l for l, nm in self.link_names.items() if nm in c.table_ignore}
-        self.motion_bound_m = self._motion_bounds()
+        self.motion_bound_m = self._motion_bounds(tool_extent)
         self._target = np.zeros(N_JOINTS)
         self._prev_target = np.zeros(N_JOINTS)
 
-    def _motion_bounds(self) -> np.ndarray:
+    def _build_tool(self):
+        """(body id or None, T_flange_body (4, 4), extent [m]: farthest tool point from the
+        flange origin). The body takes part in no simulated contact (collision mask 0); it
+        is placed with the joints for the collision queries."""
+        p, cid = self._p, self._cid
+        shape = self.cell.tool
+        T_tcp = np.asarray(self.model.T_flange_tcp, dtype=float)
+        if shape.kind == "cylinder":
+            length = float(np.linalg.norm(T_tcp[:3, 3])) - shape.tip_m
+            if length <= 1e-3:
+                return None, np.eye(4), 0.0
+            axis = T_tcp[:3, 3] / np.linalg.norm(T_tcp[:3, 3])
+            z = np.array([0.0, 0.0, 1.0])
+            v, c = np.cross(z, axis), float(z @ axis)
+            R = np.eye(3) if np.linalg.norm(v) < 1e-12 and c > 0 else (
+                np.diag([1.0, -1.0, -1.0]) if np.linalg.norm(v) < 1e-12 else
+                matrix_from_rotvec(v / np.linalg.norm(v) * math.acos(max(-1.0, min(1.0, c)))))
+            T_body = make_T(R, axis * length / 2)
+            col = p.createCollisionShape(p.GEOM_CYLINDER, radius=shape.radius_m, height=length, physicsClientId=cid)
+            extent = math.hypot(length, shape.radius_m)
+        elif shape.kind == "box":
+            T_body = np.asarray(shape.T_flange_box, dtype=float)
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=(np.asarray(shape.size_m) / 2).tolist(),
+                                         physicsClientId=cid)
+            extent = float(np.linalg.norm(T_body[:3, 3]) + np.linalg.norm(shape.size_m) / 2)
+        else:
+            return None, np.eye(4), 0.0
+        body = p.createMultiBody(0.0, col, physicsClientId=cid)
+        p.setCollisionFilterGroupMask(body, -1, 0, 0, physicsClientId=cid)
+        return body, T_body, extent
+
+    def _place_tool(self, q) -> None:
+        if self._tool is None:
+            return
+        T = self.model.fk(np.asarray(q, dtype=float)) @ self._T_flange_toolbody
+        self._p.resetBasePositionAndOrientation(self._tool, T[:3, 3].tolist(), xyzw_from_matrix(T[:3, :3]).tolist(),
+                                                physicsClientId=self._cid)
+
+    def _motion_bounds(self, tool_extent: float = 0.0) -> np.ndarray:
         """rho (6,) [m]: no point of the links moved by joint j is farther than rho[j] from
         joint j's axis, in any configuration (joint placements added up along the chain
         plus each link's bounding radius; triangle inequality). A joint change dq then moves
@@ -251,8 +336,19 @@ class PyBulletArm:
                 if l >= j:
                     chain = float(lengths[j + 1:l + 1].sum()) if l < N_JOINTS else float(lengths[j + 1:].sum())
                     best = max(best, chain + r)
+            if tool_extent > 0:   # the tool: the chain to the flange, then its extent
+                fl = float(np.linalg.norm(self.model.fk(np.zeros(N_JOINTS))[:3, 3]
+                                          - self._joint6_origin(np.zeros(N_JOINTS))))
+                best = max(best, float(lengths[j + 1:].sum()) + fl + tool_extent)
             rho[j] = best
         return rho
+
+    def _joint6_origin(self, q) -> np.ndarray:
+        import pinocchio as pin
+        pm = self.model.model
+        data = pm.createData()
+        pin.forwardKinematics(pm, data, np.asarray(q, dtype=float))
+        return np.asarray(data.oMi[pm.njoints - 1].translation)
 
     # -- context manager
     def __enter__(self) -> "PyBulletArm":
@@ -305,6 +401,7 @@ class PyBulletArm:
         cid = self._client()
         for j, x in zip(self._joints, q):
             self._p.resetJointState(self.body, j, float(x), 0.0, physicsClientId=cid)
+        self._place_tool(q)
         self._target = q.copy()
         self._prev_target = q.copy()
 
@@ -314,6 +411,7 @@ class PyBulletArm:
         cid = self._cid
         for j, x in zip(self._joints, q):
             self._p.resetJointState(self.body, j, float(x), 0.0, physicsClientId=cid)
+        self._place_tool(q)
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` control periods with dynamics (see the module docstring)."""
@@ -403,6 +501,11 @@ class PyBulletArm:
                 best[l] = min(best.get(l, math.inf), x[8])
             for l, d in best.items():
                 out.append((Contact(names[l], obj, float(d)), float(d) - c.clearance_m))
+            if self._tool is not None:
+                pts = p.getClosestPoints(self._tool, ob, r_cell, physicsClientId=cid)
+                if pts:
+                    d = min(x[8] for x in pts)
+                    out.append((Contact(TOOL, obj, float(d)), float(d) - c.clearance_m))
         return out
 
     # -- internals

@@ -21,6 +21,7 @@ from ..provenance import Provenance
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
 from .events import Placed, place_events
+from .branches import choose_branch
 from .timing import Timed, concatenate, time_path, time_ptp
 from .waypoints import WaypointSettings, collapse_dwells, decimate, find_waypoints
 
@@ -53,7 +54,9 @@ class PlanRequest:
     ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home).
     The robot's own TCP is ``robot.T_flange_tcp`` (``load_robot(...).with_tcp(T)``);
     ``tcp_source`` says where it came from and ``calibrations`` (CalibrationRecord, ...)
-    what the plan rests on: both go into the trajectory's provenance.
+    what the plan rests on: both go into the trajectory's provenance. ``cell``: the dry
+    run's Cell; the arm's configuration is chosen to keep every link clear of it
+    (:mod:`.branches`; None: reachability and singularities only).
     ``process``: the cell's :class:`~pbd_robot.process.ProcessMap`; the demonstration's
     events are placed on the trajectory by their place on the path (:mod:`.events`); an
     event it does not name is refused (the neutral marker ``mark`` is left out, with a note)."""
@@ -73,6 +76,7 @@ class PlanRequest:
     path: PathSettings = PathSettings()
     tcp_source: str = "robot description"
     calibrations: tuple = ()
+    cell: Any = None
     process: Any = None
 
 
@@ -393,6 +397,11 @@ def plan(req: PlanRequest) -> PlanResult:
         knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad,
                          keep=stops)
         lap("decimate")
+        choice = choose_branch(robot, ref_T[knots], q_seed, req.cell,
+                               lambda i: sample_name(int(ref_index[knots[i]]), sl.start), "the continuous path")
+        q_seed = choice.q_start
+        notes.append(choice.note())
+        lap("configuration")
         leg = _plan_path_leg(robot, ref_T, ref_t, knots, q_seed, limits, period, req.path, timing_speed,
                              lambda i: sample_name(int(ref_index[i]), sl.start), "continuous path",
                              stops=stops, holds_s=holds)
@@ -409,6 +418,10 @@ def plan(req: PlanRequest) -> PlanResult:
             raise PlanError(f"found {len(wps)} waypoint(s); at least 2 are needed (hold the tool still for "
                             f"{req.waypoint.dwell_s:g} s within {req.waypoint.dwell_m * 1e3:g} mm, or flag samples)")
         W = np.stack([w.T_base_tcp for w in wps])
+        choice = choose_branch(robot, W, q_seed, req.cell, lambda i: f"waypoint {i} ({wps[i].kind} at t = "
+                               f"{wps[i].t_s:.2f} s)", "the waypoints", max_joint_step=2 * math.pi)
+        notes.append(choice.note())
+        q_seed = choice.q_start
         ik = robot.ik_path(W, q_seed, max_joint_step=2 * math.pi)  # big joint moves between waypoints are fine
         report = ik.report
         if not report.ok:

@@ -1,0 +1,104 @@
+"""The arm's configuration is chosen to keep every link and the tool clear of the cell;
+the tool is a collision body in the dry run."""
+
+import math
+
+import numpy as np
+import pytest
+
+from pbd_robot.bench.trajectory import synthetic_demo
+from pbd_robot.dryrun import DryRunSettings, dry_run
+from pbd_robot.errors import PlanError
+from pbd_robot.kinematics import load_robot
+from pbd_robot.sim.arm import Box, Cell, ToolShape, load_cell
+from pbd_robot.tcp import parse_tcp
+from pbd_robot.trajectory import Limits, PlanRequest, Trajectory, plan
+
+KINEMATIC = dict(tracking=False)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("ur5e")
+
+
+def _near_table_demo(seed):
+    """A small continuous path 7-12 cm above the table, somewhere around the robot (as the bench's)."""
+    rng = np.random.default_rng(seed)
+    c = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.55, -0.25) * rng.choice([-1, 1]), rng.uniform(0.07, 0.12)])
+    return synthetic_demo(rng, "continuous", n_samples=300, size_m=0.08, centre_m=c)
+
+
+def test_configuration_keeps_the_arm_clear_where_the_nearest_one_collides(robot):
+    """Seed 1: the configuration nearest the IK's default start folds the upper arm into
+    the wrist (the dry run fails); the chosen one passes its dry run."""
+    sd = _near_table_demo(1)
+    cell = Cell()
+    nearest = plan(PlanRequest(sd.demo, robot, sd.T_base_cam)).trajectory          # no cell: the old choice
+    assert not dry_run(nearest, DryRunSettings(cell=cell, **KINEMATIC), robot).passed
+    res = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, cell=cell))
+    assert any(n.startswith("configuration ") for n in res.notes)
+    assert dry_run(res.trajectory, DryRunSettings(cell=cell), robot).passed
+
+
+def test_no_configuration_clear_is_refused_naming_where(robot):
+    """A box over the whole work area at the path's height: no configuration is clear;
+    the error names the box and the demonstration samples."""
+    sd = _near_table_demo(0)
+    P = sd.T_base_tcp_true[:, :3, 3]
+    centre = 0.5 * (P.min(axis=0) + P.max(axis=0))
+    box = Box("fixture", np.block([[np.eye(3), centre[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]),
+              np.array([0.6, 0.6, 0.04]))
+    with pytest.raises(PlanError, match=r"no configuration .* fixture.*demo sample") as e:
+        plan(PlanRequest(sd.demo, robot, sd.T_base_cam, cell=Cell(boxes=(box,))))
+    assert str(e.value).count("fixture") >= 2      # each configuration says where it fails
+
+
+def _still(model, q, T_flange_tcp, n=50):
+    """A trajectory resting at joints q (n samples)."""
+    Q = np.repeat(np.asarray(q, dtype=float)[None], n, 0)
+    T = np.stack([model.fk(x) for x in Q]) @ T_flange_tcp
+    return Trajectory(robot=model.name, period_s=model.period_s, t=np.arange(n) * model.period_s, q=Q,
+                      qd=np.zeros_like(Q), qdd=np.zeros_like(Q), T_base_tcp=T,
+                      limits=Limits.from_robot(model.limits), speed=1.0, mode="waypoints", demo_hash="still",
+                      knots=np.array([0, n - 1]), segments=("joint",))
+
+
+def test_a_tool_reaching_the_table_fails_the_dry_run(robot, tmp_path):
+    q = np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0])            # flange pointing down
+    z = robot.fk(q)[2, 3]
+    short = parse_tcp(f"0,0,{z - 0.1:.4f},0,0,0")                  # ends 10 cm above the table
+    long = parse_tcp(f"0,0,{z + 0.05:.4f},0,0,0")                  # its cylinder 4 cm into it
+    settings = DryRunSettings(cell=Cell(), **KINEMATIC)
+    assert dry_run(_still(robot, q, short), settings, robot).passed
+    rep = dry_run(_still(robot, q, long), settings, robot)
+    assert not rep.passed and rep.first.kind == "cell collision" and rep.first.where == "tool / table", rep.summary()
+    assert rep.first.sample == 0
+    # the cell file can give another shape: a thin box ending above the table passes, no tool body passes
+    cell = tmp_path / "cell.yaml"
+    cell.write_text(f"format: pbd-robot.cell\nversion: 1\ntool: {{shape: box, size_m: [0.02, 0.02, 0.1], "
+                    f"xyz_m: [0, 0, 0.06]}}\n")
+    assert load_cell(cell).tool.kind == "box"
+    assert dry_run(_still(robot, q, long), DryRunSettings(cell=load_cell(cell), **KINEMATIC), robot).passed
+    assert dry_run(_still(robot, q, long), DryRunSettings(cell=Cell(tool=ToolShape("none")), **KINEMATIC),
+                   robot).passed
+    cell.write_text("format: pbd-robot.cell\nversion: 1\ntool: {shape: sphere}\n")
+    with pytest.raises(Exception, match="tool.shape must be cylinder or box"):
+        load_cell(cell)
+
+
+def test_the_tool_moves_the_collision_bound(robot):
+    """Conservative advancement must count the tool: with it, joint 1's motion bound grows
+    by at least the tool's length."""
+    from pbd_robot.sim.arm import PyBulletArm
+    with PyBulletArm(robot) as bare, PyBulletArm(robot.with_tcp(parse_tcp("0,0,0.3,0,0,0"))) as tooled:
+        assert np.all(tooled.motion_bound_m >= bare.motion_bound_m)
+        assert tooled.motion_bound_m[0] >= bare.motion_bound_m[0] + 0.25 - 0.1   # wrist links already reach out
+
+
+def test_bench_cell_sweep_counts_plans_by_their_dry_run(robot):
+    from pbd_robot.bench.trajectory import cell_sweep
+    out = cell_sweep(robot, 3)
+    assert out["near_table"] == 1 and out["failed"] == []
+    assert out["passed"] + len(out["no_clear_configuration"]) + len(out["refused_other"]) == 3
+    assert len(out["ratios"]) == out["passed"] and all(r > 0.9 for r in out["ratios"])
