@@ -102,3 +102,30 @@ def test_bench_cell_sweep_counts_plans_by_their_dry_run(robot):
     assert out["near_table"] == 1 and out["failed"] == []
     assert out["passed"] + len(out["no_clear_configuration"]) + len(out["refused_other"]) == 3
     assert len(out["ratios"]) == out["passed"] and all(r > 0.9 for r in out["ratios"])
+
+
+def _hole_task_demo(shift_z_m=0.0, repeats=1):
+    """The default teach demonstration's poses (the scripted operator, with its tremor, at
+    30 fps, no rendering), optionally moved down in the base frame and played forth and back."""
+    from pbd_robot.demonstration import Demonstration
+    from pbd_robot.sim.operator import hole_task
+    script = hole_task(seed=0)
+    t = np.arange(0.0, script.duration_s, 1 / 30)
+    T = script.T_cam_tool(t)
+    ts, Ts = [t], [T]
+    for k in range(1, repeats):
+        ts.append(ts[-1][-1] + 1 / 30 + t)
+        Ts.append(T[::-1] if k % 2 else T)
+    T_base_cam = script.cell.T_base_cam.copy()
+    T_base_cam[2, 3] += shift_z_m
+    return Demonstration.from_arrays(np.concatenate(ts), np.concatenate(Ts)), T_base_cam
+
+
+@pytest.mark.parametrize("shift_z_m, repeats", [(-0.2, 1), (0.0, 4)])
+def test_stops_keep_the_limits_by_construction(robot, shift_z_m, repeats):
+    """With stops at the dwells (the default), the default demonstration moved 0.2 m lower,
+    and played forth and back 4 times, plan within every limit (they failed with a jerk
+    1-3 % over the limit where the motion starts again after a stop) and pass the dry run."""
+    demo, T_base_cam = _hole_task_demo(shift_z_m, repeats)
+    res = plan(PlanRequest(demo, robot, T_base_cam, cell=Cell()))
+    assert dry_run(res.trajectory, DryRunSettings(cell=Cell(), **KINEMATIC), robot).passed

@@ -313,10 +313,20 @@ def test_resume_starts_at_rest_on_the_path(model, traj, k):
     np.testing.assert_allclose(t.qd[0], 0, atol=1e-12)
     np.testing.assert_allclose(t.q[-1], traj.q[-1], atol=1e-9)
     assert not check_limits(t)
-    # every sample lies on the original path at its source time
-    from scipy.interpolate import CubicHermiteSpline
-    ref = CubicHermiteSpline(traj.t, traj.q, traj.qd, axis=0)(r.source_t_s)
+    # every sample lies on the original path at its source time: the cubic Hermite through
+    # the two samples around it (positions and velocities), written out here
+    sigma = r.source_t_s
+    i = np.clip(np.searchsorted(traj.t, sigma, side="right") - 1, 0, len(traj) - 2)
+    h = traj.t[i + 1] - traj.t[i]
+    u = ((sigma - traj.t[i]) / h)[:, None]
+    ref = ((2 * u**3 - 3 * u**2 + 1) * traj.q[i] + (u**3 - 2 * u**2 + u) * h[:, None] * traj.qd[i]
+           + (-2 * u**3 + 3 * u**2) * traj.q[i + 1] + (u**3 - u**2) * h[:, None] * traj.qd[i + 1])
     np.testing.assert_allclose(t.q, ref, atol=1e-12)
+    # and its velocity: the Hermite's derivative times d sigma / dt
+    ref_d = ((6 * u**2 - 6 * u) * (traj.q[i] - traj.q[i + 1]) / h[:, None] + (3 * u**2 - 4 * u + 1) * traj.qd[i]
+             + (3 * u**2 - 2 * u) * traj.qd[i + 1])
+    rate = np.gradient(sigma, t.t)[:, None]
+    assert np.abs(t.qd - ref_d * rate)[2:-2].max() <= 1e-3 * max(1.0, np.abs(t.qd).max())
     assert np.all(np.diff(r.source_t_s) >= 0) and r.source_t_s[0] == pytest.approx(traj.t[k])
 
 

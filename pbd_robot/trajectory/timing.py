@@ -249,11 +249,16 @@ def time_path(q: np.ndarray, limits: Limits, period_s: float, P: np.ndarray | No
         if any(b <= a for a, b in zip(bounds[:-1], bounds[1:])) or len(holds_s) != len(stops):
             raise ValueError(f"stops must be increasing inner knot indices with one hold each, got {list(stops)}")
         parts = []
+        q = q.copy()
         for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
             part = time_path(q[a:b + 1], limits, period_s, None if P is None else P[a:b + 1],
                              speed_scale=None if speed_scale is None else speed_scale[a:b + 1],
                              min_durations=None if min_durations is None else min_durations[a:b],
                              what=what)
+            # the next part starts exactly where this one came to rest: ruckig reaches its
+            # target within about 1e-9 rad, and a step that small between the hold and the
+            # next start is, over three periods, a jerk of about 1 rad/s^3
+            q[b] = part.q[-1]
             if i < len(stops):       # rest there: repeat the last sample (at rest)
                 n_hold = int(math.ceil(holds_s[i] / period_s - 1e-9))
                 part = Timed(np.concatenate([part.q, np.repeat(part.q[-1:], n_hold, 0)]),
