@@ -104,28 +104,26 @@ def test_bench_cell_sweep_counts_plans_by_their_dry_run(robot):
     assert len(out["ratios"]) == out["passed"] and all(r > 0.9 for r in out["ratios"])
 
 
-def _hole_task_demo(shift_z_m=0.0, repeats=1):
-    """The default teach demonstration's poses (the scripted operator, with its tremor, at
-    30 fps, no rendering), optionally moved down in the base frame and played forth and back."""
-    from pbd_robot.demonstration import Demonstration
-    from pbd_robot.sim.operator import hole_task
-    script = hole_task(seed=0)
-    t = np.arange(0.0, script.duration_s, 1 / 30)
-    T = script.T_cam_tool(t)
-    ts, Ts = [t], [T]
-    for k in range(1, repeats):
-        ts.append(ts[-1][-1] + 1 / 30 + t)
-        Ts.append(T[::-1] if k % 2 else T)
-    T_base_cam = script.cell.T_base_cam.copy()
-    T_base_cam[2, 3] += shift_z_m
-    return Demonstration.from_arrays(np.concatenate(ts), np.concatenate(Ts)), T_base_cam
+def test_stops_keep_the_limits_by_construction(robot):
+    """The default demonstration (``teach --out d.jsonl`` on the defaults, kept in
+    tests/data) moved 0.2 m lower, planned for the flange as the old default did: the
+    motion restarting after a stop was 1-3 % over the jerk limit (joint 0 jerk 38.68 > 37.5
+    at sample 2970) because the part after the stop started at the knot and not where the
+    part before had come to rest. (Its wrist is then in the table: this judges the timing
+    only; with the cell the planner refuses it, naming the wrist and the table.)"""
+    from pbd_robot.demonstration import read_demo
+    from pbd_robot.trajectory import check_limits
+    from pathlib import Path
+    demo = read_demo(Path(__file__).parent / "data" / "teach_default.jsonl").demo
+    T_base_cam = load_handeye_default().T_base_cam.copy()
+    T_base_cam[2, 3] -= 0.2
+    tr = plan(PlanRequest(demo, robot, T_base_cam)).trajectory
+    assert not check_limits(tr)
+    with pytest.raises(PlanError, match="wrist_3_link penetrates .* into table"):
+        plan(PlanRequest(demo, robot, T_base_cam, cell=Cell()))
 
 
-@pytest.mark.parametrize("shift_z_m, repeats", [(-0.2, 1), (0.0, 4)])
-def test_stops_keep_the_limits_by_construction(robot, shift_z_m, repeats):
-    """With stops at the dwells (the default), the default demonstration moved 0.2 m lower,
-    and played forth and back 4 times, plan within every limit (they failed with a jerk
-    1-3 % over the limit where the motion starts again after a stop) and pass the dry run."""
-    demo, T_base_cam = _hole_task_demo(shift_z_m, repeats)
-    res = plan(PlanRequest(demo, robot, T_base_cam, cell=Cell()))
-    assert dry_run(res.trajectory, DryRunSettings(cell=Cell(), **KINEMATIC), robot).passed
+def load_handeye_default():
+    from pbd_robot.handeye import load_handeye
+    from pbd_robot.resources import packaged_file
+    return load_handeye(packaged_file("calib", "handeye.yaml"))

@@ -87,8 +87,8 @@ def choose_branch(robot, T_knots: np.ndarray, q_pref: np.ndarray, cell=None,
         arm = PyBulletArm(robot, cell=cell)
     try:
         good, rejected = [], []
-        for q0 in cands:
-            label = _label(q0)
+        for n, q0 in enumerate(cands):
+            label = f"{n + 1} ({_label(q0)})"
             ik = robot.ik_path(T_knots, q0, max_joint_step=max_joint_step)
             if not ik.report.ok:
                 i = int(ik.report.failing[0])
