@@ -2,6 +2,7 @@
 the synthetic calibration kept to the synthetic cell)."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -117,7 +118,8 @@ def test_synthetic_calibration_serves_only_the_synthetic_cell(tmp_path, capsys, 
     assert [r.method for r in load_trajectory(tmp_path / "ok.json").provenance.calibrations] == ["chessboard",
                                                                                                "touch-points"]
     # the synthetic source on the synthetic calibration: planned, and refused on any UR
-    syn = _demo_from(tmp_path, demo, "synthetic", SYNTHETIC)
+    # (the default teach recording: the synthetic rig, the shipped calibrations)
+    syn = Path(__file__).parent / "data" / "teach_default.jsonl"
     assert main(["plan", str(syn), "--out", str(tmp_path / "syn.json")]) == 0
     capsys.readouterr()
     tr = load_trajectory(tmp_path / "syn.json")
