@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from pbd_robot.bench.trajectory import synthetic_demo
+from pbd_robot.testing import synthetic_demo
 from pbd_robot.dryrun import DryRunSettings, dry_run
 from pbd_robot.errors import PlanError
 from pbd_robot.kinematics import load_robot

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbd_robot.bench.trajectory import synthetic_demo
+from pbd_robot.testing import synthetic_demo
 from pbd_robot.cli import main
 from pbd_robot.demonstration import save_demo
 from pbd_robot.export import load_trajectory, save_trajectory
