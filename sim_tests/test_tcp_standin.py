@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from pbd_robot.bench.dryrun import waypoint_trajectory
+from pbd_robot.testing import waypoint_trajectory
 from pbd_robot.export import save_trajectory
 from pbd_robot.provenance import CalibrationRecord, Provenance
 from pbd_robot.tcp import parse_tcp
