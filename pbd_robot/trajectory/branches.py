@@ -90,6 +90,11 @@ def choose_branch(robot, T_knots: np.ndarray, q_pref: np.ndarray, cell=None,
         for n, q0 in enumerate(cands):
             label = f"{n + 1} ({_label(q0)})"
             ik = robot.ik_path(T_knots, q0, max_joint_step=max_joint_step)
+            unreachable = np.flatnonzero(~ik.report.reachable)
+            if len(unreachable):      # out of reach in one configuration: in every one
+                parts = [f"{where(int(i))}: {ik.report.details[i]}" for i in unreachable[:8]]
+                more = f"; ... and {len(unreachable) - 8} more" if len(unreachable) > 8 else ""
+                raise PlanError(f"{what}: part of it cannot be reached, refusing to plan: " + "; ".join(parts) + more)
             if not ik.report.ok:
                 i = int(ik.report.failing[0])
                 rejected.append((label, f"{where(i)}: {ik.report.details[i]}"))
