@@ -27,7 +27,7 @@ import os
 import select
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -39,6 +39,7 @@ from .errors import InputError, PbdError, TrackingError, UnreachableError
 from .geometry import transform_points
 from .tracker import Tracker, ToolPose
 from .vision.sources import FramePair, SourceFault, StereoSource, check_size
+from .vision.timing import CameraTiming, TimedTracker, estimate_time_offset
 
 MODES = ("continuous", "waypoints")
 TRIGGERS = ("key", "dwell", "none")
@@ -125,6 +126,12 @@ class TeachResult:
     fault : True when a camera fault ended it; unreachable_frames : pairs whose pose the
     selected robot could not reach; lost_spans : ((t_lost, t_found or None) [s], ...)
     wall_s : wall time [s]
+    skew_s : (median, max) of |right frame's time - left frame's time| [s] (clock offset applied)
+    time_offset_s : the clock offset used at the end [s]; offset_how : where it came from
+    late_frames : frames live cameras delivered that were pushed out unread (the
+        tracker fell behind; 0 for files and the synthetic rig)
+    latency_ms : (median, 95th percentile) from a live frame's arrival to its recorded
+        sample [ms] (None for sources without a live clock)
     """
 
     path: Path
@@ -140,17 +147,26 @@ class TeachResult:
     unreachable_frames: int
     lost_spans: tuple[tuple[float, float | None], ...]
     wall_s: float
+    late_frames: int = 0
+    latency_ms: tuple[float, float] | None = None
+    skew_s: tuple[float, float] = (0.0, 0.0)
+    time_offset_s: float = 0.0
+    offset_how: str = ""
 
     def summary(self) -> str:
         s = (f"{self.path}: {self.samples} samples from {self.frames} frame pairs over {self.duration_s:.1f} s "
              f"({self.lost_frames} without a pose")
         if self.dropped_pairs:
             s += f", {self.dropped_pairs} frames dropped unpaired"
+        if self.late_frames:
+            s += f", {self.late_frames} frames dropped because tracking fell behind"
         s += ")"
         if self.waypoints or self.events:
             s += f", {self.waypoints} waypoints, {self.events} events"
         if self.unreachable_frames:
             s += f"; {self.unreachable_frames} poses out of the robot's reach"
+        s += (f"; cameras {self.skew_s[0] * 1e3:.1f} ms apart (median, max {self.skew_s[1] * 1e3:.1f} ms), "
+              f"clock offset {self.time_offset_s * 1e3:+.2f} ms ({self.offset_how})")
         return s + f"; stopped by {self.stopped_by}"
 
 
@@ -240,6 +256,36 @@ def predict_pose(history: list[tuple[float, np.ndarray]], t: float) -> np.ndarra
     step = Rotation.from_matrix(T1[:3, :3] @ T0[:3, :3].T).as_rotvec()
     T[:3, :3] = Rotation.from_rotvec(ratio * step).as_matrix() @ T1[:3, :3]
     return T
+
+
+#: light limits for the operator's warning: below this contrast (marker disc minus
+#: background, in noise sigmas) the tracker still finds the tool (down to 1.5) but its
+#: scatter grows past 0.3 mm; above this share of saturated disc pixels a highlight hides
+#: the shading the outline fit uses
+DIM_CONTRAST = 3.0
+SATURATED_SHARE = 0.25
+
+
+def light_warnings(details) -> list[str]:
+    """What is wrong with the light in a tracked pair, from the tracker's model fits
+    (``Tracker.last_details``): markers too faint against the noise, or saturated."""
+    if details is None or not details.fits:
+        return []
+    out = []
+    for c, side in enumerate(("left", "right")):
+        fits = [(k, f) for (cc, k), f in details.fits.items() if cc == c and f.circle is not None]
+        if not fits:
+            continue
+        contrast = float(np.median([abs(f.contrast) for _, f in fits]))
+        if contrast < DIM_CONTRAST:
+            out.append(f"the {side} camera's image is too dim: the markers stand {contrast:.1f}x the noise above "
+                       f"the background (noise {details.noise[c]:.1f} grey levels); the tool is tracked but less "
+                       "accurately: add light, or raise --exposure before --gain")
+        bright = [k for k, f in fits if f.saturated > SATURATED_SHARE]
+        if bright:
+            out.append(f"the {side} camera's image is too bright: {len(bright)} marker(s) saturated over more than "
+                       f"{SATURATED_SHARE * 100:.0f} % of their disc; lower --exposure or --gain")
+    return out
 
 
 class _DwellDetector:
@@ -332,16 +378,25 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
           preview: PreviewWriter | None = None, key_trigger: KeyTrigger | None = None,
           on_status: Callable[[FrameStatus], None] | None = None,
           on_message: Callable[[str], None] | None = None,
-          on_pose: Callable[[FramePair, ToolPose], None] | None = None) -> TeachResult:
+          on_pose: Callable[[FramePair, ToolPose], None] | None = None,
+          timing: CameraTiming | None = None, estimate_offset: bool = False) -> TeachResult:
     """Record a demonstration from ``source`` into ``out_path`` (see the module docstring).
 
     The source must be opened by the caller (``with source: teach(source, ...)``).
     ``on_pose(pair, pose)`` sees every tracked pair (ground-truth checks in tests).
+    Poses are estimated at the left frames' times (:class:`~pbd_robot.vision.timing.TimedTracker`)
+    with ``timing`` (default: the calibration's); ``estimate_offset`` estimates the clock
+    offset from the moving tool once enough of it was seen, and uses it from then on.
     Raises InputError before recording when the first pair does not fit the calibration;
     camera faults and Ctrl-C end the recording and are reported in the result.
     """
     say = on_message or (lambda text: None)
     rig = tracker.rig
+    timing = timing or CameraTiming.from_rig(rig)
+    timed = TimedTracker(tracker, timing)
+    offset_how = "not estimated yet" if estimate_offset else "calibrated or given"
+    skews: list[float] = []
+    next_estimate = 45
     width, height = rig.left.width, rig.left.height
     meta = {"source": source.name, "mode": settings.mode, "trigger": settings.trigger,
             "image_size": [width, height], **dict(metadata or {})}
@@ -353,6 +408,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     lost_since: float | None = None
     last_reason = ""
     t_first = t_last = None
+    latencies: list[float] = []
     wall0 = time.perf_counter()
     recent: list[float] = []
     try:
@@ -379,9 +435,26 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     T_pred = predict_pose(history, pair.t_s)
                     previous = None if T_pred is None else ToolPose(T_pred)
                     try:
-                        pose = tracker.track(pair.left, pair.right, previous)
+                        pose = timed.track(pair, previous)
                     except TrackingError as e:   # frames the tracker cannot use at all
                         raise InputError(f"{source.name}, frame {pair.index}: {e}") from None
+                    skews.append(abs(pair.skew_s - timed.timing.time_offset_s))
+                    if frames == 1:
+                        how = getattr(source, "timing", "")
+                        say(f"{how + '; ' if how else ''}the right frame {pair.skew_s * 1e3:+.1f} ms after the left; "
+                            f"clock offset {timed.timing.time_offset_s * 1e3:+.2f} ms "
+                            f"({'to be estimated from the moving tool' if estimate_offset else 'calibrated or given'})")
+                    if estimate_offset and sum(1 for r in timed.records if r.observations) >= next_estimate:
+                        next_estimate += 45
+                        try:
+                            est = estimate_time_offset(timed.records[-150:], tracker, timed.timing)
+                            timed.timing = replace(timed.timing, time_offset_s=est.offset_s)
+                            estimate_offset = False
+                            offset_how = f"estimated at t = {pair.t_s:.1f} s"
+                            say(f"{est.line()}; used from t = {pair.t_s:.2f} s on (the samples before used "
+                                f"{timing.time_offset_s * 1e3:+.2f} ms)")
+                        except InputError as e:
+                            offset_how = f"not estimated: {str(e).removeprefix('clock offset: ')}"
                     if on_pose is not None:
                         on_pose(pair, pose)
                     now = time.perf_counter()
@@ -391,6 +464,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
                     reachable, reach_reason = None, ""
                     p_cam = None
+                    if pose.valid and samples == 0:
+                        for text in light_warnings(timed.last_details):
+                            say(f"LIGHT: {text}")
                     if pose.valid:
                         history.append((pair.t_s, pose.T_cam_tool))
                         del history[:-2]
@@ -416,6 +492,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                         rec.add(pair.t_s, pose.T_cam_tool, markers=len(pose.markers), residual_m=pose.residual_m,
                                 reproj_px=pose.reproj_px, waypoint=flag, marker_ids=pose.markers)
                         samples += 1
+                        t0_live = getattr(source, "t0_s", None)
+                        if t0_live is not None:         # a live source: the frame's age now it is recorded
+                            latencies.append(time.monotonic() - (t0_live + pair.t_s))
                         if preview is not None:
                             preview.add_tip(p_cam)
                     else:
@@ -438,7 +517,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     if on_status is not None:
                         on_status(status)
                     if preview is not None and (frames - 1) % settings.preview_every == 0:
-                        preview.write(pair, pose, tracker.last_details, status.line())
+                        preview.write(pair, pose, timed.last_details, status.line())
             except KeyboardInterrupt:
                 stopped_by = "interrupted (Ctrl-C)"
     except PbdError:
@@ -447,6 +526,10 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
         raise
     if lost_since is not None:
         say(f"tracking still lost at the end (since t = {lost_since:.2f} s)")
+    latency = (float(np.percentile(latencies, 50) * 1e3), float(np.percentile(latencies, 95) * 1e3)) if latencies else None
     return TeachResult(Path(out_path), frames, samples, lost_frames, source.dropped_pairs, waypoints, events,
                        0.0 if t_first is None else float(t_last - t_first), stopped_by, fault, unreachable,
-                       tuple((a, b) for a, b in lost_spans), time.perf_counter() - wall0)
+                       tuple((a, b) for a, b in lost_spans), time.perf_counter() - wall0,
+                       int(getattr(source, "overruns", 0)), latency,
+                       (float(np.median(skews)), float(np.max(skews))) if skews else (0.0, 0.0),
+                       timed.timing.time_offset_s, offset_how)
