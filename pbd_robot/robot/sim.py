@@ -15,7 +15,7 @@ a :meth:`SimRobot.move_joint`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -65,8 +65,7 @@ class SimRobot(RobotBase):
                  T_flange_tcp=None, faults: SimFaults = SimFaults(), watchdog_s: float = 0.05):
         cell = cell if cell is not None else Cell()
         if faults.boxes:
-            cell = Cell(cell.table_z_m, cell.table_ignore, tuple(cell.boxes) + tuple(faults.boxes),
-                        cell.clearance_m, cell.self_clearance_m, cell.name + " + injected boxes")
+            cell = replace(cell, boxes=tuple(cell.boxes) + tuple(faults.boxes), name=cell.name + " + injected boxes")
         if not watchdog_s > 0:
             raise InputError(f"watchdog_s must be positive, got {watchdog_s}")
         self.arm = PyBulletArm(robot, period_s=period_s, q0=q0, cell=cell, T_flange_tcp=T_flange_tcp)
