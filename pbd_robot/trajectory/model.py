@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..provenance import Provenance
 from .events import TrajectoryEvent, events_hash_bytes
 
 
@@ -71,6 +72,8 @@ class Trajectory:
     knots     : (K,) sample indices of the path's knots (waypoints, or decimated points)
     segments  : (K-1,) kind of each knot-to-knot segment: "joint", "linear" or "path"
     limits    : the (speed-scaled) limits the trajectory was planned for
+    provenance: the robot TCP it was planned for and the calibrations it rests on
+                (:class:`~pbd_robot.provenance.Provenance`; None: not recorded)
     events    : the process events on it (:class:`~.events.TrajectoryEvent`), sorted by time
     """
 
@@ -87,6 +90,7 @@ class Trajectory:
     demo_hash: str
     knots: np.ndarray
     segments: tuple[str, ...]
+    provenance: Provenance | None = None
     trajectory_hash: str = ""
     events: tuple[TrajectoryEvent, ...] = ()
 
@@ -114,7 +118,8 @@ class Trajectory:
 
 def trajectory_hash(traj: Trajectory) -> str:
     """SHA-256 (hex) of a trajectory's content (robot, period, samples, limits, speed, mode,
-    source demonstration, knots, process events when there are any). Exact: JSON keeps every float bit for bit."""
+    source demonstration, knots, process events when there are any, provenance when
+    recorded). Exact: JSON keeps every float bit for bit."""
     h = hashlib.sha256(b"pbd-robot.trajectory/1\0")
     h.update(f"{traj.robot}\0{traj.period_s!r}\0{traj.speed!r}\0{traj.mode}\0{traj.demo_hash}\0".encode())
     for a in (traj.t, traj.q, traj.qd, traj.qdd, traj.T_base_tcp):
@@ -124,6 +129,8 @@ def trajectory_hash(traj: Trajectory) -> str:
         h.update(np.ascontiguousarray(a, dtype="<f8").tobytes())
     h.update(np.asarray(traj.knots, dtype="<i8").tobytes())
     h.update(",".join(traj.segments).encode())
+    if traj.provenance is not None:
+        h.update(b"\0provenance\0" + traj.provenance.hash_bytes())
     if traj.events:
         h.update(b"\0events\0" + events_hash_bytes(traj.events))
     return h.hexdigest()
