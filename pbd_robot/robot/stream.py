@@ -702,7 +702,8 @@ def _resample(robot_model, traj: Trajectory, sigma: np.ndarray, sigma_d: np.ndar
     return Trajectory(robot=traj.robot, period_s=traj.period_s, t=np.arange(n) * traj.period_s, q=q, qd=qd, qdd=qdd,
                       T_base_tcp=T, limits=traj.limits, speed=speed, mode=traj.mode,
                       demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs,
-                      events=retime_events(traj.events, sigma, T[:, :3, 3], traj.period_s))
+                      events=retime_events(traj.events, sigma, T[:, :3, 3], traj.period_s),
+                      provenance=traj.provenance)
 
 
 def slow_down(robot_model, traj: Trajectory, factor: float) -> Trajectory:

@@ -17,9 +17,11 @@ from scipy.spatial.transform import Rotation
 from ..demonstration import Demonstration, demo_hash
 from ..errors import InputError, PlanError, UnreachableError
 from ..geometry import closest_on_polyline, pose_error
+from ..provenance import Provenance
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
 from .events import Placed, place_events
+from .branches import choose_branch
 from .timing import Timed, concatenate, time_path, time_ptp
 from .waypoints import WaypointSettings, collapse_dwells, decimate, find_waypoints
 
@@ -50,6 +52,11 @@ class PlanRequest:
     :meth:`Limits.scaled`); ``tcp_speed_max_m_s`` caps the TCP speed before that scaling.
     ``keep_timing``: segments take at least as long as demonstrated (divided by speed).
     ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home).
+    The robot's own TCP is ``robot.T_flange_tcp`` (``load_robot(...).with_tcp(T)``);
+    ``tcp_source`` says where it came from and ``calibrations`` (CalibrationRecord, ...)
+    what the plan rests on: both go into the trajectory's provenance. ``cell``: the dry
+    run's Cell; the arm's configuration is chosen to keep every link clear of it
+    (:mod:`.branches`; None: reachability and singularities only).
     ``process``: the cell's :class:`~pbd_robot.process.ProcessMap`; the demonstration's
     events are placed on the trajectory by their place on the path (:mod:`.events`); an
     event it does not name is refused (the neutral marker ``mark`` is left out, with a note)."""
@@ -67,6 +74,9 @@ class PlanRequest:
     filter: FilterSettings = FilterSettings()
     waypoint: WaypointSettings = WaypointSettings()
     path: PathSettings = PathSettings()
+    tcp_source: str = "robot description"
+    calibrations: tuple = ()
+    cell: Any = None
     process: Any = None
 
 
@@ -391,6 +401,11 @@ def plan(req: PlanRequest) -> PlanResult:
         knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad,
                          keep=keep)
         lap("decimate")
+        choice = choose_branch(robot, ref_T[knots], q_seed, req.cell,
+                               lambda i: sample_name(int(ref_index[knots[i]]), sl.start), "the continuous path")
+        q_seed = choice.q_start
+        notes.append(choice.note())
+        lap("configuration")
         if demo.speeds:
             notes.append(f"{len(demo.speeds)} segment speed(s) of the demonstration: "
                          + ", ".join(f"{a:.2f}-{b:.2f} s x{f:g}" for a, b, f in demo.speeds))
@@ -410,6 +425,10 @@ def plan(req: PlanRequest) -> PlanResult:
             raise PlanError(f"found {len(wps)} waypoint(s); at least 2 are needed (hold the tool still for "
                             f"{req.waypoint.dwell_s:g} s within {req.waypoint.dwell_m * 1e3:g} mm, or flag samples)")
         W = np.stack([w.T_base_tcp for w in wps])
+        choice = choose_branch(robot, W, q_seed, req.cell, lambda i: f"waypoint {i} ({wps[i].kind} at t = "
+                               f"{wps[i].t_s:.2f} s)", "the waypoints", max_joint_step=2 * math.pi)
+        notes.append(choice.note())
+        q_seed = choice.q_start
         ik = robot.ik_path(W, q_seed, max_joint_step=2 * math.pi)  # big joint moves between waypoints are fine
         report = ik.report
         if not report.ok:
@@ -453,7 +472,9 @@ def plan(req: PlanRequest) -> PlanResult:
     traj = Trajectory(robot=str(robot.name), period_s=period, t=np.arange(len(timed.q)) * period,
                       q=timed.q, qd=timed.qd, qdd=timed.qdd, T_base_tcp=T_traj, limits=limits,
                       speed=float(req.speed), mode=req.mode, demo_hash=demo_hash(demo),
-                      knots=np.asarray(timed.knot), segments=segments, events=placed.events)
+                      knots=np.asarray(timed.knot), segments=segments, events=placed.events,
+                      provenance=Provenance(np.array(robot.T_flange_tcp, dtype=float), req.tcp_source,
+                                            tuple(req.calibrations)))
     if req.mode == "waypoints":
         errs = [pose_error(T_traj[k], w.T_base_tcp) for k, w in zip(traj.knots, wps)]
         waypoint_errors = np.asarray(errs)
