@@ -18,12 +18,17 @@ def register(commands, groups) -> None:
     p.add_argument("--trigger-events", default="mark", metavar="NAMES",
                    help="continuous mode: the events a trigger records in turn, comma-separated (default mark; "
                         "a pedal switching a dispenser: process_on,process_off)")
+    p.add_argument("--switch-events", metavar="ON,OFF",
+                   help="read the tool's switch sphere: covering it with the thumb records ON, uncovering it OFF "
+                        "(e.g. process_on,process_off; the tool file needs a switch; sim: the operator's thumb "
+                        "switches the dispenser instead of the pedal)")
     p.add_argument("--dwell-s", type=float, default=0.5, help="dwell trigger: still for this long [s] (default 0.5)")
     p.add_argument("--dwell-tolerance-mm", type=float, default=1.5, help="dwell trigger: within this [mm] (default 1.5)")
     p.add_argument("--calib", help="stereo calibration (default: calib/stereo.yaml)")
     p.add_argument("--tool", help="tool file (default: calib/tool.yaml)")
     p.add_argument("--robot", help="check each pose for this robot (e.g. ur5e; needs --handeye or calib/handeye.yaml)")
-    p.add_argument("--handeye", help="camera-to-robot calibration for the reachability check")
+    p.add_argument("--handeye", help="camera-to-robot calibration for the reachability check (recorded in the "
+                                     "demonstration; default: calib/handeye.yaml)")
     p.add_argument("--preview", metavar="DIR", help="rewrite DIR/preview.png (annotated frames + path) as you teach")
     p.add_argument("--preview-every", type=int, default=10, help="preview every N frame pairs (default 10)")
     p.add_argument("--fps", type=float, default=30.0, help="images/sim: frame rate [1/s] (default 30)")
@@ -53,7 +58,8 @@ def _source(args, rig):
         from ..sim.operator import hole_task
         from ..sim.filming import WEBCAMS
         from ..sim.source import SimSource
-        return SimSource(hole_task(seed=args.seed), fps=args.fps, seed=args.seed, filming=WEBCAMS), True
+        task = hole_task(seed=args.seed, process_by="switch" if args.switch_events else "pedal")
+        return SimSource(task, fps=args.fps, seed=args.seed, filming=WEBCAMS), True
     if kind == "cameras":
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
@@ -85,7 +91,10 @@ def _teach(args) -> int:
     from ..tracker import Tracker
     from ..vision.camera import load_stereo
 
-    rig = load_stereo(args.calib or default_file("calib", "stereo.yaml"))
+    from ..provenance import SYNTHETIC_SOURCE, demo_metadata, handeye_record, stereo_record
+    stereo_path = args.calib or default_file("calib", "stereo.yaml")
+    rig = load_stereo(stereo_path)
+    records = [stereo_record(stereo_path)]
     tool = load_tool(args.tool)
     trigger = args.trigger
     if trigger == "auto":
@@ -97,15 +106,26 @@ def _teach(args) -> int:
                              preview_every=args.preview_every, max_duration_s=args.max_duration_s,
                              trigger_events=tuple(n.strip() for n in args.trigger_events.split(",") if n.strip()))
     reach = None
+    from ..handeye import load_handeye
+    handeye_path = args.handeye or default_file("calib", "handeye.yaml")
+    he = load_handeye(handeye_path)
+    records.append(handeye_record(handeye_path, he.method))
     if args.robot:
-        from ..handeye import load_handeye
         from ..kinematics import load_robot
-        he = load_handeye(args.handeye or default_file("calib", "handeye.yaml"))
         model = load_robot(args.robot)
         if he.T_flange_tool is not None:
             model = model.with_tcp(he.T_flange_tool)
         reach = ReachCheck(model, he.T_base_cam)
-    source, _ = _source(args, rig)
+    switch = None
+    if args.switch_events:
+        from ..vision.switch import SwitchWatch
+        names = tuple(n.strip() for n in args.switch_events.split(","))
+        if len(names) != 2:
+            raise InputError(f"--switch-events needs two names, ON,OFF (e.g. process_on,process_off), "
+                             f"got {args.switch_events!r}")
+        switch = SwitchWatch(rig, tool, names)
+    source, synthetic = _source(args, rig)
+    metadata = demo_metadata(SYNTHETIC_SOURCE if synthetic else args.source[0], records)
     scripted = tuple(getattr(getattr(source, "script", None), "events", ()) or ())   # the sim operator's pedal
     from dataclasses import replace
     from ..vision.timing import CameraTiming
@@ -135,13 +155,17 @@ def _teach(args) -> int:
                 console.print(Text(f"warning: {note}", style="yellow"))
             if trigger == "key":
                 with KeyTrigger() as keys:
-                    result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
+                    result = teach(source, tracker, args.out, settings, metadata=metadata, overwrite=args.overwrite,
+                                   reach=reach,
                                    preview=preview, key_trigger=keys, on_status=on_status, on_message=on_message,
-                                   timing=timing, estimate_offset=estimate, scripted_events=scripted)
+                                   timing=timing, estimate_offset=estimate, scripted_events=scripted,
+                                   switch=switch)
             else:
-                result = teach(source, tracker, args.out, settings, overwrite=args.overwrite, reach=reach,
+                result = teach(source, tracker, args.out, settings, metadata=metadata, overwrite=args.overwrite,
+                                   reach=reach,
                                preview=preview, on_status=on_status, on_message=on_message,
-                               timing=timing, estimate_offset=estimate, scripted_events=scripted)
+                               timing=timing, estimate_offset=estimate, scripted_events=scripted,
+                               switch=switch)
     print(result.summary())
     if preview is not None:
         print(f"preview: {preview.path}")
