@@ -15,6 +15,9 @@ high (y), 0.4 m deep (z).
 Rendering is a ray caster (see :mod:`pbd_robot.sim.render`): every (sub)pixel is turned
 into a ray through the lens model (``Camera.normalized``, OpenCV's distortion) and
 intersected analytically with spheres, cylinders and planes.
+
+Chessboards are rendered by :mod:`.chessboard`; random tool poses and stray reflections
+are drawn by :mod:`.random_scenes`.
 """
 
 from __future__ import annotations
@@ -237,6 +240,7 @@ class Scene:
     tool : the tool's geometry (None = ``load_tool()``, the default tool)
     background_seed : texture seed (None = plain grey background)
     body : render the tool's body (shaft, hub, rods) as well as its spheres
+    thumb : the operator's thumb covers the tool's switch sphere (if it has one)
     """
 
     T_cam_tool: np.ndarray
@@ -246,6 +250,7 @@ class Scene:
     occluders: tuple[Occluder, ...] = ()
     background_seed: int | None = 0
     body: bool = True
+    thumb: bool = False
 
     def __post_init__(self):
         T = np.asarray(self.T_cam_tool, dtype=np.float64)
@@ -293,23 +298,37 @@ HUB_RADIUS_M = 0.006
 ROD_RADIUS_M = 0.0015
 _BODY_LABEL = 100      # hub 100, shaft 101, tip ball 102, rods 110 + k
 _OCCLUDER_LABEL = 200
+SWITCH_LABEL = 90      # the switch sphere; its rod 91, the thumb 92 (tip) and 93
+SKIN_ALBEDO = 0.35
+THUMB_RADIUS_M = 0.009
 
 
 def _marker_label(k: int) -> int:
     return k + 1
 
 
-def tool_primitives(tool: Tool, T_c_tool: np.ndarray, body: bool = True) -> list:
+def tool_primitives(tool: Tool, T_c_tool: np.ndarray, body: bool = True, thumb: bool = False) -> list:
     """Ray-castable primitives of the tool in a camera frame c: the marker spheres first
     (label k + 1 for marker index k), then, with ``body``, the hub (a ball at the imaginary
     sphere's centre), the shaft (tip -> hub, with a ball at the tip) and the rods (hub ->
-    each marker)."""
+    each marker). A tool with a switch sphere: that sphere (marker white) and its rod from
+    the hub, and with ``thumb`` the operator's thumb over it (:func:`thumb_primitives`)."""
     R, p = T_c_tool[:3, :3], T_c_tool[:3, 3]
     prims: list = []
     for k, m in enumerate(tool.markers):
         prims.append(_r.Sphere(R @ m.center_m + p, float(m.radius_m), _marker_label(k), MARKER_ALBEDO, 1.0))
+    if tool.switch is not None:
+        prims.append(_r.Sphere(R @ tool.switch.center_m + p, float(tool.switch.radius_m), SWITCH_LABEL,
+                               MARKER_ALBEDO, 1.0))
+        if thumb:
+            prims += thumb_primitives(tool, T_c_tool)
     if not body:
         return prims
+    if tool.switch is not None:
+        hub_c = R @ tool.sphere()[0] + p
+        rod = R @ tool.switch.center_m + p - hub_c
+        Lr = float(np.linalg.norm(rod))
+        prims.append(_r.Cylinder(hub_c, rod / Lr, Lr, ROD_RADIUS_M, SWITCH_LABEL + 1, BODY_ALBEDO))
     hub_tool, _ = tool.sphere()
     hub = R @ hub_tool + p
     prims.append(_r.Sphere(hub, HUB_RADIUS_M, _BODY_LABEL, BODY_ALBEDO, 0.2))
@@ -323,6 +342,22 @@ def tool_primitives(tool: Tool, T_c_tool: np.ndarray, body: bool = True) -> list
         Lr = float(np.linalg.norm(rod))
         prims.append(_r.Cylinder(hub, rod / Lr, Lr, ROD_RADIUS_M, _BODY_LABEL + 10 + k, BODY_ALBEDO))
     return prims
+
+
+def thumb_primitives(tool: Tool, T_c_tool: np.ndarray) -> list:
+    """The operator's thumb pressed on the switch sphere, in a camera frame c: a round tip
+    (radius THUMB_RADIUS_M, skin) that encloses the sphere, pushed 2 mm out from the hub,
+    and the thumb's first joint running from it along the shaft towards the tip."""
+    R, p = T_c_tool[:3, :3], T_c_tool[:3, 3]
+    c_tool = tool.switch.center_m
+    out = c_tool - tool.sphere()[0]
+    out = out / np.linalg.norm(out)
+    tip_tool = c_tool + 2e-3 * out
+    along = np.array([0.0, 0.0, 1.0]) - 0.5 * out          # towards the work, leaning off the shaft
+    along /= np.linalg.norm(along)
+    tip = R @ tip_tool + p
+    return [_r.Sphere(tip, THUMB_RADIUS_M, SWITCH_LABEL + 2, SKIN_ALBEDO, 0.3),
+            _r.Cylinder(tip, R @ along, 0.035, THUMB_RADIUS_M, SWITCH_LABEL + 3, SKIN_ALBEDO, 0.3)]
 
 
 def _circle_points(center: np.ndarray, normal: np.ndarray, radius: float, n: int) -> np.ndarray:
@@ -481,7 +516,7 @@ def _view(rig: StereoRig, scene: Scene, index: int) -> _View:
     T_c_cam = T_cami_cam(rig, index)
     T_c_tool = T_c_cam @ scene.T_cam_tool
     shading = scene.lighting.shading(T_c_cam[:3, :3])
-    prims = tool_primitives(scene.tool, T_c_tool, scene.body)
+    prims = tool_primitives(scene.tool, T_c_tool, scene.body, scene.thumb)
     patches = []
     for occ in scene.occluders:
         if occ.camera != index:
@@ -592,239 +627,3 @@ def project_markers(rig: StereoRig, scene: Scene, supersample: int = _r.SUPERSAM
                                                 fraction, fraction >= VISIBLE_MIN_FRACTION)
     return out
 
-
-# -------------------------------------------------------------------- random scenes
-
-
-def random_tool_pose(rng: np.random.Generator, max_tilt_deg: float = 45.0, rig: StereoRig | None = None,
-                     margin_px: float | None = 10.0, tool: Tool | None = None) -> np.ndarray:
-    """A random T_cam_tool (4, 4): the tip uniform in the working volume, the tool's up
-    axis (-z of the tool frame, tip -> markers) within ``max_tilt_deg`` of the direction
-    from the tip to the midpoint of the camera centres (uniform on that cone's cap), any
-    rotation about the up axis.
-
-    margin_px : draw again (rarely needed: at a corner of the volume, tilted fully
-        outwards) until every marker's disc is at least this far inside both images;
-        None = no check, the plain distribution.
-    """
-    rig = rig or default_rig()
-    mid = camera_centers(rig).mean(axis=0)
-    for _ in range(1000):
-        T = _tool_pose_draw(rng, max_tilt_deg, mid)
-        if margin_px is None or _markers_inside(rig, tool or _default_tool(), T) >= margin_px:
-            return T
-    raise InputError(f"random_tool_pose: no pose with all markers {margin_px} px inside both images in 1000 draws")
-
-
-def _tool_pose_draw(rng: np.random.Generator, max_tilt_deg: float, mid: np.ndarray) -> np.ndarray:
-    tip = WORK_CENTER_CAM + WORK_AXES_CAM @ (rng.uniform(-0.5, 0.5, size=3) * np.array(WORK_SIZE_M))
-    to_cams = mid - tip
-    to_cams /= np.linalg.norm(to_cams)
-    cos_max = np.cos(np.deg2rad(max_tilt_deg))
-    cos_t = rng.uniform(cos_max, 1.0)
-    sin_t = np.sqrt(max(0.0, 1.0 - cos_t ** 2))
-    phi = rng.uniform(0, 2 * np.pi)
-    a = np.cross(to_cams, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(to_cams, a)
-    up = cos_t * to_cams + sin_t * (np.cos(phi) * a + np.sin(phi) * b)
-    z = -up
-    x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    spin = rng.uniform(0, 2 * np.pi)
-    x, y = np.cos(spin) * x + np.sin(spin) * y, -np.sin(spin) * x + np.cos(spin) * y
-    return make_T(np.column_stack([x, y, z]), tip)
-
-
-def _markers_inside(rig: StereoRig, tool: Tool, T_cam_tool: np.ndarray) -> float:
-    """Smallest distance [px] from a marker's disc (centre projection +- f r / z) to an
-    image border over both images (negative: out of the image)."""
-    worst = np.inf
-    for index in (0, 1):
-        camera = rig.camera(index)
-        P = transform_points(T_cami_cam(rig, index) @ T_cam_tool, tool.P_tool)
-        if np.any(P[:, 2] <= 0):
-            return -np.inf
-        uv = camera.project(P)
-        r = camera.f_px * tool.radii_m / P[:, 2]
-        worst = min(worst, float(np.min(np.concatenate([uv[:, 0] - r, uv[:, 1] - r, camera.width - 1 - uv[:, 0] - r,
-                                                        camera.height - 1 - uv[:, 1] - r]))))
-    return worst
-
-
-def random_distractors(rng: np.random.Generator, n_per_image: int, T_cam_tool: np.ndarray | None = None,
-                       rig: StereoRig | None = None, tool: Tool | None = None,
-                       radius_px: tuple[float, float] = (4.0, 20.0), brightness: tuple[float, float] = (0.9, 1.6),
-                       near_tool_prob: float = 0.3) -> tuple[Distractor, ...]:
-    """``n_per_image`` stray reflections in each image, independently placed: uniformly
-    over the image, or (with probability ``near_tool_prob``, when ``T_cam_tool`` is given)
-    just beside a marker's disc (gap 2..40 px). Radii uniform in ``radius_px`` [px]."""
-    rig = rig or default_rig()
-    out = []
-    for index in (0, 1):
-        camera = rig.camera(index)
-        near = []
-        if T_cam_tool is not None:
-            tool = tool or _default_tool()
-            T_c_tool = T_cami_cam(rig, index) @ np.asarray(T_cam_tool, float)
-            P = transform_points(T_c_tool, tool.P_tool)
-            near = [(camera.project(p)[0], camera.f_px * r / p[2]) for p, r in zip(P, tool.radii_m)]
-        for _ in range(n_per_image):
-            r = float(rng.uniform(*radius_px))
-            if near and rng.uniform() < near_tool_prob:
-                c, rm = near[int(rng.integers(len(near)))]
-                ang = rng.uniform(0, 2 * np.pi)
-                dist = rm + r + rng.uniform(2.0, 40.0)
-                center = c + dist * np.array([np.cos(ang), np.sin(ang)])
-            else:
-                center = np.array([rng.uniform(0, camera.width - 1), rng.uniform(0, camera.height - 1)])
-            out.append(Distractor(index, (float(center[0]), float(center[1])), r, float(rng.uniform(*brightness)),
-                                  float(rng.uniform(0.6, 1.6))))
-    return tuple(out)
-
-
-# ----------------------------------------------------------------------- chessboard
-
-
-def chessboard_points(inner: tuple[int, int] = (9, 6), square_m: float = 0.025) -> np.ndarray:
-    """(nx * ny, 3) inner corners in the board frame [m], OpenCV's order (x fastest):
-    ``(i * square_m, j * square_m, 0)``."""
-    nx, ny = inner
-    j, i = np.mgrid[0:ny, 0:nx]
-    return np.column_stack([i.ravel() * square_m, j.ravel() * square_m, np.zeros(nx * ny)]).astype(np.float64)
-
-
-def _board_outline(inner, square_m, border_m) -> np.ndarray:
-    """(4, 3) outer corners of the board (squares plus white border) in the board frame."""
-    nx, ny = inner
-    x0, y0 = -square_m - border_m, -square_m - border_m
-    x1, y1 = nx * square_m + border_m, ny * square_m + border_m
-    return np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float)
-
-
-@dataclass
-class _BoardView:
-    R: np.ndarray          # board axes in the camera frame
-    p: np.ndarray          # board origin in the camera frame [m]
-    inner: tuple[int, int]
-    square_m: float
-    border_m: float
-    shading: _r.Shading
-
-    WHITE = 0.85
-    BLACK = 0.05
-
-    def evaluate(self, uv: np.ndarray, D: np.ndarray):
-        n = self.R[:, 2]
-        denom = D @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (self.p @ n) / denom
-        P = t[:, None] * D - self.p
-        x, y = P @ self.R[:, 0], P @ self.R[:, 1]
-        nx, ny = self.inner
-        s, b = self.square_m, self.border_m
-        on = (np.isfinite(t) & (t > 0) & (x >= -s - b) & (x <= nx * s + b) & (y >= -s - b) & (y <= ny * s + b))
-        in_squares = (x >= -s) & (x < nx * s) & (y >= -s) & (y < ny * s)
-        black = in_squares & ((np.floor(x / s) + np.floor(y / s)) % 2 == 0)
-        label = np.where(on, np.where(black, 2, 1), 0).astype(np.int32)
-        # a matt plane under a directional light: one radiance per colour
-        front = float(self.p @ n) > 0                          # the camera sees the printed face
-        normal = -n if front else n
-        lit = self.shading.ambient + self.shading.intensity * max(float(normal @ self.shading.light), 0.0)
-        l_white, l_black = (self.WHITE * lit, self.BLACK * lit) if front else (0.3 * lit, 0.3 * lit)
-        value = np.where(on, np.where(black, l_black, l_white), 0.0)
-        return label, value
-
-
-def render_chessboard(rig: StereoRig, T_cam_board: np.ndarray, rng: np.random.Generator,
-                      inner: tuple[int, int] = (9, 6), square_m: float = 0.025,
-                      lighting: Lighting | None = None, background_seed: int | None = 0,
-                      border_m: float | None = None,
-                      supersample: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """(left, right) uint8 (H, W) images of a planar chessboard at T_cam_board (4, 4) in
-    the left camera frame [m]: ``inner`` = (columns, rows) of inner corners, squares of
-    ``square_m`` [m], a white border of ``border_m`` (default one square) round the
-    squares. The board frame is OpenCV's (see :func:`chessboard_points`); its inner
-    corners project to ``Camera.project`` of those points. Edge pixels get
-    ``supersample``**2 subsamples (8x8 by default: straight, nearly axis-aligned edges
-    need finer coverage steps than round outlines)."""
-    T_cam_board = np.asarray(T_cam_board, dtype=np.float64)
-    if T_cam_board.shape != (4, 4):
-        raise InputError(f"render_chessboard: T_cam_board must be 4x4, got {T_cam_board.shape}")
-    if not (square_m > 0 and square_m < 1.0):
-        raise InputError(f"render_chessboard: square_m is {square_m}; it is in metres (expected 0 < square_m < 1)")
-    if min(inner) < 2:
-        raise InputError(f"render_chessboard: inner corners must be at least 2x2, got {inner}")
-    lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
-    border_m = square_m if border_m is None else border_m
-    images = []
-    for index in (0, 1):
-        camera = rig.camera(index)
-        T_c_cam = T_cami_cam(rig, index)
-        T_c_board = T_c_cam @ T_cam_board
-        view = _BoardView(T_c_board[:3, :3], T_c_board[:3, 3], tuple(inner), float(square_m), float(border_m),
-                          lighting.shading(T_c_cam[:3, :3]))
-        img = _base_image(camera, index, background_seed, lighting)
-        corners = _board_outline(inner, square_m, border_m)
-        edge_pts = np.vstack([corners[i] + np.linspace(0, 1, 24)[:, None] * (corners[(i + 1) % 4] - corners[i])
-                              for i in range(4)])
-        P = transform_points(T_c_board, edge_pts)
-        if np.all(P[:, 2] > 0):
-            box = _r.clip_box(_outline_bbox(camera.project(P)), camera.width, camera.height)
-            if box is not None:
-                _r.render_region(img, _r.ray_map(camera), box, view.evaluate, supersample)
-        images.append(_r.sensor(img, rng, lighting.gain, lighting.noise_sigma, lighting.blur_sigma, lighting.shot_noise))
-    return images[0], images[1]
-
-
-def random_board_poses(rng: np.random.Generator, n: int, rig: StereoRig | None = None,
-                       inner: tuple[int, int] = (9, 6), square_m: float = 0.025, max_tilt_deg: float = 40.0,
-                       margin_px: float = 20.0) -> list[np.ndarray]:
-    """``n`` diverse T_cam_board (4, 4): board centres spread over the working volume
-    (0.65..1.35 m deep), tilted up to +-``max_tilt_deg`` about both board axes and
-    turned +-20 deg in plane, each fully visible (with its white border, ``margin_px``
-    from the edges) in BOTH cameras and facing both (< 65 deg from their lines of sight)."""
-    from scipy.spatial.transform import Rotation
-    rig = rig or default_rig()
-    centers = camera_centers(rig)
-    mid = centers.mean(axis=0)
-    nx, ny = inner
-    local_center = np.array([(nx - 1) * square_m / 2, (ny - 1) * square_m / 2, 0.0])
-    outline = _board_outline(inner, square_m, square_m)
-    poses = []
-    for _ in range(200 * max(n, 1)):
-        if len(poses) == n:
-            break
-        c = WORK_CENTER_CAM + WORK_AXES_CAM @ (rng.uniform(-0.5, 0.5, size=3) * np.array([0.5, 0.35, 0.7]))
-        view_dir = c - mid
-        view_dir /= np.linalg.norm(view_dir)
-        R0 = look_at(mid, c, -WORK_AXES_CAM[:, 1])        # board z away from the rig, x across, y down
-        tilt = Rotation.from_euler("xyz", [rng.uniform(-max_tilt_deg, max_tilt_deg),
-                                           rng.uniform(-max_tilt_deg, max_tilt_deg),
-                                           rng.uniform(-20.0, 20.0)], degrees=True).as_matrix()
-        R = R0 @ tilt
-        T = make_T(R, c - R @ local_center)
-        ok = True
-        for index in (0, 1):
-            camera = rig.camera(index)
-            T_c_board = T_cami_cam(rig, index) @ T
-            P = transform_points(T_c_board, outline)
-            if np.any(P[:, 2] <= 0.2):
-                ok = False
-                break
-            uv = camera.project(P)
-            if (uv.min(axis=0) < margin_px).any() or uv[:, 0].max() > camera.width - 1 - margin_px \
-                    or uv[:, 1].max() > camera.height - 1 - margin_px:
-                ok = False
-                break
-            sight = T_c_board[:3, 3] + T_c_board[:3, :3] @ local_center
-            cos_a = float(T_c_board[:3, 2] @ sight / np.linalg.norm(sight))
-            if cos_a < np.cos(np.deg2rad(65.0)):
-                ok = False
-                break
-        if ok:
-            poses.append(T)
-    if len(poses) < n:
-        raise InputError(f"random_board_poses: found only {len(poses)} of {n} board poses visible in both cameras")
-    return poses
