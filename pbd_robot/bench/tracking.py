@@ -308,6 +308,9 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
             "cpu_ratio_cold": med_cpu["cold"] / med_cpu["hough"],
             "cpu_ratio_with_previous_pose": med_cpu["local"] / med_cpu["hough"],
             "local_share": local_ok / max(len(wall["local"]), 1),
+            # the full search is coarse to fine (the thorough pass only when the fast one finds
+            # no pose): its slow frames, as the 90th percentile of the per-pair ratio
+            "ratio_cold_p90": float(np.percentile(np.array(wall["cold"]) / np.array(wall["hough"]), 90)),
             "frames": frames, "load_average_1min": load}
 
 
@@ -455,6 +458,7 @@ def _report_speed(sp: dict) -> str:
                         ["", "seconds", "ratio to yardstick", "CPU-time ratio"], [
         ["yardstick: cv2.HoughCircles on both full images", f"{sp['hough_both_images_s']:.4f}", "1.00", "1.00"],
         ["whole pipeline, no previous pose", f"{sp['ours_cold_s']:.4f}", f"{sp['ratio_cold']:.2f}", f"{sp['cpu_ratio_cold']:.2f}"],
+        ["    its 90th percentile (frames that need the thorough search)", "", f"{sp['ratio_cold_p90']:.2f}", ""],
         ["whole pipeline, with the previous pose", f"{sp['ours_with_previous_pose_s']:.4f}",
          f"{sp['ratio_with_previous_pose']:.2f}", f"{sp['cpu_ratio_with_previous_pose']:.2f}"]])
 

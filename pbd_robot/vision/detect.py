@@ -82,7 +82,7 @@ class DetectorConfig:
     # the polar check of circle candidates (polar_circles)
     polar_min_f: float = 6.0          # coherent edge energy over the incoherent rest, per angular degree of freedom
     polar_max_circles: int = 24       # candidates located precisely, the most coherent first
-    polar_hough_param2: float = 12.0  # the accumulator threshold before the fast check (the thorough search: hough_param2)
+    polar_hough_param2: float = 8.0  # the accumulator threshold before the fast check (the thorough search: hough_param2)
 
 
 def estimate_noise(image: np.ndarray) -> float:

@@ -54,7 +54,7 @@ def _limb_table() -> tuple[np.ndarray, np.ndarray]:
     return ht, np.gradient(ht, t)
 
 
-_LIMB_H, _LIMB_DH = _limb_table()
+_LIMB_H, _LIMB_DH = (x.astype(np.float32) for x in _limb_table())
 _LIMB_H_STEP, _LIMB_DH_STEP = np.diff(_LIMB_H, append=_LIMB_H[-1]), np.diff(_LIMB_DH, append=_LIMB_DH[-1])
 
 
@@ -158,7 +158,7 @@ class _Crops:
         self.d_blurred = padded(1, np.float32) if extra_blur > 0 else self.d
         self.x, self.y = padded(2, np.float64), padded(3, np.float64)
         xy = padded(4, np.float64, (2,))
-        self.U = _unit(np.concatenate([xy, np.ones((K, n, 1))], axis=2))     # (0, 0, 1) where padded
+        self.U = _unit(np.concatenate([xy, np.ones((K, n, 1))], axis=2)).astype(np.float32)   # (0, 0, 1) where padded
         self.saturated = self.present & (self.d >= 254.5)
         kept = self.present.copy()
         if got:
@@ -272,16 +272,18 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         U = crops.U[ia, :n]
         d = (crops.d_blurred if blur_extra > 0 else crops.d)[ia, :n]
         valid, wts, coef, lam = crops.valid[ia, :n], wts_all[ia, :n], coef_all[ia], lam_all[ia]
-        fk, noise_a = f[ia, None], noise[ia]
+        noise_a = noise[ia]
         ax, alphas_a, r = axes[ia], alphas[ia], r_all[ia]
         sigma = float(np.hypot(sig0, blur_extra))
         e1, e2 = _tangent_basis(ax)
-        p = U @ np.stack([e1, e2, ax], axis=2)                     # (K, n, 3)
+        # the per-pixel work in single precision (a pixel's place to ~1e-4 px)
+        fk = f[ia, None].astype(np.float32)
+        p = U @ np.stack([e1, e2, ax], axis=2).astype(np.float32)   # (K, n, 3)
         p1, p2, p3 = p[..., 0], p[..., 1], p[..., 2]
         sin_t = np.hypot(p1, p2)
         theta = np.arctan2(sin_t, p3)
-        al = alphas_a[:, None]
-        rk = r[:, None]
+        al = alphas_a[:, None].astype(np.float32)
+        rk = r[:, None].astype(np.float32)
         s = (theta - al) * fk                                       # signed distance to the outline [px]
         t = s / sigma
         C = ndtr(-t)
@@ -301,7 +303,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), with the light's
         # direction l from the linear terms of the previous pass
         if it <= max(reweight):          # then held, like the weights: the model must stay put to converge
-            lam = coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)
+            lam = (coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)).astype(np.float32)
         g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
         shadow = np.minimum(g, 0.0)
         A = np.stack([C, C * q1, C * q2, nz, C * rho * rho, C * (q1 * q1 - q2 * q2), C * q1 * q2,
@@ -314,7 +316,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         e = d - (c[:, None, :] @ A)[:, 0, :]
         # d(model)/d(parameter) per pixel: the chain through s, q1, q2 and rho for a tangent
         # turn of the axis by delta_1, delta_2 (and alpha, when free)
-        cc = [coef[:, j:j + 1] for j in range(NB)]
+        cc = [c[:, j:j + 1] for j in range(NB)]
         cs = cc[0] + cc[1] * q1 + cc[2] * q2 + cc[4] * rho * rho + cc[5] * (q1 * q1 - q2 * q2) + cc[6] * q1 * q2 \
             - cc[9] - cc[10] * dx - cc[11] * dy + cc[12] * shadow     # times dC
         in_shadow = (g < 0) * cc[12] * C                                # times dg
@@ -322,7 +324,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         sin_safe = np.maximum(sin_t, 1e-9)
         dnz_ds = rootr * root1 * dh / sigma
         dnz_drho = rootr * h * 0.5 / root1
-        mask = inside.astype(np.float64)
+        mask = inside.astype(np.float32)
         cols = []
         for pi, first in ((p1, True), (p2, False)):
             ds_i = -fk * pi / sin_safe
