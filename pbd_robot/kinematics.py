@@ -280,6 +280,64 @@ def _rigid_mask(T: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     return ok & ortho & det & last
 
 
+def _serial_chain(model: pin.Model, frame_id: int):
+    """The chain from the base to ``frame_id`` as plain arrays for :func:`_chain_fk`: per
+    joint its fixed placement (R (3, 3), p (3,)) and its unit axis (3,), then the frame's
+    placement in the last joint. None unless the model is a serial chain of N_JOINTS
+    single-angle revolute joints (joint j the child of j - 1) that this reproduces to 1e-9
+    at test configurations."""
+    axes = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
+    if model.njoints != N_JOINTS + 1 or model.frames[frame_id].parentJoint != N_JOINTS:
+        return None
+    joints = []
+    for j in range(1, model.njoints):
+        jm = model.joints[j]
+        name = jm.shortname()
+        if model.parents[j] != j - 1 or jm.nq != 1 or jm.idx_q != j - 1:
+            return None
+        if name in axes:
+            axis = np.array(axes[name])
+        elif name == "JointModelRevoluteUnaligned":
+            axis = np.array(jm.extract().axis, dtype=float)
+        else:
+            return None
+        M = model.jointPlacements[j]
+        joints.append((M.rotation.copy(), M.translation.copy(), axis / np.linalg.norm(axis)))
+    F = model.frames[frame_id].placement
+    chain = (tuple(joints), F.rotation.copy(), F.translation.copy())
+    data = model.createData()
+    rng = np.random.default_rng(7)
+    Q = rng.uniform(-math.pi, math.pi, (3, N_JOINTS))
+    for q in Q:
+        pin.forwardKinematics(model, data, q)
+        T_ref = pin.updateFramePlacement(model, data, frame_id).homogeneous
+        if np.abs(_chain_fk(chain, q[None])[0] - T_ref).max() > 1e-9:
+            return None
+    return chain
+
+
+def _chain_fk(chain, Q: np.ndarray) -> np.ndarray:
+    """(M, 4, 4) poses of the chain's frame for joint rows Q (M, 6): per joint
+    T <- T M_j Rot(axis_j, q_j) (Rodrigues: Rot = I + sin q K + (1 - cos q) K^2), then T <- T F.
+    Rows of R are stacked (3M, 3) so that each product with a fixed matrix is one GEMM."""
+    joints, R_f, p_f = chain
+    n = len(Q)
+    R = np.tile(np.eye(3), (n, 1))                  # (3n, 3): R_k in rows 3k..3k+2
+    p = np.zeros((n, 3))
+    for j, (R_j, p_j, a) in enumerate(joints):
+        p += (R @ p_j).reshape(n, 3)
+        K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        A = R @ R_j
+        s = np.repeat(np.sin(Q[:, j]), 3)[:, None]
+        c1 = np.repeat(1.0 - np.cos(Q[:, j]), 3)[:, None]
+        R = A + s * (A @ K) + c1 * (A @ (K @ K))
+    out = np.zeros((n, 4, 4))
+    out[:, :3, :3] = (R @ R_f).reshape(n, 3, 3)
+    out[:, :3, 3] = p + (R @ p_f).reshape(n, 3)
+    out[:, 3, 3] = 1.0
+    return out
+
+
 # --- the model -----------------------------------------------------------------------------
 
 class RobotModel:
@@ -322,6 +380,7 @@ class RobotModel:
         rng = np.random.default_rng(20240607)
         lo, hi = np.maximum(limits.q_min, -math.pi), np.minimum(limits.q_max, math.pi)
         self._restart_seeds = [self._home] + [rng.uniform(lo, hi) for _ in range(11)]
+        self._chain = _serial_chain(self.model, self.tcp_id)
 
     # -- variants
     def with_tcp(self, T_flange_tcp: np.ndarray) -> "RobotModel":
@@ -362,6 +421,17 @@ class RobotModel:
         q = self._q(q, "q")
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self.tcp_id).homogeneous
+
+    def fk_tcp_many(self, Q: np.ndarray) -> np.ndarray:
+        """T_base_tcp (M, 4, 4) [m] for joint rows Q (M, 6) [rad]: :meth:`fk_tcp` of each row,
+        batched in numpy for a serial chain of revolute joints (else row by row)."""
+        Q = np.asarray(Q, dtype=np.float64)
+        if Q.ndim != 2 or Q.shape[1] != N_JOINTS or not np.all(np.isfinite(Q)):
+            raise InputError(f"{self.name}: joint rows must be finite and of shape Mx{N_JOINTS}, "
+                             f"got {'x'.join(map(str, Q.shape))}")
+        if self._chain is None:
+            return np.stack([self.fk_tcp(q) for q in Q]) if len(Q) else np.zeros((0, 4, 4))
+        return _chain_fk(self._chain, Q)
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """TCP Jacobian (6, 6) in the base frame: rows (v [m/s], w [rad/s]) per joint rate [rad/s]."""

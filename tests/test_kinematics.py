@@ -161,6 +161,23 @@ def test_tcp_offset(ur5e, rng):
         np.testing.assert_allclose(rotvec_from_matrix(dT[:3, :3] @ T[:3, :3].T), J[3:] @ dq, atol=1e-10)
 
 
+@pytest.mark.parametrize("name", ["ur5e", "ur10", "ur3e"])
+def test_batched_fk_is_fk_of_every_row(name, rng):
+    """fk_tcp_many (numpy, one pass for all rows) against Pinocchio's fk_tcp row by row,
+    with a tilted TCP, over the whole joint range."""
+    robot = load_robot(name).with_tcp(make_T(random_rotation(rng), [0.02, -0.01, 0.14]))
+    Q = rng.uniform(robot.limits.q_min, robot.limits.q_max, (200, 6))
+    T = robot.fk_tcp_many(Q)
+    assert T.shape == (200, 4, 4)
+    for q, T_row in zip(Q, T):
+        np.testing.assert_allclose(T_row, robot.fk_tcp(q), atol=1e-12)
+    assert robot.fk_tcp_many(np.zeros((0, 6))).shape == (0, 4, 4)
+    with pytest.raises(InputError, match="Mx6"):
+        robot.fk_tcp_many(Q[:, :5])
+    with pytest.raises(InputError, match="finite"):
+        robot.fk_tcp_many(np.full((2, 6), np.nan))
+
+
 def test_singularity_measures_track_jacobian_rank(ur5e, rng):
     def sigma_min(q):
         return np.linalg.svd(ur5e.jacobian(q), compute_uv=False)[-1]

@@ -19,7 +19,7 @@ from pbd_robot.resources import packaged_file
 from pbd_robot.tcp import check_active_tcp, parse_tcp
 from pbd_robot.trajectory import PlanRequest, plan
 from pbd_robot.trajectory.filtering import FilterSettings, smooth_path, tcp_poses
-from pbd_robot.trajectory.planner import _rotation_deviation
+from pbd_robot.trajectory.deviation import rotation_deviation
 from scipy.spatial.transform import Rotation
 
 
@@ -51,7 +51,7 @@ def test_planned_samples_times_the_tcp_follow_the_smoothed_path(tcp, demo_and_ca
     f = FilterSettings()
     ref = smooth_path(demo.times, tcp_poses(demo, T_base_cam), f.smooth_window_s, f.smooth_order, f.smooth_rot_window_s)
     dist = closest_on_polyline(T[:, :3, 3], ref[:, :3, 3])[0]
-    rot = _rotation_deviation(T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]), ref[:, :3, 3],
+    rot = rotation_deviation(T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]), ref[:, :3, 3],
                               Rotation.from_matrix(ref[:, :3, :3]))
     assert dist.max() <= 0.5e-3, dist.max()
     assert rot <= math.radians(0.5), math.degrees(rot)

@@ -395,6 +395,55 @@ def test_continuous_path_stops_where_the_operator_held_still(robot):
     assert through.duration_s < tr.duration_s
 
 
+def test_clamped_spline_is_scipys():
+    """The planner's own clamped cubic spline (no per-call overhead) against scipy's
+    CubicSpline(bc_type="clamped"): coefficients, and velocity / acceleration at the knots."""
+    from scipy.interpolate import CubicSpline
+
+    from pbd_robot.trajectory.timing import _spline_at_knots, clamped_spline
+    rng = np.random.default_rng(2)
+    for K in (2, 3, 4, 9, 80):
+        t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.01, 0.6, K - 1))])
+        q = rng.normal(0, 1, (K, 6))
+        ref = CubicSpline(t, q, bc_type="clamped")
+        c = clamped_spline(t, q)
+        np.testing.assert_allclose(c, ref.c, rtol=1e-9, atol=1e-9 * np.abs(ref.c).max())
+        for nu in (1, 2):
+            np.testing.assert_allclose(_spline_at_knots(c, np.diff(t), nu), ref(t, nu), atol=1e-8)
+        np.testing.assert_allclose(_spline_at_knots(c, np.diff(t), 1)[[0, -1]], 0.0, atol=1e-12)
+
+
+def test_segment_deviations_are_those_of_each_segment_alone():
+    """The batched verification (every segment against its window of the reference at once)
+    gives what closest_on_polyline and rotation_deviation give segment by segment, for
+    windows short (batched, padded) and long (one by one)."""
+    from scipy.spatial.transform import Rotation
+
+    from pbd_robot.geometry import closest_on_polyline
+    from pbd_robot.trajectory.deviation import BATCH_MAX_VERTICES, rotation_deviation, segment_deviations
+    rng = np.random.default_rng(4)
+    n_ref = 400
+    s = np.linspace(0.0, 1.0, n_ref)
+    ref_P = np.stack([0.3 * s, 0.1 * np.sin(6 * s), 0.05 * np.cos(4 * s)], axis=1)
+    ref_R = Rotation.from_rotvec(np.stack([0.4 * s, 0.2 * np.sin(5 * s), -0.3 * s], axis=1))
+    knots = np.array([0, 3, 10, 11, 40, 41 + BATCH_MAX_VERTICES + 20, 300, 330, 399])
+    # samples: 15 per segment along the reference, pushed off it by up to 0.6 mm / 0.8 deg
+    sample_knot = np.arange(len(knots)) * 15
+    u = np.concatenate([np.linspace(knots[i], knots[i + 1], 16)[:-1] for i in range(len(knots) - 1)] + [[399.0]])
+    P = np.stack([np.interp(u, np.arange(n_ref), ref_P[:, j]) for j in range(3)], axis=1)
+    P += rng.normal(0, 0.3e-3, P.shape)
+    R = Rotation.from_rotvec(np.stack([np.interp(u, np.arange(n_ref), ref_R.as_rotvec()[:, j]) for j in range(3)], 1))
+    R = Rotation.from_rotvec(rng.normal(0, np.radians(0.4), (len(u), 3))) * R
+    dev, rot = segment_deviations(P, R, sample_knot, knots, ref_P, ref_R)
+    for i in range(len(knots) - 1):
+        a, b = sample_knot[i], sample_knot[i + 1]
+        lo, hi = max(knots[i] - 1, 0), min(knots[i + 1] + 1, n_ref - 1)
+        assert dev[i] == pytest.approx(closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])[0].max(), abs=1e-12)
+        assert rot[i] == pytest.approx(rotation_deviation(P[a:b + 1], R[a:b + 1], ref_P[lo:hi + 1],
+                                                          ref_R[lo:hi + 1]), abs=1e-9)
+    assert dev.max() > 0.3e-3 and rot.max() > np.radians(0.5)        # the offsets are seen
+
+
 def test_decimate_keeps_the_forced_knots():
     rng = np.random.default_rng(0)
     T = np.repeat(np.eye(4)[None], 200, 0)

@@ -178,19 +178,24 @@ def local_poly_weights(times: np.ndarray, window_s: float, order: int, max_point
     idx = (start + half)[:, None] + offsets
     d = times[idx] - times[:, None]
     scale = np.maximum(np.abs(d).max(axis=1, keepdims=True), 1e-12)
-    V = (d / scale)[..., None] ** np.arange(order + 1)                 # (N, W, P)
+    u = d / scale
+    V = np.empty(d.shape + (order + 1,))                               # (N, W, P): powers of u
+    V[..., 0] = 1.0
+    for p in range(1, order + 1):
+        V[..., p] = V[..., p - 1] * u
     k = np.exp(-0.5 * (d / (window_s / 6.0)) ** 2) * stride            # (N, W) Gaussian weights
     # near the ends the window is one-sided: a straight line there (a cubic extrapolated to
     # the edge would amplify the noise several times)
     near = max(half // 3, 1)            # within one kernel sigma of an end
     edge = (np.arange(n) < near) | (np.arange(n) > n - 1 - near)
     V[edge, :, 2:] = 0.0
-    A = np.einsum("nwp,nw,nwq->npq", V, k, V)
+    Vk = V * k[..., None]
+    A = np.matmul(Vk.transpose(0, 2, 1), V)                            # sum_w k V^T V per sample
     A[edge, 2:, 2:] += np.eye(order - 1) if order >= 2 else 0.0
     e0 = np.zeros(order + 1)
     e0[0] = 1.0
     x = np.linalg.solve(A, np.broadcast_to(e0, (n, order + 1))[..., None])[..., 0]
-    w = np.einsum("nwp,np->nw", V, x) * k
+    w = np.matmul(Vk, x[..., None])[..., 0]
     return idx, w
 
 
@@ -202,6 +207,13 @@ def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
                      w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
+
+
+def _qmul_matrix(p: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices L(p) of quaternions p (..., 4), scalar last: _qmul(p, q) = L(p) q."""
+    x, y, z, w = np.moveaxis(p, -1, 0)
+    return np.stack([np.stack([w, -z, y, x], -1), np.stack([z, w, -x, y], -1),
+                     np.stack([-y, x, w, z], -1), np.stack([-x, -y, -z, w], -1)], -2)
 
 
 def _qlog(q: np.ndarray) -> np.ndarray:
@@ -237,7 +249,8 @@ def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: 
     ref = Q
     for _ in range(iterations):
         inv = ref * np.array([-1.0, -1.0, -1.0, 1.0])
-        rel = _qlog(_qmul(inv[:, None, :], Q[idx]))                      # (N, W, 3) in the tangent space at ref
+        # (N, W, 3) in the tangent space at ref: log(ref^-1 Q_k), the product as one matrix per row
+        rel = _qlog(np.matmul(Q[idx], np.swapaxes(_qmul_matrix(inv), -1, -2)))
         ref = _qmul(ref, _qexp(np.einsum("nk,nkd->nd", w, rel)))
         ref /= np.linalg.norm(ref, axis=1, keepdims=True)
     out[:, :3, :3] = Rotation.from_quat(ref).as_matrix()

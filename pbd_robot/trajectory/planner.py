@@ -16,13 +16,14 @@ from scipy.spatial.transform import Rotation
 
 from ..demonstration import Demonstration, demo_hash
 from ..errors import InputError, PlanError, UnreachableError
-from ..geometry import closest_on_polyline, pose_error
+from ..geometry import pose_error
 from ..provenance import Provenance
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
 from .events import Placed, place_events
 from .branches import choose_branch
-from .timing import Timed, concatenate, time_path, time_ptp
+from .timing import Timed, concatenate, join_at_rest, time_path, time_ptp
+from .deviation import segment_deviations
 from .waypoints import WaypointSettings, collapse_dwells, decimate, find_waypoints
 
 
@@ -135,7 +136,7 @@ class PlanResult:
 
 def _fk_many(robot, Q: np.ndarray) -> np.ndarray:
     """(M, 4, 4) T_base_tcp for joints Q (M, 6)."""
-    return np.stack([robot.fk_tcp(q) for q in Q])
+    return robot.fk_tcp_many(Q)
 
 
 @dataclass(frozen=True)
@@ -155,57 +156,58 @@ def _describe_unreachable(report, where: Callable[[int], str]) -> str:
     return "; ".join(parts) + more
 
 
-POSE_METRIC_M_PER_RAD = 0.02   # matching poses, a radian of rotation counts as 20 mm (1 deg ~ 0.35 mm)
-
-
-def _rotation_deviation(P: np.ndarray, R: Rotation, ref_P: np.ndarray, ref_R: Rotation) -> float:
-    """Largest orientation error [rad] of poses (P (n, 3), R) against a reference path
-    (ref_P (m, 3), ref_R): at the closest reference pose in position and rotation together
-    (rotation as a rotation vector from the first reference pose, weighted by
-    POSE_METRIC_M_PER_RAD, so that where the tool turns in place the comparison still finds
-    its place), slerped between the two reference poses around it."""
-    frame = ref_R[0].inv()
-    X = np.hstack([P, POSE_METRIC_M_PER_RAD * (frame * R).as_rotvec()])
-    V = np.hstack([ref_P, POSE_METRIC_M_PER_RAD * (frame * ref_R).as_rotvec()])
-    _, seg, tau = closest_on_polyline(X, V)
-    nxt = np.minimum(seg + 1, len(ref_P) - 1)
-    R_ref = ref_R[seg] * Rotation.from_rotvec(tau[:, None] * (ref_R[seg].inv() * ref_R[nxt]).as_rotvec())
-    return float((R_ref.inv() * R).magnitude().max())
-
-
 def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np.ndarray, q_start: np.ndarray,
                    limits: Limits, period_s: float, settings: PathSettings, min_speed_time: float | None,
                    where: Callable[[int], str], what: str, stops: np.ndarray = np.zeros(0, dtype=int),
                    holds_s: np.ndarray = np.zeros(0), scale0: np.ndarray | None = None) -> _PathLeg:
-    """Knots on a reference path ref_T (R, 4, 4): IK, time, check the TCP path against the
-    reference and the TCP speed; add knots / slow down where needed; repeat. ``stops``
-    (indices into the reference, each one of the knots): the robot rests there for
-    ``holds_s``. ``scale0`` (K,): the path speed at each knot starts as this fraction
-    (segment speeds); default 1."""
+    """Knots on a reference path ref_T (R, 4, 4): IK, then per part between stops: time,
+    check the TCP path against the reference and the TCP speed, add knots / slow down where
+    needed, repeat (:func:`_refine_part`). ``stops`` (indices into the reference, each one
+    of the knots): the robot rests there for ``holds_s``; a part starts and ends at rest, so
+    each is refined on its own. ``scale0`` (K,): the path speed at each knot starts as this
+    fraction (segment speeds); default 1."""
     ik = robot.ik_path(ref_T[knots], q_start)
     if not ik.report.ok:
         raise PlanError(f"{what}: part of the path cannot be reached, refusing to plan: "
                         + _describe_unreachable(ik.report, lambda i: where(int(knots[i]))))
-    q_knots = ik.q
     knots = np.asarray(knots)
-    scale = np.ones(len(knots)) if scale0 is None else np.asarray(scale0, dtype=np.float64).copy()
-    ref_P = ref_T[:, :3, 3]
-    ref_R = Rotation.from_matrix(ref_T[:, :3, :3])
+    scale = np.ones(len(knots)) if scale0 is None else np.asarray(scale0, dtype=np.float64)
+    ref = (ref_T[:, :3, 3], Rotation.from_matrix(ref_T[:, :3, :3]))
+    bounds = [0, *(int(k) for k in np.searchsorted(knots, stops)), len(knots) - 1]
+    parts, all_knots, all_q, dev, rot_dev = [], [knots[:1]], [ik.q[:1]], 0.0, 0.0
+    q_from = ik.q[0]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        q_part = ik.q[a:b + 1].copy()
+        q_part[0] = q_from            # exactly where the previous part came to rest
+        timed, k_part, q_k, d, r = _refine_part(robot, ref_T, ref, ref_t, knots[a:b + 1], q_part, scale[a:b + 1],
+                                                limits, period_s, settings, min_speed_time, where, what)
+        q_from = timed.q[-1]
+        parts.append(timed)
+        all_knots.append(k_part[1:]); all_q.append(q_k[1:])
+        dev, rot_dev = max(dev, d), max(rot_dev, r)
+    timed = join_at_rest(parts, holds_s, period_s)
+    return _PathLeg(timed, np.concatenate(all_q), np.concatenate(all_knots), dev, rot_dev, ik.report)
+
+
+def _refine_part(robot, ref_T, ref, ref_t, knots, q_knots, scale, limits: Limits, period_s: float,
+                 settings: PathSettings, min_speed_time, where, what):
+    """One part of a path leg, from rest to rest through knots (indices into the reference
+    ref_T, with ref = (positions, Rotation)) at joints q_knots: timed, then checked and
+    refined (knots added where the TCP leaves the reference, slowed where it is too fast)
+    until it holds or settings.max_refinements is reached. Returns (timed, knots, q_knots,
+    deviation [m], [rad])."""
+    ref_P, ref_R = ref
+    scale = scale.copy()
     for attempt in range(settings.max_refinements + 1):
         min_dur = None
         if ref_t is not None and min_speed_time is not None:
             min_dur = np.diff(ref_t[knots]) / min_speed_time
         timed = time_path(q_knots, limits, period_s, ref_P[knots], speed_scale=scale, min_durations=min_dur,
-                          stops=np.searchsorted(knots, stops), holds_s=holds_s, what=what)
+                          what=what)
         T_traj = _fk_many(robot, timed.q)
         P = T_traj[:, :3, 3]
-        R_traj = Rotation.from_matrix(T_traj[:, :3, :3])
-        dev, rot_dev = np.zeros(len(knots) - 1), np.zeros(len(knots) - 1)
-        for i in range(len(knots) - 1):
-            a, b = timed.knot[i], timed.knot[i + 1]
-            lo, hi = max(int(knots[i]) - 1, 0), min(int(knots[i + 1]) + 1, len(ref_P) - 1)
-            dev[i] = closest_on_polyline(P[a:b + 1], ref_P[lo:hi + 1])[0].max()
-            rot_dev[i] = _rotation_deviation(P[a:b + 1], R_traj[a:b + 1], ref_P[lo:hi + 1], ref_R[lo:hi + 1])
+        dev, rot_dev = segment_deviations(P, Rotation.from_matrix(T_traj[:, :3, :3]), timed.knot, knots,
+                                          ref_P, ref_R)
         speed = np.linalg.norm(np.diff(P, axis=0), axis=1) / period_s
         too_fast = np.zeros(len(knots) - 1, dtype=bool)
         if np.isfinite(limits.tcp_speed_max):
@@ -241,7 +243,7 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
                 new_knots.append(m); new_q.append(qm); new_scale.append(0.5 * (scale[i] + scale[i + 1]))
             new_knots.append(b); new_q.append(q_knots[i + 1]); new_scale.append(scale[i + 1])
         knots, q_knots, scale = np.asarray(new_knots), np.asarray(new_q), np.asarray(new_scale)
-    return _PathLeg(timed, q_knots, knots, float(dev.max(initial=0.0)), float(rot_dev.max(initial=0.0)), ik.report)
+    return timed, knots, q_knots, float(dev.max(initial=0.0)), float(rot_dev.max(initial=0.0))
 
 
 PTP_KNOT_STEP_RAD = 0.02   # knot spacing along a joint line timed as a path (largest joint) [rad]

@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 import ruckig
 from scipy.interpolate import CubicSpline
+from scipy.linalg import solve_banded
 
 from ..errors import PlanError
 from .model import DOF, Limits
@@ -178,6 +179,41 @@ def speed_profile(q: np.ndarray, P: np.ndarray | None, limits: Limits, speed_sca
     return _knot_times(x, ds)
 
 
+def clamped_spline(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Coefficients c (4, K-1, D) of the cubic spline through knots q (K, D) at times t (K,)
+    with zero velocity at both ends (what ``CubicSpline(t, q, bc_type="clamped").c`` holds,
+    without its per-call overhead): on segment i, q(t) = sum_k c[k, i] (t - t_i)^(3-k).
+    The knot slopes solve the tridiagonal system of continuous second derivatives."""
+    h = np.diff(t)[:, None]                                   # (K-1, 1)
+    delta = np.diff(q, axis=0) / h                            # (K-1, D) chord slopes
+    K = len(t)
+    m = np.zeros_like(q)                                      # knot slopes; clamped ends stay 0
+    if K > 2:
+        ab = np.zeros((3, K - 2))
+        ab[0, 1:] = h[:-2, 0]                                 # upper: h_{i-1} m_{i+1}
+        ab[1] = 2.0 * (h[:-1, 0] + h[1:, 0])                  # diagonal
+        ab[2, :-1] = h[2:, 0]                                 # lower: h_i m_{i-1}
+        rhs = 3.0 * (h[1:] * delta[:-1] + h[:-1] * delta[1:])
+        m[1:-1] = solve_banded((1, 1), ab, rhs, check_finite=False)
+    c = np.empty((4, K - 1, q.shape[1]))
+    c[0] = (m[:-1] + m[1:] - 2.0 * delta) / h**2
+    c[1] = (3.0 * delta - 2.0 * m[:-1] - m[1:]) / h
+    c[2] = m[:-1]
+    c[3] = q[:-1]
+    return c
+
+
+def _spline_at_knots(c: np.ndarray, T: np.ndarray, nu: int) -> np.ndarray:
+    """(K, D) derivative ``nu`` (1 or 2) of the spline c (4, K-1, D) at its K knots, segment
+    durations T (K-1,)."""
+    h = T[:, None]
+    if nu == 1:
+        start, end = c[2], 3.0 * c[0] * h**2 + 2.0 * c[1] * h + c[2]
+    else:
+        start, end = 2.0 * c[1], 6.0 * c[0] * h + 2.0 * c[1]
+    return np.concatenate([start, end[-1:]])
+
+
 def knot_states(q: np.ndarray, t: np.ndarray, limits: Limits, P: np.ndarray | None = None,
                 max_iterations: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pass-through states of knots q (K, 6) from a cubic spline q(t) in time, at rest at
@@ -197,13 +233,15 @@ def knot_states(q: np.ndarray, t: np.ndarray, limits: Limits, P: np.ndarray | No
     frac = np.linspace(0.0, 1.0, 6)[1:-1]
     for _ in range(max_iterations):
         t = np.concatenate([[0.0], np.cumsum(T)])
-        sp = CubicSpline(t, q, bc_type="clamped")
-        jerk = 6.0 * np.abs(sp.c[0])                                      # (K-1, 6) constant per segment
-        acc = np.abs(sp(t, 2))
+        c = clamped_spline(t, q)
+        jerk = 6.0 * np.abs(c[0])                                         # (K-1, 6) constant per segment
+        acc = np.abs(_spline_at_knots(c, T, 2))
         acc_seg = np.maximum(acc[:-1], acc[1:])                           # linear within a segment
-        tv = (t[:-1, None] + T[:, None] * frac[None, :]).ravel()
-        vel_seg = np.abs(sp(tv, 1)).reshape(K - 1, len(frac), DOF).max(axis=1)
-        vel_seg = np.maximum(vel_seg, np.maximum(np.abs(sp(t, 1))[:-1], np.abs(sp(t, 1))[1:]))
+        x = T[:, None, None] * frac[None, :, None]                        # (K-1, F, 1) inside each segment
+        vel_in = 3.0 * c[0][:, None] * x**2 + 2.0 * c[1][:, None] * x + c[2][:, None]
+        vel_seg = np.abs(vel_in).max(axis=1)
+        vel = np.abs(_spline_at_knots(c, T, 1))
+        vel_seg = np.maximum(vel_seg, np.maximum(vel[:-1], vel[1:]))
         factor = np.maximum.reduce([np.ones(K - 1), (vel_seg / vmax).max(axis=1),
                                     np.sqrt((acc_seg / amax).max(axis=1)), np.cbrt((jerk / jmax).max(axis=1))])
         if chord is not None:
@@ -220,7 +258,7 @@ def knot_states(q: np.ndarray, t: np.ndarray, limits: Limits, P: np.ndarray | No
         T = T * np.maximum(f, 1.0 + 1e-3 * (factor > 1.0 + 1e-6))
     else:
         pass  # the last spline is still used; ruckig enforces the limits, the checks judge the result
-    qd, qdd = sp(t, 1), sp(t, 2)
+    qd, qdd = _spline_at_knots(c, np.diff(t), 1), _spline_at_knots(c, np.diff(t), 2)   # the last spline's
     qd[[0, -1]] = 0.0
     qdd[[0, -1]] = 0.0
     return t, qd, qdd
@@ -259,13 +297,8 @@ def time_path(q: np.ndarray, limits: Limits, period_s: float, P: np.ndarray | No
             # target within about 1e-9 rad, and a step that small between the hold and the
             # next start is, over three periods, a jerk of about 1 rad/s^3
             q[b] = part.q[-1]
-            if i < len(stops):       # rest there: repeat the last sample (at rest)
-                n_hold = int(math.ceil(holds_s[i] / period_s - 1e-9))
-                part = Timed(np.concatenate([part.q, np.repeat(part.q[-1:], n_hold, 0)]),
-                             np.concatenate([part.qd, np.zeros((n_hold, DOF))]),
-                             np.concatenate([part.qdd, np.zeros((n_hold, DOF))]), part.knot, part.knot_t)
             parts.append(part)
-        return concatenate(parts, period_s)
+        return join_at_rest(parts, holds_s, period_s)
     if len(q) == 2:
         md = None if min_durations is None else float(min_durations[0])
         return time_ptp(q[0], q[1], limits, period_s, min_duration=md, what=what)
@@ -322,6 +355,21 @@ def time_joint_line(q0: np.ndarray, q1: np.ndarray, speed: float, acceleration: 
     s = time_ptp(np.zeros(DOF), np.full(DOF, D), lim, period_s, what="joint line")   # every column the same
     u = d / D
     return Timed(q0 + s.q[:, :1] * u, s.qd[:, :1] * u, s.qdd[:, :1] * u, s.knot, s.knot_t)
+
+
+def join_at_rest(parts: Sequence[Timed], holds_s: Sequence[float], period_s: float) -> Timed:
+    """Join timed pieces that each end at rest where the next starts, resting holds_s[i] [s]
+    (rounded up to whole periods) after piece i (len(parts) - 1 holds): the last sample
+    of the piece is repeated at rest."""
+    held = []
+    for i, part in enumerate(parts):
+        if i < len(holds_s):
+            n_hold = int(math.ceil(holds_s[i] / period_s - 1e-9))
+            part = Timed(np.concatenate([part.q, np.repeat(part.q[-1:], n_hold, 0)]),
+                         np.concatenate([part.qd, np.zeros((n_hold, DOF))]),
+                         np.concatenate([part.qdd, np.zeros((n_hold, DOF))]), part.knot, part.knot_t)
+        held.append(part)
+    return concatenate(held, period_s)
 
 
 def concatenate(parts: Sequence[Timed], period_s: float) -> Timed:
