@@ -107,6 +107,8 @@ class HandEyeResult:
         left out [m], [rad]; ``loo_worst`` names that sample
     warnings : things the operator should look at (pose diversity, geometry, noise)
     date : ISO 8601 time of the calibration
+    source_kind : where the samples' tool poses came from (the samples file's header):
+        ``synthetic`` (the synthetic rig) or ``cameras``; "" when not recorded
     """
     method: str
     T_base_cam: np.ndarray
@@ -119,6 +121,7 @@ class HandEyeResult:
     loo_worst: str
     warnings: tuple[str, ...]
     date: str
+    source_kind: str = ""
 
     @property
     def used(self) -> tuple[SampleResidual, ...]:
@@ -641,6 +644,8 @@ def handeye_to_dict(result: HandEyeResult) -> dict:
         "dropped": len(result.dropped),
         "dropped_samples": [{"index": r.index, "label": r.label, "reason": r.reason} for r in result.dropped],
     }
+    if result.source_kind:
+        doc["samples"]["source_kind"] = result.source_kind
     doc["rms"] = {"position_mm": result.rms_position_m * 1e3, "rotation_deg": opt(result.rms_rotation_rad, deg)}
     doc["leave_one_out_spread"] = {"position_mm": result.loo_spread_m * 1e3,
                                    "rotation_deg": result.loo_spread_rad * deg, "worst": result.loo_worst}
@@ -720,7 +725,8 @@ def load_handeye(path: str | os.PathLike) -> HandEyeResult:
         as_float(field(loo, "position_mm", path, "leave_one_out_spread: "), path, "leave_one_out_spread.position_mm") * 1e-3,
         math.radians(as_float(field(loo, "rotation_deg", path, "leave_one_out_spread: "), path,
                               "leave_one_out_spread.rotation_deg")),
-        str(loo.get("worst", "")), tuple(str(w) for w in warnings), str(doc.get("date", "")))
+        str(loo.get("worst", "")), tuple(str(w) for w in warnings), str(doc.get("date", "")),
+        str(samples.get("source_kind") or ""))
 
 
 def _now() -> str:

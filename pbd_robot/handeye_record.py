@@ -662,10 +662,13 @@ def record_touch(robot, camera: ToolCamera, out, header: Mapping[str, Any], read
     return RecordResult(Path(out), samples, tuple(skipped), stopped)
 
 
-def header_for(robot_address: str, robot_name: str, mode: str, source_name: str, stereo_path, tool_path) -> dict:
-    """The header fields of a samples or points file (provenance of the tool poses)."""
+def header_for(robot_address: str, robot_name: str, mode: str, source_name: str, stereo_path, tool_path,
+               source_kind: str = "") -> dict:
+    """The header fields of a samples or points file (provenance of the tool poses);
+    ``source_kind``: ``synthetic`` (the synthetic rig) or ``cameras``, carried into the
+    calibration made from the file (:func:`pbd_robot.provenance.samples_source_kind`)."""
     return {"robot": robot_address, "robot_model": robot_name, "mode": mode, "source": source_name,
-            "stereo": provenance(stereo_path), "tool": provenance(tool_path)}
+            "source_kind": source_kind, "stereo": provenance(stereo_path), "tool": provenance(tool_path)}
 
 
 __all__ = ["RecordSettings", "TourSettings", "ToolCamera", "ToolMeasurement", "CalibrationTour", "RecordResult",

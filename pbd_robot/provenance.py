@@ -38,18 +38,24 @@ REAL_SOURCES = ("cameras", "video", "images")
 class CalibrationRecord:
     """kind : "stereo" | "handeye"; file : the file name as it was opened; sha256 : hex
     digest of its bytes; method : how it was made (``synthetic-truth`` for the shipped
-    files)."""
+    files); source_kind : where the samples it was computed from came from (the hand-eye
+    file's ``samples.source_kind``: ``synthetic`` for the synthetic rig), "" if not recorded.
+    A record is synthetic when its method is synthetic-truth or its samples are synthetic."""
     kind: str
     file: str
     sha256: str
     method: str
+    source_kind: str = ""
 
     @property
     def synthetic(self) -> bool:
-        return self.method == SYNTHETIC
+        return self.method == SYNTHETIC or self.source_kind == SYNTHETIC_SOURCE
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "file": self.file, "sha256": self.sha256, "method": self.method}
+        doc = {"kind": self.kind, "file": self.file, "sha256": self.sha256, "method": self.method}
+        if self.source_kind:
+            doc["source_kind"] = self.source_kind
+        return doc
 
     @staticmethod
     def from_dict(doc: Any, where: str) -> "CalibrationRecord":
@@ -58,10 +64,14 @@ class CalibrationRecord:
             raise InputError(f"{where}: a calibration record is a mapping of kind, file, sha256 and method (strings)")
         if doc["kind"] not in KINDS:
             raise InputError(f"{where}: calibration kind must be one of {', '.join(KINDS)}, got {doc['kind']!r}")
-        return CalibrationRecord(doc["kind"], doc["file"], doc["sha256"], doc["method"])
+        source = doc.get("source_kind", "")
+        if not isinstance(source, str):
+            raise InputError(f"{where}: a calibration record's source_kind must be a string, got {source!r}")
+        return CalibrationRecord(doc["kind"], doc["file"], doc["sha256"], doc["method"], source)
 
     def __str__(self) -> str:
-        return f"{self.kind} calibration {self.file} (method {self.method}, sha256 {self.sha256[:12]})"
+        samples = f", samples from the {self.source_kind} source" if self.source_kind else ""
+        return f"{self.kind} calibration {self.file} (method {self.method}{samples}, sha256 {self.sha256[:12]})"
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -71,9 +81,36 @@ def file_sha256(path: str | os.PathLike) -> str:
         raise InputError(f"{path}: cannot read ({e.strerror})") from None
 
 
-def handeye_record(path: str | os.PathLike, method: str) -> CalibrationRecord:
-    """The record of a hand-eye file already read (``method`` from :func:`load_handeye`)."""
-    return CalibrationRecord("handeye", str(path), file_sha256(path), str(method))
+def handeye_record(path: str | os.PathLike, method: str, source_kind: str = "") -> CalibrationRecord:
+    """The record of a hand-eye file already read (``method`` and ``source_kind`` from
+    :func:`load_handeye`)."""
+    return CalibrationRecord("handeye", str(path), file_sha256(path), str(method), str(source_kind))
+
+
+def samples_source_kind(path: str | os.PathLike) -> str:
+    """Where the tool poses of a samples or points file came from, by its header line (see
+    :mod:`pbd_robot.handeye_record`): its ``source_kind``; for a header written before that
+    field, ``synthetic`` when its ``source`` is the synthetic rig; "" without a header."""
+    import json
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                if line.strip() and not line.lstrip().startswith("#"):
+                    break
+            else:
+                return ""
+    except (OSError, UnicodeDecodeError):
+        return ""       # the samples reader names what is wrong with the file
+    try:
+        head = json.loads(line)
+    except json.JSONDecodeError:
+        return ""
+    if not isinstance(head, dict) or "format" not in head:
+        return ""
+    kind = head.get("source_kind")
+    if isinstance(kind, str) and kind:
+        return kind
+    return SYNTHETIC_SOURCE if str(head.get("source", "")).startswith("synthetic rig") else ""
 
 
 def stereo_record(path: str | os.PathLike) -> CalibrationRecord:
@@ -116,7 +153,8 @@ class Provenance:
     calibrations: tuple[CalibrationRecord, ...] = ()
 
     def hash_bytes(self) -> bytes:
-        text = "\0".join([self.tcp_source] + [f"{r.kind},{r.file},{r.sha256},{r.method}" for r in self.calibrations])
+        text = "\0".join([self.tcp_source] + [f"{r.kind},{r.file},{r.sha256},{r.method}"
+                                              + (f",{r.source_kind}" if r.source_kind else "") for r in self.calibrations])
         return np.ascontiguousarray(self.T_flange_tcp, dtype="<f8").tobytes() + text.encode()
 
     def to_dict(self) -> dict:
@@ -129,8 +167,12 @@ class Provenance:
 
 
 def _synthetic_message(records, what: str) -> str:
-    names = " and ".join(f"{r.file} ({r.kind})" for r in records)
-    return (f"{what} rests on the shipped synthetic calibration {names}, method {SYNTHETIC}: it describes the "
+    def name(r: CalibrationRecord) -> str:
+        if r.method == SYNTHETIC:
+            return f"the shipped synthetic calibration {r.file} ({r.kind}, method {SYNTHETIC})"
+        return (f"{r.file} ({r.kind}, method {r.method}), calibrated from samples of the synthetic rig "
+                f"(recorded with --source sim)")
+    return (f"{what} rests on {' and '.join(name(r) for r in records)}: it describes the "
             f"synthetic cell and serves only the synthetic source (teach --source sim) and the simulated arm "
             f"(--robot sim); calibrate this cell (pbd-robot calibrate stereo, calibrate handeye or calibrate touch, "
             f"into ./calib/) and teach and plan again")
@@ -183,7 +225,7 @@ def plan_inputs(metadata: Mapping[str, Any], where: str, handeye_path: str | os.
     from .tcp import choose_tcp
     path = handeye_path or default_file("calib", "handeye.yaml")
     he = load_handeye(path)
-    he_rec = handeye_record(path, he.method)
+    he_rec = handeye_record(path, he.method, he.source_kind)
     refuse_synthetic_for_plan(metadata, he_rec, where)
     T_flange_tcp, source = choose_tcp(tcp, tcp_file, he, path)
     demo_recs = demo_records(metadata, where)

@@ -71,10 +71,12 @@ def test_recorded_on_the_simulated_arm_the_samples_recover_T_base_cam(tmp_path, 
     lines = samples.read_text().splitlines()
     header = json.loads(lines[0])
     assert header["format"] == "pbd-robot.handeye-samples" and header["robot"] == "sim" and header["mode"] == "generated"
+    assert header["source_kind"] == "synthetic"
     assert len(header["stereo"]["sha256"]) == 64 and header["tool"]["file"].endswith("tool.yaml")
     assert len(lines) == 13 and all(json.loads(l)["frames"] == 1 for l in lines[1:])
     assert main(["calibrate", "handeye", "--samples", str(samples), "--out", str(out)]) == 0
     he = load_handeye(out)
+    assert he.method == "robot-held-tool" and he.source_kind == "synthetic"     # kept: a UR refuses it
     e_mm, e_deg = errors_mm_deg(he.T_base_cam, T_BASE_CAM)
     assert e_mm < 2.5 and e_deg < 0.2, f"{e_mm:.2f} mm {e_deg:.3f} deg"
     x_mm, x_deg = errors_mm_deg(he.T_flange_tool, true_flange_tool())

@@ -129,6 +129,67 @@ def test_synthetic_calibration_serves_only_the_synthetic_cell(tmp_path, capsys, 
     assert err.count("\n") == 1 and SYNTHETIC in err and "ur://127.0.0.9" in err and "cannot connect" not in err
 
 
+def _samples_file(path, T_base_cam, source_kind, source_name):
+    """A samples file as ``calibrate handeye --record`` writes it (header_for, then one pair a
+    line), of the synthetic cell's geometry: flange poses from the generator, tool poses
+    seen through T_base_cam with the tool 0.15 m out on the flange."""
+    import json
+
+    from pbd_robot.handeye import SAMPLES_FORMAT, generate_calibration_poses
+    from pbd_robot.handeye_record import header_for
+    X = make_T(matrix_from_rotvec(np.array([0.1, -0.2, 0.3])), [0.01, 0.02, 0.15])
+    A = generate_calibration_poses(np.array([0.45, 0.1, 0.25]), 14, T_flange_tool=X, seed=3)
+    header = {"format": SAMPLES_FORMAT, "version": 1,
+              **header_for("sim", "ur5e", "generated", source_name, None, None, source_kind)}
+    lines = [json.dumps(header)] + [json.dumps({"T_base_flange": np.asarray(a).tolist(),
+                                                "T_cam_tool": (np.linalg.inv(T_base_cam) @ a @ X).tolist()})
+                                    for a in A]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_a_calibration_from_samples_of_the_synthetic_rig_serves_only_the_synthetic_cell(tmp_path, capsys,
+                                                                                         demo_and_cam):
+    """calibrate handeye --samples of a file recorded with --source sim: method robot-held-tool, but
+    the file keeps that its samples are synthetic (samples.source_kind), the trajectory's record
+    too, and a replay of it on a UR is refused naming the file; samples from cameras are not."""
+    from pbd_robot.handeye import load_handeye
+    from pbd_robot.provenance import SYNTHETIC_SOURCE, samples_source_kind
+    demo, T_base_cam = demo_and_cam
+    sim = _samples_file(tmp_path / "sim.jsonl", T_base_cam, SYNTHETIC_SOURCE, "synthetic rig (live)")
+    cams = _samples_file(tmp_path / "cams.jsonl", T_base_cam, "cameras", "cameras 0,1")
+    assert samples_source_kind(sim) == SYNTHETIC_SOURCE and samples_source_kind(cams) == "cameras"
+    # a header written before source_kind was recorded: the synthetic rig by its name
+    old = tmp_path / "old.jsonl"
+    old.write_text(sim.read_text().replace('"source_kind": "synthetic", ', ""))
+    assert '"source_kind"' not in old.read_text().splitlines()[0] and samples_source_kind(old) == SYNTHETIC_SOURCE
+    for name in ("sim", "cams"):
+        assert main(["calibrate", "handeye", "--samples", str(tmp_path / f"{name}.jsonl"),
+                     "--out", str(tmp_path / f"he-{name}.yaml")]) == 0
+    capsys.readouterr()
+    he_sim = load_handeye(tmp_path / "he-sim.yaml")
+    assert he_sim.method == "robot-held-tool" and he_sim.source_kind == SYNTHETIC_SOURCE
+    assert load_handeye(tmp_path / "he-cams.yaml").source_kind == "cameras"
+    # a demonstration of the synthetic source on a non-synthetic stereo calibration: planned on either
+    d = _demo_from(tmp_path, demo, SYNTHETIC_SOURCE, "chessboard")
+    for name in ("sim", "cams"):
+        assert main(["plan", str(d), "--handeye", str(tmp_path / f"he-{name}.yaml"),
+                     "--out", str(tmp_path / f"{name}.json")]) == 0
+    capsys.readouterr()
+    records = load_trajectory(tmp_path / "sim.json").provenance.calibrations
+    assert [(r.method, r.source_kind) for r in records] == [("chessboard", ""), ("robot-held-tool", SYNTHETIC_SOURCE)]
+    assert main(["replay", str(tmp_path / "sim.json"), "--robot", "ur://127.0.0.9", "--yes"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "he-sim.yaml" in err and "synthetic rig" in err and "cannot connect" not in err
+    # the one from camera samples is not refused for its provenance (it gets as far as connecting)
+    assert main(["replay", str(tmp_path / "cams.json"), "--robot", "ur://127.0.0.9", "--yes"]) == 1
+    assert "synthetic" not in capsys.readouterr().err
+    # and a demonstration taught from cameras is not planned on the synthetic samples' calibration
+    real = _demo_from(tmp_path, demo, "cameras", "chessboard")
+    assert main(["plan", str(real), "--handeye", str(tmp_path / "he-sim.yaml"), "--out", str(tmp_path / "r.json")]) == 1
+    assert "synthetic rig" in capsys.readouterr().err
+
+
 def test_active_tcp_comparison():
     T = parse_tcp("0,0,0.15,0,0,0")
     assert check_active_tcp(parse_tcp("0,0,0.1504,0,0,0.0017"), T, "ur://x") == ""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import replace
 
 import numpy as np
 
@@ -13,6 +14,7 @@ from ..errors import InputError
 from ..geometry import rotvec_from_matrix
 from ..handeye import (ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points, load_pose_pairs,
                        load_touch_points, save_handeye)
+from ..provenance import samples_source_kind
 from . import input_path
 
 DEFAULT_OUT = "calib/handeye.yaml"
@@ -68,6 +70,7 @@ def _calibrate_handeye(args) -> int:
     noise = ExpectedNoise(args.noise_mm * 1e-3, math.radians(args.noise_deg))
     A, B, labels = load_pose_pairs(args.samples)
     result = calibrate_robot_held(A, B, labels=labels, noise=noise, drop_outliers=not args.keep_outliers)
+    result = replace(result, source_kind=samples_source_kind(args.samples))
     _report(result)
     print(f"wrote {save_handeye(result, args.out or DEFAULT_OUT)}")
     return 0
@@ -82,6 +85,7 @@ def _calibrate_touch(args) -> int:
     P_base, P_cam, labels = load_touch_points(args.points)
     result = calibrate_touch_points(P_base, P_cam, labels=labels, noise_m=args.noise_mm * 1e-3,
                                     drop_outliers=not args.keep_outliers)
+    result = replace(result, source_kind=samples_source_kind(args.points))
     _report(result)
     print(f"wrote {save_handeye(result, args.out or DEFAULT_OUT)}")
     return 0
@@ -139,6 +143,7 @@ def _record(args, touch: bool) -> int:
     from contextlib import ExitStack
 
     from ..handeye_record import RecordSettings, ToolCamera, header_for
+    from ..provenance import SYNTHETIC_SOURCE
     from ..kinematics import load_robot
     from ..resources import default_file
     from ..robot import parse_address
@@ -180,7 +185,8 @@ def _record(args, touch: bool) -> int:
         source = stack.enter_context(_record_source(args, source_kind, robot, flange, extra, tool))
         camera = ToolCamera(source, Tracker(rig, tool), settings)
         mode = "touch" if touch else ("jogged" if args.jogged else "generated")
-        header = header_for(args.address, model.name, mode, source.name, stereo_path, tool_path)
+        header = header_for(args.address, model.name, mode, source.name, stereo_path, tool_path,
+                            SYNTHETIC_SOURCE if source_kind == "sim" else source_kind)
         if touch:
             result = _record_touch(args, robot, camera, header, extra)
         elif args.jogged:

@@ -104,7 +104,7 @@ def _teach(args) -> int:
     from ..handeye import load_handeye
     handeye_path = args.handeye or default_file("calib", "handeye.yaml")
     he = load_handeye(handeye_path)
-    records.append(handeye_record(handeye_path, he.method))
+    records.append(handeye_record(handeye_path, he.method, he.source_kind))
     if args.robot:
         from ..kinematics import load_robot
         model = load_robot(args.robot)
