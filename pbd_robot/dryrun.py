@@ -37,7 +37,8 @@ import numpy as np
 from .errors import InputError
 from .files import atomic_write_text, check_format, json_plain, load_document
 from .geometry import inv_T
-from .kinematics import SingularityThresholds, load_robot
+from .kinematics import load_robot
+from .reachability import SingularityThresholds
 from .sim.arm import Cell, PyBulletArm, load_cell
 from .trajectory.model import Limits, Trajectory, check_limits
 

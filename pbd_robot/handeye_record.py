@@ -393,7 +393,7 @@ def plan_tour(model, q_start: np.ndarray, settings: TourSettings = TourSettings(
     """
     from .dryrun import DryRunSettings, dry_run
     from .errors import DryRunFailed
-    from .kinematics import SingularityThresholds
+    from .reachability import SingularityThresholds
     from .sim.arm import Cell
     flange = model.with_tcp(np.eye(4))
     q_start = np.asarray(q_start, dtype=float)

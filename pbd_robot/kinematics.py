@@ -30,23 +30,15 @@ import pinocchio as pin
 from .errors import InputError, UnreachableError
 from .files import as_array, as_float, check_format, field, load_document
 from .geometry import inv_T, is_rigid, make_T, matrix_from_rotvec
+from .reachability import (BRANCH_FLIP, ELBOW_SINGULARITY, JOINT_LIMIT, LOW_MANIPULABILITY, NO_CONVERGENCE,
+                           OUT_OF_REACH, SHOULDER_SINGULARITY, WRIST_SINGULARITY, PathIK, ReachabilityReport,
+                           SingularityThresholds)
 from .resources import packaged_file
+from .ur_ik import DHTable, ur_ik_branches
 
 ROBOT_FORMAT = "pbd-robot.robot"
 N_JOINTS = 6
 TWO_PI = 2.0 * math.pi
-
-# reasons a sample is not reachable (UnreachableError.reason) or is flagged
-OUT_OF_REACH = "out of reach"
-JOINT_LIMIT = "joint limit"
-NO_CONVERGENCE = "did not converge"
-WRIST_SINGULARITY = "wrist singularity"
-ELBOW_SINGULARITY = "elbow singularity"
-SHOULDER_SINGULARITY = "shoulder singularity"
-LOW_MANIPULABILITY = "low manipulability"
-BRANCH_FLIP = "branch flip"
-UNREACHABLE_REASONS = (OUT_OF_REACH, JOINT_LIMIT, NO_CONVERGENCE)
-
 
 # --- plain values ---------------------------------------------------------------------
 
@@ -78,195 +70,6 @@ def home_q(limits: JointLimits) -> np.ndarray:
     """(6,) the home configuration ``HOME_Q_RAD`` within ``limits`` [rad]: the IK's default
     seed and the simulated arm's starting pose."""
     return np.clip(np.array(HOME_Q_RAD), limits.q_min, limits.q_max)
-
-
-@dataclass(frozen=True)
-class DHTable:
-    """Standard DH parameters, (6,) each: ``T_base_flange = prod_i Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``."""
-    a: np.ndarray       # [m]
-    d: np.ndarray       # [m]
-    alpha: np.ndarray   # [rad]
-
-    @property
-    def is_ur(self) -> bool:
-        """True if the table has UR's structure (what the closed-form IK needs)."""
-        ur_alpha = np.array([math.pi / 2, 0, 0, math.pi / 2, -math.pi / 2, 0])
-        zero_a = self.a[[0, 3, 4, 5]]
-        zero_d = self.d[[1, 2]]
-        return bool(np.allclose(self.alpha, ur_alpha, atol=1e-12) and np.all(zero_a == 0) and np.all(zero_d == 0))
-
-
-def dh_fk(dh: DHTable, q: np.ndarray) -> np.ndarray:
-    """T_base_flange (4, 4) from the DH table and joints q (6,) [rad], plain numpy."""
-    T = np.eye(4)
-    for a, d, alpha, th in zip(dh.a, dh.d, dh.alpha, np.asarray(q, dtype=float)):
-        ct, st, ca, sa = math.cos(th), math.sin(th), math.cos(alpha), math.sin(alpha)
-        T = T @ np.array([[ct, -st * ca, st * sa, a * ct],
-                          [st, ct * ca, -ct * sa, a * st],
-                          [0.0, sa, ca, d],
-                          [0.0, 0.0, 0.0, 1.0]])
-    return T
-
-
-@dataclass(frozen=True)
-class SingularityThresholds:
-    """When a reachable sample is flagged as near a singularity.
-
-    wrist : |sin q5| below this (joints 4 and 6 aligned)
-    elbow : |sin q3| below this (arm stretched or folded)
-    shoulder_m : wrist centre closer than this [m] to the shoulder-singular surface
-    manipulability : sqrt(det(J J^T)) of the TCP Jacobian (m and rad rows, unit m^3) below
-        this; None = 1e-4 (reach_m / 0.85 m)^3 (about the 0.5 % quantile of random UR5e
-        configurations, whose median is 0.014)
-    """
-    wrist: float = 0.05
-    elbow: float = 0.05
-    shoulder_m: float = 0.02
-    manipulability: float | None = None
-
-
-@dataclass(frozen=True)
-class ReachabilityReport:
-    """Reachability of every sample of a path, with the worst margins.
-
-    reachable : (N,) bool, an IK solution within limits and tolerances exists
-    flags : per sample, the tuple of problems (UNREACHABLE_REASONS, singularities, BRANCH_FLIP)
-    details : per sample, the text explaining the flags ('' if none)
-    joint_margin : (N,) smallest distance to a joint limit [rad] (nan if unreachable)
-    manipulability : (N,) sqrt(det(J J^T)) (nan if unreachable)
-    sigma_min : (N,) smallest singular value of the TCP Jacobian (nan if unreachable)
-    wrist, elbow : (N,) |sin q5|, |sin q3| (nan if unreachable or not a UR arm)
-    shoulder_m : (N,) wrist-centre distance from the shoulder singularity [m] (nan likewise)
-    max_joint_step : (N,) largest joint change from the previous reachable sample [rad]
-    """
-    reachable: np.ndarray
-    flags: tuple
-    details: tuple
-    joint_margin: np.ndarray
-    manipulability: np.ndarray
-    sigma_min: np.ndarray
-    wrist: np.ndarray
-    elbow: np.ndarray
-    shoulder_m: np.ndarray
-    max_joint_step: np.ndarray
-
-    @property
-    def n(self) -> int:
-        return int(self.reachable.shape[0])
-
-    @property
-    def ok(self) -> bool:
-        """True if every sample is reachable and none is flagged."""
-        return bool(np.all(self.reachable)) and not any(self.flags)
-
-    @property
-    def failing(self) -> np.ndarray:
-        """Indices of samples that are unreachable or flagged."""
-        return np.array([i for i, f in enumerate(self.flags) if f], dtype=int)
-
-    def count(self, flag: str) -> int:
-        return sum(1 for f in self.flags if flag in f)
-
-    def worst(self) -> dict:
-        """The worst margins over the reachable samples, each with its sample index."""
-        out = {}
-        for name in ("joint_margin", "manipulability", "sigma_min", "wrist", "elbow", "shoulder_m"):
-            v = getattr(self, name)
-            if np.all(np.isnan(v)):
-                out[name] = (float("nan"), -1)
-            else:
-                i = int(np.nanargmin(v))
-                out[name] = (float(v[i]), i)
-        s = self.max_joint_step
-        i = int(np.nanargmax(s)) if not np.all(np.isnan(s)) else -1
-        out["max_joint_step"] = (float(s[i]) if i >= 0 else float("nan"), i)
-        return out
-
-    def summary(self, max_lines: int = 10) -> str:
-        """Text: one line of totals, the worst margins, then up to ``max_lines`` failing samples."""
-        n_bad = int(np.sum(~self.reachable))
-        lines = [f"{self.n} samples: {self.n - n_bad} reachable, {n_bad} unreachable, "
-                 f"{len(self.failing)} with problems" + (" - OK" if self.ok else "")]
-        w = self.worst()
-        if np.any(self.reachable):
-            lines.append(
-                f"worst: joint-limit margin {w['joint_margin'][0]:.3f} rad (sample {w['joint_margin'][1]}), "
-                f"manipulability {w['manipulability'][0]:.2e} (sample {w['manipulability'][1]}), "
-                f"|sin q5| {w['wrist'][0]:.3f}, |sin q3| {w['elbow'][0]:.3f}, shoulder {w['shoulder_m'][0]*1e3:.1f} mm, "
-                f"largest joint step {w['max_joint_step'][0]:.3f} rad (sample {w['max_joint_step'][1]})")
-        bad = sorted(self.failing, key=lambda i: (0 if not self.reachable[i] else 1 if BRANCH_FLIP in self.flags[i] else 2, i))
-        for i in bad[:max_lines]:
-            lines.append(f"sample {i}: {self.details[i]}")
-        if len(bad) > max_lines:
-            lines.append(f"... and {len(bad) - max_lines} more")
-        return "\n".join(lines)
-
-
-@dataclass(frozen=True)
-class PathIK:
-    """Joint path for a TCP path: q (N, 6) [rad] (rows of unreachable samples are nan) and its report."""
-    q: np.ndarray
-    report: ReachabilityReport
-
-
-# --- closed-form UR IK -------------------------------------------------------------------
-
-def ur_ik_branches(dh: DHTable, T_base_flange: np.ndarray, q6_hint: float = 0.0):
-    """All closed-form solutions of a UR arm (DH with UR's structure) for a flange pose.
-
-    T_base_flange : (4, 4) pose of the flange in the base frame [m]
-    q6_hint : wrist-3 angle used when the wrist is singular (sin q5 = 0) [rad]
-    Returns (solutions, why): solutions is a list of up to 8 tuples of 6 angles (not
-    wrapped, no joint limits applied); why is '' or the reason none exists.
-    Arguments of acos within 1e-9 of +-1 are clipped (boundary of the workspace); the
-    caller verifies with FK.
-    """
-    d1, d4, d5, d6 = float(dh.d[0]), float(dh.d[3]), float(dh.d[4]), float(dh.d[5])
-    a2, a3 = float(dh.a[1]), float(dh.a[2])
-    (xx, yx, zx, px), (xy, yy, zy, py), (xz, yz, zz, pz), _ = T_base_flange.tolist()
-    # wrist centre (origin of DH frame 5): flange minus d6 along the flange z axis
-    p5x, p5y, p5z = px - d6 * zx, py - d6 * zy, pz - d6 * zz
-    r = math.hypot(p5x, p5y)
-    if r < abs(d4) * (1 - 1e-12):
-        return [], f"wrist centre {r*1e3:.1f} mm from the base axis, closer than the shoulder offset {abs(d4)*1e3:.1f} mm"
-    psi = math.atan2(p5y, p5x)
-    phi = math.acos(min(1.0, d4 / r)) if r > 0 else 0.0
-    sols = []
-    why = ""
-    acos, atan2, sin, cos = math.acos, math.atan2, math.sin, math.cos
-    for q1 in (psi + phi + math.pi / 2, psi - phi + math.pi / 2):
-        s1, c1 = sin(q1), cos(q1)
-        c5 = (px * s1 - py * c1 - d4) / d6
-        if abs(c5) > 1 + 1e-9:
-            why = why or f"wrist cannot turn the flange into this orientation (cos q5 = {c5:.3f})"
-            continue
-        q5a = acos(max(-1.0, min(1.0, c5)))
-        # components of the joint-2 axis z1 = (s1, -c1, 0) on the flange x and y axes
-        x_z1 = xx * s1 - xy * c1
-        y_z1 = yx * s1 - yy * c1
-        for q5 in (q5a, -q5a):
-            s5, c5_ = sin(q5), cos(q5)
-            q6 = q6_hint if abs(s5) < 1e-10 else atan2(-y_z1 / s5, x_z1 / s5)
-            s6, c6 = sin(q6), cos(q6)
-            # T_0_5 = T_0_6 inv(A6), T_0_4 = T_0_5 inv(A5), T_1_4 = inv(A1) T_0_4 (UR structure)
-            a0 = (c6 * xx - s6 * yx, c6 * xy - s6 * yy, c6 * xz - s6 * yz)     # x5
-            a1 = (s6 * xx + c6 * yx, s6 * xy + c6 * yy, s6 * xz + c6 * yz)     # y5
-            x4 = (c5_ * a0[0] - s5 * zx, c5_ * a0[1] - s5 * zy, c5_ * a0[2] - s5 * zz)
-            p4 = (p5x + d5 * a1[0], p5y + d5 * a1[1], p5z + d5 * a1[2])
-            x = c1 * p4[0] + s1 * p4[1]
-            y = p4[2] - d1
-            c3 = (x * x + y * y - a2 * a2 - a3 * a3) / (2 * a2 * a3)
-            if abs(c3) > 1 + 1e-9:
-                why = why or (f"wrist centre {math.hypot(x, y)*1e3:.1f} mm from the shoulder in the arm plane, "
-                              f"reachable {abs(abs(a2) - abs(a3))*1e3:.1f}..{(abs(a2) + abs(a3))*1e3:.1f} mm")
-                continue
-            q3a = acos(max(-1.0, min(1.0, c3)))
-            phi4 = atan2(x4[2], c1 * x4[0] + s1 * x4[1])
-            base2 = atan2(y, x)
-            for q3 in (q3a, -q3a):
-                q2 = base2 - atan2(a3 * sin(q3), a2 + a3 * cos(q3))
-                sols.append((q1, q2, q3, phi4 - q2 - q3, q5, q6))
-    return sols, ("" if sols else why)
 
 
 def _rigid_mask(T: np.ndarray, tol: float = 1e-6) -> np.ndarray:

@@ -12,8 +12,9 @@ import yaml
 from pbd_robot.cli import main as cli_main
 from pbd_robot.errors import InputError, UnreachableError
 from pbd_robot.geometry import make_T, random_rotation, rotvec_from_matrix
-from pbd_robot.kinematics import (BRANCH_FLIP, JOINT_LIMIT, OUT_OF_REACH, SHOULDER_SINGULARITY, WRIST_SINGULARITY,
-                                  JointLimits, load_robot, shipped_robots, ur_ik_branches)
+from pbd_robot.kinematics import JointLimits, load_robot, shipped_robots
+from pbd_robot.reachability import BRANCH_FLIP, JOINT_LIMIT, OUT_OF_REACH, SHOULDER_SINGULARITY, WRIST_SINGULARITY
+from pbd_robot.ur_ik import ur_ik_branches
 from pbd_robot.resources import packaged_file
 from pbd_robot.testing import (beyond_reach_poses, demo_path, outside_limits_poses, pose_errors, random_joints,
                                reach_bound)

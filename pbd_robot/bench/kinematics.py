@@ -23,7 +23,9 @@ import time
 import numpy as np
 
 from ..errors import UnreachableError
-from ..kinematics import BRANCH_FLIP, RobotModel, dh_fk, load_robot, shipped_robots
+from ..kinematics import RobotModel, load_robot, shipped_robots
+from ..reachability import BRANCH_FLIP
+from ..ur_ik import dh_fk
 from ..testing import beyond_reach_poses, demo_path, outside_limits_poses, pose_errors, random_joints
 from . import format_table, write_results
 

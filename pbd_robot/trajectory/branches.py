@@ -1,7 +1,7 @@
 """Choosing the arm's configuration for a path, before timing it.
 
 A UR arm reaches most poses in up to eight configurations (shoulder, elbow, wrist:
-:func:`~pbd_robot.kinematics.ur_ik_branches`); path IK keeps the one it starts in. The
+:func:`~pbd_robot.ur_ik.ur_ik_branches`); path IK keeps the one it starts in. The
 nearest to a seed is not always a good one: the upper arm may lie in the table, or the
 path may cross a singularity in it. :func:`choose_branch` follows the path's knots in
 every configuration of its first pose, keeps those that reach every knot without a flip
@@ -52,7 +52,7 @@ def _label(q: np.ndarray) -> str:
 
 def _candidates(robot, T_first: np.ndarray, q_pref: np.ndarray) -> list[np.ndarray]:
     """Joints within the limits for each configuration of the first pose, nearest to q_pref first."""
-    from ..kinematics import ur_ik_branches
+    from ..ur_ik import ur_ik_branches
     seeds = []
     if getattr(robot, "dh", None) is not None:
         T_flange = T_first @ np.linalg.inv(robot.T_flange_tcp)
