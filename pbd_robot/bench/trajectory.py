@@ -119,6 +119,7 @@ def cell_sweep(robot, n: int, cell=None) -> dict:
 
 
 def main(args) -> int:
+    import os
     import time
 
     from ..dryrun import DryRunSettings, dry_run
@@ -183,7 +184,7 @@ def main(args) -> int:
     # end to end: a continuous demonstration of about args.samples samples, without and with stops
     timing = {}
     for kind in ("no stops", "with stops"):
-        stage_rows, totals, yard, samples = [], [], [], []
+        stage_rows, totals, cpu, yard, samples = [], [], [], [], []
         stage_sum: dict[str, list[float]] = {}
         for seed in range(args.seeds):
             rng = np.random.default_rng(100 + seed)
@@ -193,13 +194,14 @@ def main(args) -> int:
                 sd = synthetic_demo(rng, "waypoints", n_waypoints=8, rate_hz=args.samples / 16.0, n_outliers=10,
                                     n_poor=5)
             req = PlanRequest(sd.demo, robot, sd.T_base_cam, speed=0.5, cell=cell)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = plan(req)
-            elapsed = time.perf_counter() - t0
+            elapsed, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             if not dry_run(res.trajectory, DryRunSettings(cell=cell), robot).passed:
                 failed_dry_runs.append(f"planning time, {kind}, seed {seed}")
                 continue
             totals.append(elapsed)
+            cpu.append(cpu_s)
             samples.append(len(sd.demo))
             for k, v in res.stage_s.items():
                 stage_sum.setdefault(k, []).append(v)
@@ -214,14 +216,17 @@ def main(args) -> int:
         for k, v in stage_sum.items():
             stage_rows.append([k, f"{np.median(v) * 1e3:.0f}"])
         stage_rows.append(["total (end to end)", f"{np.median(totals) * 1e3:.0f}"])
+        stage_rows.append(["... its CPU time (this process)", f"{np.median(cpu) * 1e3:.0f}"])
         stage_rows.append([f"yardstick: ik_path of all raw poses", f"{np.median(yard) * 1e3:.0f}"])
         print()
         print(format_table(f"planning a continuous demonstration, {kind} ({int(np.median(samples))} samples, "
                            f"median of {len(totals)})", ["stage", "ms"], stage_rows))
         print(f"end to end {np.median(totals):.3f} s (required <= 1 s for 2,000 samples); "
-              f"{np.median(totals) / np.median(yard):.2f} x the yardstick")
-        timing[kind] = {"samples": samples, "plan_total_s": totals, "plan_stage_s": stage_sum,
-                        "yardstick_ik_path_s": yard, "plan_over_yardstick": float(np.median(totals) / np.median(yard))}
+              f"{np.median(totals) / np.median(yard):.2f} x the yardstick; load average {os.getloadavg()[0]:.1f} "
+              f"on {os.cpu_count()} cores")
+        timing[kind] = {"samples": samples, "plan_total_s": totals, "plan_cpu_s": cpu, "plan_stage_s": stage_sum,
+                        "yardstick_ik_path_s": yard, "plan_over_yardstick": float(np.median(totals) / np.median(yard)),
+                        "load_average_1min": os.getloadavg()[0], "cores": os.cpu_count()}
     path = write_results("trajectory", {
         "robot": args.robot, "samples": args.samples, "seeds": args.seeds,
         "topp_ratio": per_case, "topp_ratio_max": worst, "topp_ratio_bound": TOPP_RATIO_BOUND,

@@ -218,11 +218,13 @@ def _qmul_matrix(p: np.ndarray) -> np.ndarray:
 
 def _qlog(q: np.ndarray) -> np.ndarray:
     """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) (the shorter way round)."""
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., 3:4])
-    return v * np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+    w, v = q[..., 3], q[..., :3]
+    s = np.sqrt(np.einsum("...i,...i->...", v, v))
+    f = 2.0 * np.arctan2(s, np.abs(w))                  # the angle of +-q with w >= 0 ...
+    np.divide(f, s, out=f, where=s > 1e-12)             # ... per unit of |v|
+    f[s <= 1e-12] = 2.0
+    f *= np.where(w < 0, -1.0, 1.0)                     # -q when w < 0: the shorter way round
+    return v * f[..., None]
 
 
 def _qexp(r: np.ndarray) -> np.ndarray:

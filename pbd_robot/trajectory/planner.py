@@ -18,6 +18,7 @@ from ..demonstration import Demonstration, demo_hash
 from ..errors import InputError, PlanError, UnreachableError
 from ..geometry import pose_error
 from ..provenance import Provenance
+from ..reachability import PathIK
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
 from .events import Placed, place_events
@@ -159,14 +160,16 @@ def _describe_unreachable(report, where: Callable[[int], str]) -> str:
 def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np.ndarray, q_start: np.ndarray,
                    limits: Limits, period_s: float, settings: PathSettings, min_speed_time: float | None,
                    where: Callable[[int], str], what: str, stops: np.ndarray = np.zeros(0, dtype=int),
-                   holds_s: np.ndarray = np.zeros(0), scale0: np.ndarray | None = None) -> _PathLeg:
-    """Knots on a reference path ref_T (R, 4, 4): IK, then per part between stops: time,
+                   holds_s: np.ndarray = np.zeros(0), scale0: np.ndarray | None = None,
+                   knot_ik=None) -> _PathLeg:
+    """Knots on a reference path ref_T (R, 4, 4): IK (or ``knot_ik``, the path IK of
+    ref_T[knots] from q_start already made: .q_knots, .report), then per part between stops: time,
     check the TCP path against the reference and the TCP speed, add knots / slow down where
     needed, repeat (:func:`_refine_part`). ``stops`` (indices into the reference, each one
     of the knots): the robot rests there for ``holds_s``; a part starts and ends at rest, so
     each is refined on its own. ``scale0`` (K,): the path speed at each knot starts as this
     fraction (segment speeds); default 1."""
-    ik = robot.ik_path(ref_T[knots], q_start)
+    ik = robot.ik_path(ref_T[knots], q_start) if knot_ik is None else PathIK(knot_ik.q_knots, knot_ik.report)
     if not ik.report.ok:
         raise PlanError(f"{what}: part of the path cannot be reached, refusing to plan: "
                         + _describe_unreachable(ik.report, lambda i: where(int(knots[i]))))
@@ -413,7 +416,7 @@ def plan(req: PlanRequest) -> PlanResult:
                          + ", ".join(f"{a:.2f}-{b:.2f} s x{f:g}" for a, b, f in demo.speeds))
         leg = _plan_path_leg(robot, ref_T, ref_t, knots, q_seed, limits, period, req.path, timing_speed,
                              lambda i: sample_name(int(ref_index[i]), sl.start), "continuous path",
-                             stops=stops, holds_s=holds, scale0=ref_factor[knots])
+                             stops=stops, holds_s=holds, scale0=ref_factor[knots], knot_ik=choice)
         stage["ik+timing+verify"] = time.perf_counter() - clock
         clock = time.perf_counter()
         timed, report = leg.timed, leg.reachability
