@@ -295,6 +295,12 @@ class PreviewWriter:
             del self._tips[: len(self._tips) - self.max_path]
 
     def write(self, pair: FramePair, pose: ToolPose, details, status_line: str) -> Path:
+        _write_png_atomic(self.path, self.render(pair, pose, details, status_line))
+        self.writes += 1
+        return self.path
+
+    def render(self, pair: FramePair, pose: ToolPose, details, status_line: str) -> np.ndarray:
+        """The preview image (BGR, uint8): both frames, outlines, markers with their ids, path, status."""
         s = self.scale
         views = []
         T_cams = [np.eye(4), self.rig.T_cam2_cam]
@@ -308,8 +314,11 @@ class PreviewWriter:
                                (0, 200, 0) if pose.valid else (0, 140, 255), 1, cv2.LINE_AA)
             if pose.valid:
                 P = transform_points(T_cams[c] @ pose.T_cam_tool, self.tool.P_tool)
-                for u, v in cam.project(P):
-                    cv2.drawMarker(im, (int(round(u * s)), int(round(v * s))), (255, 120, 0), cv2.MARKER_CROSS, 8, 1)
+                for (u, v), mid in zip(cam.project(P), self.tool.ids):
+                    at = (int(round(u * s)), int(round(v * s)))
+                    cv2.drawMarker(im, at, (255, 120, 0), cv2.MARKER_CROSS, 8, 1)
+                    cv2.putText(im, str(mid), (at[0] + 6, at[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 200, 0), 1,
+                                cv2.LINE_AA)
             if c == 0 and len(self._tips) >= 2:
                 uv = cam.project(np.array(self._tips)) * s
                 cv2.polylines(im, [np.round(uv).astype(np.int32).reshape(-1, 1, 2)], False, (0, 230, 230), 1,
@@ -320,9 +329,7 @@ class PreviewWriter:
         bar = np.zeros((28, canvas.shape[1], 3), np.uint8)
         cv2.putText(bar, status_line[:200], (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     (255, 255, 255) if pose.valid else (60, 60, 255), 1, cv2.LINE_AA)
-        _write_png_atomic(self.path, np.vstack([canvas, bar]))
-        self.writes += 1
-        return self.path
+        return np.vstack([canvas, bar])
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -332,11 +339,15 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
           preview: PreviewWriter | None = None, key_trigger: KeyTrigger | None = None,
           on_status: Callable[[FrameStatus], None] | None = None,
           on_message: Callable[[str], None] | None = None,
-          on_pose: Callable[[FramePair, ToolPose], None] | None = None) -> TeachResult:
+          on_pose: Callable[[FramePair, ToolPose], None] | None = None,
+          named_events: Callable[[], list[str]] | None = None) -> TeachResult:
     """Record a demonstration from ``source`` into ``out_path`` (see the module docstring).
 
     The source must be opened by the caller (``with source: teach(source, ...)``).
     ``on_pose(pair, pose)`` sees every tracked pair (ground-truth checks in tests).
+    ``named_events()`` is polled at every tracked sample; each name it returns (e.g.
+    ``process_on``) is recorded as an event at that sample's time (while the tool is not
+    tracked they wait for the next tracked sample).
     Raises InputError before recording when the first pair does not fit the calibration;
     camera faults and Ctrl-C end the recording and are reported in the result.
     """
@@ -413,6 +424,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                             else:
                                 rec.event(pair.t_s, "mark")
                                 events += 1
+                        for name in (named_events() if named_events is not None else ()):
+                            rec.event(pair.t_s, name)
+                            events += 1
                         rec.add(pair.t_s, pose.T_cam_tool, markers=len(pose.markers), residual_m=pose.residual_m,
                                 reproj_px=pose.reproj_px, waypoint=flag, marker_ids=pose.markers)
                         samples += 1

@@ -18,7 +18,8 @@ import traceback
 from ..errors import InputError, PbdError
 
 # Modules that add commands, in help order.
-COMMAND_MODULES = ("tracking", "stereo", "handeye", "kinematics", "sim", "planning", "simcontroller", "replay", "workflow")
+COMMAND_MODULES = ("tracking", "stereo", "handeye", "kinematics", "sim", "planning", "simcontroller", "replay", "workflow",
+                   "serve")
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from . import input_path
 
 
@@ -53,35 +51,18 @@ def register(commands, groups) -> None:
 
 def _plan(args) -> int:
     from ..demo import read_demo
-    from ..errors import InputError
     from ..export import save_trajectory
-    from ..geometry import make_T, matrix_from_rotvec
-    from ..handeye import load_handeye
-    from ..kinematics import load_robot
-    from ..resources import default_file
-    from ..trajectory import PathSettings, PlanRequest, WaypointSettings, plan
+    from ..planning import PlanOptions, plan_demonstration
 
     read = read_demo(args.demo)
     if read.dropped:
         print(f"warning: {read.summary(args.demo)}")
-    handeye_path = args.handeye or default_file("calib", "handeye.yaml")
-    T_base_cam = load_handeye(handeye_path).T_base_cam
-    T_tool_tcp = None
-    if args.tool_tcp_mm or args.tool_tcp_rotvec_deg:
-        p = np.array(args.tool_tcp_mm or (0.0, 0.0, 0.0)) * 1e-3
-        rv = np.radians(args.tool_tcp_rotvec_deg or (0.0, 0.0, 0.0))
-        T_tool_tcp = make_T(matrix_from_rotvec(rv), p)
-    if not (0 < args.speed <= 1):
-        raise InputError(f"--speed must be in (0, 1], got {args.speed}")
-    if not args.hold_s >= 0:
-        raise InputError(f"--hold-s must not be negative, got {args.hold_s}")
-    req = PlanRequest(demo=read.demo, robot=load_robot(args.robot), T_base_cam=T_base_cam, T_tool_tcp=T_tool_tcp,
-                      mode=args.mode, segment=args.segments, speed=args.speed,
-                      tcp_speed_max_m_s=args.tcp_speed_mm_s * 1e-3, keep_timing=args.keep_timing,
-                      q_seed=None if args.q_start_rad is None else np.array(args.q_start_rad),
-                      waypoint=WaypointSettings(dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3),
-                      path=PathSettings(stop_at_dwells=not args.no_stops, hold_s=args.hold_s))
-    result = plan(req)
+    options = PlanOptions(robot=args.robot, mode=args.mode, segments=args.segments, speed=args.speed,
+                          tcp_speed_mm_s=args.tcp_speed_mm_s, keep_timing=args.keep_timing,
+                          tool_tcp_mm=args.tool_tcp_mm, tool_tcp_rotvec_deg=args.tool_tcp_rotvec_deg,
+                          q_start_rad=args.q_start_rad, dwell_s=args.dwell_s,
+                          dwell_tolerance_mm=args.dwell_tolerance_mm, hold_s=args.hold_s, no_stops=args.no_stops)
+    result = plan_demonstration(read.demo, options, args.handeye)
     what = "the waypoints" if args.mode == "waypoints" else "the path's knots"
     print(f"reachability of {what}: " + result.reachability.summary())
     print(result.summary())

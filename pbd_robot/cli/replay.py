@@ -91,11 +91,12 @@ def _dry_run(args) -> int:
 
 
 def _replay(args) -> int:
-    from ..dryrun import dry_run, report_path, save_report
+    from ..dryrun import report_path, save_report
     from ..errors import DryRunFailed, InputError, RobotFault
     from ..export import load_trajectory, save_trajectory
     from ..kinematics import load_robot
-    from ..robot import connect_robot, parse_address, resume_from, save_execution, slow_down
+    from ..replay import prepare_replay
+    from ..robot import parse_address, save_execution
     from ..robot.ur import URSettings
 
     kind, _ = parse_address(args.address)
@@ -126,41 +127,24 @@ def _replay(args) -> int:
     model = load_robot(traj.robot)
     state_path = traj_path.with_name(traj_path.stem + ".replay.json")
 
-    # what will be streamed, and the original time of each of its samples
-    streamed, source_t = traj, np.asarray(traj.t)
-    if args.resume:
-        stopped = _read_state(state_path, traj)
-        res = resume_from(model, traj, stopped)
-        streamed, source_t = res.trajectory, res.source_t_s
-        print(f"resuming from sample {stopped} (t = {traj.t[stopped]:.3f} s) with a {res.ramp_s:.2f} s ramp-up")
-    if speed < 1.0:
-        slow = slow_down(model, streamed, speed)
-        sigma = np.minimum(np.asarray(slow.t) * speed, streamed.duration_s)
-        source_t = np.interp(sigma, np.asarray(streamed.t), source_t)
-        streamed = slow
-        print(f"slowed down x{speed:g}: {streamed.duration_s:.2f} s")
-
-    report = dry_run(streamed, settings, model)
-    save_report(report, report_path(traj_path))
-    print(report.summary())
-    if not report.passed:
-        raise DryRunFailed(f"dry run failed ({report.first}); the arm was not moved")
+    # what will be streamed (resumed, slowed down), rehearsed
+    stopped = _read_state(state_path, traj) if args.resume else None
+    prep = prepare_replay(traj, settings, speed=speed, resume_sample=stopped, model=model)
+    for note in prep.notes:
+        print(note)
+    save_report(prep.report, report_path(traj_path))
+    print(prep.report.summary())
+    if not prep.report.passed:
+        raise DryRunFailed(f"dry run failed ({prep.report.first}); the arm was not moved")
     if kind != "sim":
-        _confirm(args, streamed)
+        _confirm(args, prep.streamed)
 
-    options = {"faults": faults} if kind == "sim" else {"settings": ur_settings}
-    if kind == "sim":
-        options["cell"] = settings.cell
-        options["q0"] = _sim_start(traj, streamed, args.resume, state_path)
-    robot_model = model.with_tcp(_tcp(model, streamed))
-    with connect_robot(args.address, robot_model, streamed.period_s, **options) as robot:
-        result = _stream_with_progress(robot, streamed, report, stall_s)
+    options = {"faults": faults, "cell": settings.cell,
+               "q0": _sim_start(traj, prep.streamed, args.resume, state_path)} if kind == "sim" \
+        else {"ur_settings": ur_settings}
+    result, stopped_at = _stream_with_progress(prep, args.address, stall_s, **options)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
-    save_execution(result, streamed, csv_path)
-    stopped_at = None
-    if not result.completed:
-        stopped_at = int(np.clip(np.searchsorted(np.asarray(traj.t), source_t[result.stopped_sample] - 1e-9),
-                                 0, len(traj) - 1))
+    save_execution(result, prep.streamed, csv_path)
     _write_state(state_path, traj, result, stopped_at, args.address)
     print(result.summary())
     print(f"wrote {csv_path} (planned and executed joints and TCP per period)")
@@ -170,23 +154,15 @@ def _replay(args) -> int:
     return 0
 
 
-def _tcp(model, traj):
-    from ..dryrun import tcp_offset_of
-    return tcp_offset_of(model, traj)
-
-
 def _plan_demo(path: Path, args):
     from ..demo import read_demo
     from ..errors import InputError
-    from ..handeye import load_handeye
-    from ..kinematics import load_robot
-    from ..trajectory import PlanRequest, plan
+    from ..planning import PlanOptions, plan_demonstration
     if not args.handeye:
         raise InputError(f"{path}: replaying a demonstration plans it first, which needs --handeye (T_base_cam)")
     read = read_demo(path)
-    req = PlanRequest(demo=read.demo, robot=load_robot(args.plan_robot), T_base_cam=load_handeye(args.handeye).T_base_cam,
-                      speed=0.5 if args.speed is None else args.speed)
-    result = plan(req)
+    options = PlanOptions(robot=args.plan_robot, speed=0.5 if args.speed is None else args.speed)
+    result = plan_demonstration(read.demo, options, args.handeye)
     print(result.summary())
     return result.trajectory
 
@@ -204,10 +180,12 @@ def _confirm(args, traj) -> None:
         raise DryRunFailed("not confirmed; the arm was not moved")
 
 
-def _stream_with_progress(robot, traj, approval, stall_s=None):
+def _stream_with_progress(prep, address, stall_s, **options):
+    """run_replay with a progress bar on a terminal; (ExecutionReport, stopped sample of the plan)."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn
-    from ..robot import stream
+    from ..replay import run_replay
+    traj = prep.streamed
     console = Console(stderr=True)
     worst = [0.0]
     with Progress(TextColumn("[bold]replay[/bold]"), BarColumn(), TextColumn("{task.fields[info]}"),
@@ -220,7 +198,8 @@ def _stream_with_progress(robot, traj, approval, stall_s=None):
             if k % every == 0 or k == len(traj) - 1:
                 bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
                                                        f"worst tracking {worst[0] * 1e3:.3f} mm")
-        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s)
+        out = run_replay(prep, address, stall_timeout_s=stall_s, on_period=on_period, **options)
+    return out.execution, out.stopped_at
 
 
 def _sim_start(traj, streamed, resume: bool, state_path: Path):

@@ -1,0 +1,34 @@
+"""``pbd-robot serve``: the operator's station (a local web service and page)."""
+
+from __future__ import annotations
+
+import sys
+
+
+def register(commands, groups) -> None:
+    p = commands.add_parser("serve", help="the operator's station: a local web page for teach, check, rehearse and "
+                                          "replay (prints its address with a fresh token)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this computer only)")
+    p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
+    p.add_argument("--data", default="pbd_station", help="folder of the station's database and files "
+                                                         "(default ./pbd_station)")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow a --host other than loopback (other computers can then reach the token prompt; "
+                        "the token stays required)")
+    p.add_argument("--cell", default="default", help="the cell whose calibration files the station uses "
+                                                     "(default: 'default', made from the shipped files)")
+    p.set_defaults(run=_serve)
+
+
+def _serve(args) -> int:
+    from ..errors import InputError
+    from ..station import EXTRA_HINT, missing_dependencies
+    missing = missing_dependencies()
+    if missing:
+        raise InputError(f"{EXTRA_HINT} (missing: {', '.join(missing)})")
+    from ..station.server import check_bind, serve
+    check_bind(args.host, args.allow_remote)
+    if not (0 < args.port < 65536):
+        raise InputError(f"--port must be within 1..65535, got {args.port}")
+    return serve(args.host, args.port, args.data, cell=args.cell, allow_remote=args.allow_remote,
+                 out=sys.stdout)

@@ -1,0 +1,108 @@
+"""Replaying a planned trajectory: what ``pbd-robot replay`` and the operator's station
+both call.
+
+1. :func:`prepare_replay` makes the trajectory that will be streamed (resumed from a
+   stopped sample and/or slowed down: each a new trajectory with its own hash) and
+   dry-runs exactly that one;
+2. :func:`run_replay` refuses unless that dry run passed, connects the robot, streams
+   (:func:`pbd_robot.robot.stream`, which itself refuses a real arm without the passing
+   report of the same hash) and maps where it stopped back to the planned trajectory.
+
+Confirmation before moving a real arm is the caller's (a terminal prompt, a page's
+dialog): it happens between the two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .errors import DryRunFailed
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedReplay:
+    """What a replay will stream, rehearsed.
+
+    trajectory : the planned trajectory; streamed : what will be streamed (resumed and/or
+    slowed down, or the same); source_t_s : (M,) time in ``trajectory`` of each streamed
+    sample [s]; report : the dry run of ``streamed``; notes : lines for the operator
+    (resumption, slow-down)
+    """
+    trajectory: object
+    streamed: object
+    source_t_s: np.ndarray
+    report: object
+    model: object
+    notes: tuple[str, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class ReplayOutcome:
+    """execution : the ExecutionReport; stopped_at : the sample of the planned trajectory
+    where it stopped (None if it completed)."""
+    execution: object
+    stopped_at: int | None
+
+
+def prepare_replay(traj, settings, *, speed: float = 1.0, resume_sample: int | None = None,
+                   model=None) -> PreparedReplay:
+    """The streamed trajectory for ``traj`` at ``speed`` (0, 1], resumed from
+    ``resume_sample`` if given, and its dry run with ``settings`` (DryRunSettings)."""
+    from .dryrun import dry_run
+    from .kinematics import load_robot
+    from .robot import resume_from, slow_down
+    model = model if model is not None else load_robot(traj.robot)
+    streamed, source_t, notes = traj, np.asarray(traj.t), []
+    if resume_sample is not None:
+        res = resume_from(model, traj, resume_sample)
+        streamed, source_t = res.trajectory, res.source_t_s
+        notes.append(f"resuming from sample {resume_sample} (t = {traj.t[resume_sample]:.3f} s) with a "
+                     f"{res.ramp_s:.2f} s ramp-up")
+    if speed < 1.0:
+        slow = slow_down(model, streamed, speed)
+        sigma = np.minimum(np.asarray(slow.t) * speed, streamed.duration_s)
+        source_t = np.interp(sigma, np.asarray(streamed.t), source_t)
+        streamed = slow
+        notes.append(f"slowed down x{speed:g}: {streamed.duration_s:.2f} s")
+    report = dry_run(streamed, settings, model)
+    return PreparedReplay(traj, streamed, source_t, report, model, tuple(notes))
+
+
+def run_replay(prep: PreparedReplay, address: str, *, cell=None, q0=None, faults=None, ur_settings=None,
+               stall_timeout_s: float | None = None,
+               on_period: Callable[[int, float, float], None] | None = None,
+               should_stop: Callable[[], str] | None = None,
+               speed_scale: Callable[[], float] | None = None,
+               wrap: Callable | None = None) -> ReplayOutcome:
+    """Stream ``prep.streamed`` to the robot at ``address`` ("sim" | "ur://HOST").
+
+    sim: ``cell`` (the dry run's Cell), ``q0`` (6,) start joints [rad] (default: the first
+    sample), ``faults`` (SimFaults); ur: ``ur_settings`` (URSettings). ``wrap(robot)`` may
+    wrap the connected robot (e.g. to pace a simulated one on the wall clock). The hooks
+    go to :func:`~pbd_robot.robot.stream`. Raises DryRunFailed if the dry run did not pass."""
+    from .dryrun import tcp_offset_of
+    from .robot import connect_robot, parse_address, stream
+    if not prep.report.passed:
+        raise DryRunFailed(f"dry run failed ({prep.report.first}); the arm was not moved")
+    kind, _ = parse_address(address)
+    streamed = prep.streamed
+    if kind == "sim":
+        from .robot.sim import SimFaults
+        options = {"faults": faults if faults is not None else SimFaults(), "cell": cell,
+                   "q0": streamed.q[0] if q0 is None else q0}
+    else:
+        from .robot.ur import URSettings
+        options = {"settings": ur_settings if ur_settings is not None else URSettings()}
+    robot_model = prep.model.with_tcp(tcp_offset_of(prep.model, streamed))
+    with connect_robot(address, robot_model, streamed.period_s, **options) as robot:
+        arm = wrap(robot) if wrap is not None else robot
+        result = stream(arm, streamed, approval=prep.report, on_period=on_period, stall_timeout_s=stall_timeout_s,
+                        should_stop=should_stop, speed_scale=speed_scale)
+    stopped_at = None
+    if not result.completed:
+        t = np.asarray(prep.trajectory.t)
+        stopped_at = int(np.clip(np.searchsorted(t, prep.source_t_s[result.stopped_sample] - 1e-9), 0, len(t) - 1))
+    return ReplayOutcome(result, stopped_at)
