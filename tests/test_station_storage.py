@@ -7,7 +7,7 @@ import sqlite3
 import numpy as np
 import pytest
 
-from pbd_robot.demo import DemoRecorder
+from pbd_robot.demonstration import DemoRecorder
 
 from pbd_robot.errors import InputError
 from pbd_robot.station.storage import MIGRATIONS, SCHEMA_VERSION, Store, safe_name

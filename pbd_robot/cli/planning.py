@@ -50,7 +50,7 @@ def register(commands, groups) -> None:
 
 
 def _plan(args) -> int:
-    from ..demo import read_demo
+    from ..demonstration import read_demo
     from ..export import save_trajectory
     from ..planning import PlanOptions, plan_demonstration
 

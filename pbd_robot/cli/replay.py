@@ -155,7 +155,7 @@ def _replay(args) -> int:
 
 
 def _plan_demo(path: Path, args):
-    from ..demo import read_demo
+    from ..demonstration import read_demo
     from ..errors import InputError
     from ..planning import PlanOptions, plan_demonstration
     if not args.handeye:

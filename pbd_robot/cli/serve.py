@@ -9,7 +9,7 @@ def register(commands, groups) -> None:
     p = commands.add_parser("serve", help="the operator's station: a local web page for teach, check, rehearse and "
                                           "replay (prints its address with a fresh token)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this computer only)")
-    p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
+    p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free port, printed)")
     p.add_argument("--data", default="pbd_station", help="folder of the station's database and files "
                                                          "(default ./pbd_station)")
     p.add_argument("--allow-remote", action="store_true",
@@ -28,7 +28,7 @@ def _serve(args) -> int:
         raise InputError(f"{EXTRA_HINT} (missing: {', '.join(missing)})")
     from ..station.server import check_bind, serve
     check_bind(args.host, args.allow_remote)
-    if not (0 < args.port < 65536):
-        raise InputError(f"--port must be within 1..65535, got {args.port}")
+    if not (0 <= args.port < 65536):
+        raise InputError(f"--port must be within 0..65535 (0: any free port), got {args.port}")
     return serve(args.host, args.port, args.data, cell=args.cell, allow_remote=args.allow_remote,
                  out=sys.stdout)

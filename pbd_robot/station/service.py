@@ -158,13 +158,15 @@ class _Watched:
         self._robot = robot
         self._pace = pace
         self._next = None
-        self.stop_calls: list[float] = []
+        self.servos = 0                            # servo calls (control periods streamed) so far
+        self.stop_calls: list[tuple[float, int]] = []   # (monotonic [s], servo calls before it)
 
     def __getattr__(self, name):
         return getattr(self._robot, name)
 
     def servo(self, q) -> None:
         self._robot.servo(q)
+        self.servos += 1
         if self._pace:
             now = time.monotonic()
             self._next = now + self._robot.period_s if self._next is None else self._next + self._robot.period_s
@@ -178,7 +180,7 @@ class _Watched:
         return self._robot.move_joint(*a, **kw)
 
     def stop(self) -> None:
-        self.stop_calls.append(time.monotonic())
+        self.stop_calls.append((time.monotonic(), self.servos))
         self._robot.stop()
 
 
@@ -201,6 +203,8 @@ class Station:
         self._stop = threading.Event()
         self._stop_reason = ""
         self._stop_requested_s: float | None = None
+        self._stop_requested_servos: int | None = None
+        self._watched: _Watched | None = None     # the robot of the running replay
         self._marks: _Marks | None = None
         self._override = 1.0
         self._keepalive_s = time.monotonic()
@@ -267,7 +271,7 @@ class Station:
         return self.store.path("programs", str(int(pid)))
 
     def upload_demonstration(self, pid: int, data: bytes) -> dict:
-        from ..demo import read_demo
+        from ..demonstration import read_demo
         folder = self.program_folder(pid)
         final = self.store.next_name(folder, "demo", ".jsonl")
         self._validated_write(data, final, "demonstration")
@@ -321,6 +325,7 @@ class Station:
             self._stop.clear()
             self._stop_reason = ""
             self._stop_requested_s = None
+            self._stop_requested_servos = None
         self.hub.publish({"type": "job", "job": job.view()})
         threading.Thread(target=self._run_job, args=(job, work, args), name=f"station-{kind}-{job.id}",
                          daemon=True).start()
@@ -359,9 +364,11 @@ class Station:
     def stop(self, reason: str = "Stop pressed on the station") -> dict:
         """Stop whatever runs: the recording ends, the arm stops within one control period."""
         t = time.monotonic()
+        w = self._watched
         with self._lock:
             if not self._stop.is_set():
                 self._stop_requested_s = t
+                self._stop_requested_servos = None if w is None else w.servos
                 self._stop_reason = reason
                 self._stop.set()
             j = self._job
@@ -501,7 +508,7 @@ class Station:
         return self._start("plan", self._plan, int(demonstration_id), options)
 
     def _plan(self, job: Job, did: int, options) -> dict:
-        from ..demo import read_demo
+        from ..demonstration import read_demo
         from ..export import save_trajectory
         from ..planning import plan_demonstration
         row = self.demonstration(did)
@@ -619,7 +626,6 @@ class Station:
         streamed = prep.streamed
         n = len(streamed)
         every = max(1, int(round(0.02 / streamed.period_s)))
-        live_q: list = []
         watched: dict = {}
         self._deadman = kind != "sim"
         self._keepalive_s = time.monotonic()
@@ -630,10 +636,11 @@ class Station:
             if k % every == 0 or k == n - 1:
                 robot = watched["robot"]
                 q = robot.joint_positions()
-                live_q.append([k, t] + [float(x) for x in q])
                 self.progress = {"type": "replay", "phase": "streaming", "run_id": rid, "sample": k, "samples": n,
                                  "t_s": t, "duration_s": streamed.duration_s, "deviation_mm": dev * 1e3,
-                                 "q_rad": [float(x) for x in q], "override": self._override}
+                                 "q_rad": [float(x) for x in q], "override": self._override,
+                                 "links_m": link_points(prep.model, q),
+                                 "tcp_m": [round(float(x), 5) for x in robot.tcp_pose()[:3, 3]]}
                 self.hub.publish(self.progress)
 
         def should_stop() -> str:
@@ -646,7 +653,7 @@ class Station:
             return ""
 
         def wrap(robot):
-            watched["robot"] = w = _Watched(robot, pace=kind == "sim")
+            watched["robot"] = self._watched = w = _Watched(robot, pace=kind == "sim")
             return w
 
         self.hub.publish({"type": "replay", "phase": "streaming", "run_id": rid, "sample": 0, "samples": n,
@@ -660,14 +667,17 @@ class Station:
             raise
         finally:
             self._deadman = False
+            self._watched = None
         res = out.execution
         save_execution(res, streamed, run_path)
-        stop_latency = None
+        stop_latency = stop_periods = None
         w = watched.get("robot")
         if self._stop_requested_s is not None and w is not None and w.stop_calls:
-            after = [t for t in w.stop_calls if t >= self._stop_requested_s]
+            after = [(t, n) for t, n in w.stop_calls if t >= self._stop_requested_s]
             if after:
-                stop_latency = after[0] - self._stop_requested_s
+                stop_latency = after[0][0] - self._stop_requested_s
+                if self._stop_requested_servos is not None:
+                    stop_periods = after[0][1] - self._stop_requested_servos
         if res.completed:
             state = "completed"
         elif self._stop.is_set():
@@ -680,12 +690,13 @@ class Station:
         return {"run_id": rid, "state": state, "completed": res.completed, "cause": res.cause,
                 "stopped_at": out.stopped_at, "summary": res.summary(), "file": run_path.name,
                 "stop_latency_ms": None if stop_latency is None else stop_latency * 1e3,
+                "stop_periods": stop_periods,
                 "period_ms": streamed.period_s * 1e3, "stopped": state == "stopped"}
 
     # ------------------------------------------------------------------ data for the page
     def trajectory_view(self, tid: int) -> dict:
         """Planned path, joints and speeds (decimated) and the taught path, in the base frame."""
-        from ..demo import read_demo
+        from ..demonstration import read_demo
         from ..export import load_trajectory
         from ..handeye import load_handeye
         row = self.trajectory_row(tid)
@@ -705,6 +716,7 @@ class Station:
                 "duration_s": traj.duration_s, "period_s": traj.period_s, "samples": len(traj),
                 "t_s": traj.t[idx].tolist(), "q_rad": traj.q[idx].tolist(), "qd_rad_s": traj.qd[idx].tolist(),
                 "qd_max_rad_s": traj.limits.qd_max.tolist(), "tcp_speed_m_s": v[idx].tolist(),
+                "tcp_m": np.round(P[idx], 5).tolist(),
                 "planned_m": _decimate(P, PATH_POINTS_MAX), "taught_m": taught}
 
     def animation(self, tid: int, fps: float = 25.0) -> dict:
@@ -809,7 +821,7 @@ def _read_cell(p):
 
 
 def _read_demo(p):
-    from ..demo import read_demo
+    from ..demonstration import read_demo
     return read_demo(p)
 
 

@@ -152,7 +152,7 @@ class Store:
 
     def _recover(self) -> dict:
         """Mark what a crash left unfinished (see the module docstring)."""
-        from ..demo import read_demo
+        from ..demonstration import read_demo
         fixed = {"recordings": [], "runs": []}
         for row in self.query("SELECT id, path FROM demonstrations WHERE state = 'recording'"):
             p = self.root / row["path"]
