@@ -1,95 +1,12 @@
-"""A real headless Chromium (Debian's chromium + chromium-driver, through Selenium) and a
-real ``pbd-robot serve`` process, for the station's browser tests."""
-
-from __future__ import annotations
-
-import os
-import re
-import shutil
-import signal
-import subprocess
-import sys
-import tempfile
-import time
-from pathlib import Path
+"""The browser tests' helpers: skip cleanly where the browser cannot run."""
 
 import pytest
 
-import pbd_robot
-
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
-PKG_ROOT = str(Path(pbd_robot.__file__).resolve().parent.parent)
+from pbd_robot.station.browser import Served, browser_missing, chromium, wait_for  # noqa: F401
 
 
 def need_browser():
-    pytest.importorskip("selenium")
     pytest.importorskip("fastapi")
-    if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
-        pytest.skip("chromium and chromium-driver are not installed (.ci/run installs them)")
-
-
-class Served:
-    """``python3 -m pbd_robot serve --port 0`` in its own process; ``url`` is the printed address."""
-
-    def __init__(self, data: Path, extra=()):
-        env = dict(os.environ, PYTHONPATH=PKG_ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   PYTHONUNBUFFERED="1")
-        self.log = open(data.parent / f"serve-{data.name}.log", "w+")
-        self.proc = subprocess.Popen([sys.executable, "-m", "pbd_robot", "serve", "--port", "0", "--data", str(data),
-                                      *extra], stdout=subprocess.PIPE, stderr=self.log, text=True, env=env)
-        self.url = None
-        self.lines = []
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            self.lines.append(line)
-            m = re.search(r"open (http://\S+)", line)
-            if m:
-                self.url = m.group(1)
-                break
-        if self.url is None:
-            self.stop()
-            self.log.seek(0)
-            raise AssertionError(f"pbd-robot serve did not print its address: {self.lines} {self.log.read()}")
-        self.base = self.url.split("/?")[0]
-        self.token = self.url.split("token=")[1]
-
-    def stop(self, sig=signal.SIGINT, timeout=20) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        return self.proc.returncode
-
-
-def chromium(width=1500, height=1100):
-    """A fresh headless Chromium (own profile, no network services of its own)."""
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    profile = tempfile.mkdtemp(prefix="pbd-chromium-")
-    for a in ("--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
-              "--disable-component-update", "--disable-sync", f"--user-data-dir={profile}",
-              f"--window-size={width},{height}", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"):
-        opts.add_argument(a)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    driver.profile_dir = profile
-    return driver
-
-
-def wait_for(fn, timeout_s=120.0, what="condition", every_s=0.1):
-    deadline = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < deadline:
-        last = fn()
-        if last:
-            return last
-        time.sleep(every_s)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what} (last: {last!r})")
+    why = browser_missing()
+    if why:
+        pytest.skip(why)

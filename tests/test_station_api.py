@@ -138,3 +138,21 @@ def test_stop_mid_replay_within_one_period_and_override(station, tmp_path):
     # the override slowed the arm: fewer samples than periods streamed after it
     steps = np.diff(np.array(run["t_s"]))
     assert steps.min() < 0.8 * steps.max()
+
+
+def test_readme_script_uses_the_documented_api(station):
+    """The README's scripted teach -> plan -> dry-run -> replay is docs/station.md's, compiles,
+    and calls only routes the application has (run for real by test_teach_plan_dry_run_replay)."""
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    readme = (root / "README.md").read_text()
+    block = readme[readme.index("## The operator's station"):]
+    script = block[block.index("```python\n") + 10:block.index("\n```", block.index("```python"))]
+    assert script in (root / "docs" / "station.md").read_text()
+    compile(script, "README.md", "exec")
+    _, app = station
+    routes = {r.path for r in app.fastapi.routes if hasattr(r, "path")}
+    for path in re.findall(r'"(/api/[a-z/-]+)', script):
+        assert path in routes or path.rstrip("/") in {re.sub(r"/\{[^}]+\}.*", "", p) for p in routes}, path
+    assert {"/api/teach/start", "/api/plan", "/api/dry-run", "/api/replay"} <= set(re.findall(r'"(/api/[a-z/-]+)"', script))

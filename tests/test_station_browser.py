@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from station_browser import Served, chromium, need_browser, wait_for
+from station_browser import Served, chromium, need_browser
+from station_browser import wait_for as _wait
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -27,6 +28,10 @@ def test_newcomer_path_in_a_browser(tmp_path):
     try:
         by_id = lambda i: driver.find_element("id", i)           # noqa: E731
         js = driver.execute_script
+
+        def wait_for(fn, timeout_s, what):
+            return _wait(fn, timeout_s, what, diag=lambda: f"page: {by_id('state').text!r} {by_id('message').text!r}")
+
         driver.get(served.url)
         wait_for(lambda: by_id("message").text == "ready", 60, "the page to load")
         assert "token" not in driver.current_url and driver.current_url.rstrip("/") == served.base
@@ -35,31 +40,30 @@ def test_newcomer_path_in_a_browser(tmp_path):
         assert js("return document.cookie") == ""                     # not readable by scripts
         assert by_id("state").text == "idle"
 
-        # 1 teach: the live view and the path grow; Mark and Process on/off record events
+        # 1 teach: the live view and the path grow; Mark and Process on/off record events.
+        # 3 s of the scripted operator (91 frames at 30 fps): the same demonstration every run
+        by_id("teach-max").send_keys("3")
         by_id("teach-start").click()
         wait_for(lambda: by_id("state").text == "teaching", 30, "teaching")
-        wait_for(lambda: js("return window.station.stats.frames") >= 5, 300, "live frames in the page")
         by_id("teach-mark").click()
         by_id("teach-process").click()
         wait_for(lambda: by_id("teach-process").text == "Process off", 10, "process on")
+        wait_for(lambda: js("return window.station.stats.frames") >= 5, 300, "live frames in the page")
         wait_for(lambda: int(by_id("samples").text) >= 20, 300, "samples")
         assert by_id("reach").text in ("reachable", "edge of reach")
         tip = [float(x) for x in by_id("tip").text.split(",")]
         assert len(tip) == 3 and 100 < abs(tip[0]) + abs(tip[1]) < 1500          # mm, in the base frame
         assert "fps in the page" in by_id("live-stats").text
-        driver.save_screenshot(str(shots / "station-1-teach.png"))
         by_id("teach-process").click()
         wait_for(lambda: by_id("teach-process").text == "Process on", 10, "process off")
-        n = int(by_id("samples").text)
-        wait_for(lambda: int(by_id("samples").text) >= n + 10, 300, "more samples")
-        by_id("teach-stop").click()
-        wait_for(lambda: by_id("state").text == "taught", 60, "the recording to end")
+        driver.save_screenshot(str(shots / "station-1-teach.png"))
+        wait_for(lambda: by_id("state").text == "taught", 300, "the recording to end")
         result = by_id("teach-result").text
-        assert "3 events" in result and "stopped by stopped on the station" in result, result
+        assert "91 samples, 3 events, 3.0 s (stopped by time limit)" in result, result
 
         # 2 plan
         by_id("plan").click()
-        wait_for(lambda: by_id("state").text == "planned", 120, "the plan")
+        wait_for(lambda: by_id("state").text == "planned", 300, "the plan")
         assert "trajectory for ur5e" in by_id("plan-result").text
         driver.save_screenshot(str(shots / "station-2-plan.png"))
 

@@ -18,6 +18,7 @@ def register(commands, groups) -> None:
     p.add_argument("--cell", default="default", help="the cell whose calibration files the station uses "
                                                      "(default: 'default', made from the shipped files)")
     p.set_defaults(run=_serve)
+    register_bench(groups)
 
 
 def _serve(args) -> int:
@@ -32,3 +33,25 @@ def _serve(args) -> int:
         raise InputError(f"--port must be within 0..65535 (0: any free port), got {args.port}")
     return serve(args.host, args.port, args.data, cell=args.cell, allow_remote=args.allow_remote,
                  out=sys.stdout)
+
+
+def register_bench(groups) -> None:
+    p = groups["bench"].add_parser("station", help="the station through a real pbd-robot serve: live view frame "
+                                                   "rate and latency in a headless Chromium, Stop timings")
+    p.add_argument("--live-s", type=float, default=20.0, help="seconds of live view to measure (default 20)")
+    p.add_argument("--stops", type=int, default=10, help="Stop trials per robot (default 10)")
+    p.add_argument("--standin", action="store_true", help="also through the UR controller stand-in: Stop, the "
+                                                          "keep-alive dead-man, the page killed mid-replay")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--output", help="JSON file (default bench_results/station.json)")
+    p.set_defaults(run=_bench)
+
+
+def _bench(args) -> int:
+    from ..errors import InputError
+    from ..station import EXTRA_HINT, missing_dependencies
+    if missing_dependencies():
+        raise InputError(EXTRA_HINT)
+    from ..bench.station import run
+    run(args.live_s, args.stops, args.standin, args.output, args.seed)
+    return 0

@@ -79,6 +79,7 @@ class ReplayBody(BaseModel):
     confirm: Optional[dict] = Field(None, description="ur:// only: {robot, trajectory_hash, approach: true}, as shown "
                                                       "by GET /api/replay/confirmation")
     stall_limit_ms: Optional[float] = Field(None, description="as replay --stall-limit-ms")
+    watchdog_ms: float = Field(100.0, description="as replay --watchdog-ms (ur:// only)")
     tracking_tolerance_mm: float = 1.0
     tcp_speed_mm_s: Optional[float] = None
 
@@ -209,7 +210,7 @@ def create_app(station: Station, token: str, allow_remote: bool = False):
     @app.post("/api/replay", status_code=202)
     def replay(body: ReplayBody) -> dict:
         return station.start_replay(body.trajectory_id, body.robot, body.speed, body.confirm, body.stall_limit_ms,
-                                    tracking_tolerance_mm=body.tracking_tolerance_mm,
+                                    body.watchdog_ms, tracking_tolerance_mm=body.tracking_tolerance_mm,
                                     tcp_speed_mm_s=body.tcp_speed_mm_s).view()
 
     @app.post("/api/stop")

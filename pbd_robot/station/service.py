@@ -159,6 +159,7 @@ class _Watched:
         self._pace = pace
         self._next = None
         self.servos = 0                            # servo calls (control periods streamed) so far
+        self.move_ended_s = 0.0                    # when the last move_joint (the approach) ended (monotonic)
         self.stop_calls: list[tuple[float, int]] = []   # (monotonic [s], servo calls before it)
 
     def __getattr__(self, name):
@@ -177,7 +178,10 @@ class _Watched:
 
     def move_joint(self, *a, **kw):
         self._next = None
-        return self._robot.move_joint(*a, **kw)
+        try:
+            return self._robot.move_joint(*a, **kw)
+        finally:
+            self.move_ended_s = time.monotonic()
 
     def stop(self) -> None:
         self.stop_calls.append((time.monotonic(), self.servos))
@@ -576,13 +580,17 @@ class Station:
                                      f"{APPROACH_SPEED_RAD_S} rad/s (joint move)"}}
 
     def start_replay(self, trajectory_id: int, robot: str = "sim", speed: float = 1.0, confirm: dict | None = None,
-                     stall_limit_ms: float | None = None, **settings) -> Job:
+                     stall_limit_ms: float | None = None, watchdog_ms: float = 100.0, **settings) -> Job:
         from ..robot import parse_address
         kind, _ = parse_address(robot)
         if not (0 < speed <= 1):
             raise InputError(f"speed must be in (0, 1], got {speed}")
         if stall_limit_ms is not None and not stall_limit_ms > 0:
             raise InputError(f"stall limit must be positive, got {stall_limit_ms} ms")
+        from ..robot.ur import URSettings
+        if not watchdog_ms > 0:
+            raise InputError(f"watchdog must be positive, got {watchdog_ms} ms")
+        ur_settings = URSettings(watchdog_s=watchdog_ms * 1e-3)
         row = self.trajectory_row(trajectory_id)
         if kind != "sim":
             need = self.replay_confirmation(trajectory_id, robot, speed)
@@ -591,10 +599,12 @@ class Station:
                 raise InputError(f"a replay on {robot} needs the operator's confirmation naming the robot, the "
                                  f"trajectory {row['trajectory_hash'][:12]} and the approach "
                                  f"(confirm: {{robot, trajectory_hash, approach: true}}); {need['approach']['text']}")
+        self.progress = None
         return self._start("replay", self._replay, int(trajectory_id), robot, float(speed),
-                           None if stall_limit_ms is None else stall_limit_ms * 1e-3, self.dry_run_settings(**settings))
+                           None if stall_limit_ms is None else stall_limit_ms * 1e-3, ur_settings,
+                           self.dry_run_settings(**settings))
 
-    def _replay(self, job: Job, tid: int, address: str, speed: float, stall_s, settings) -> dict:
+    def _replay(self, job: Job, tid: int, address: str, speed: float, stall_s, ur_settings, settings) -> dict:
         from ..dryrun import save_report
         from ..export import load_trajectory
         from ..kinematics import load_robot
@@ -643,10 +653,23 @@ class Station:
                                  "tcp_m": [round(float(x), 5) for x in robot.tcp_pose()[:3, 3]]}
                 self.hub.publish(self.progress)
 
+        armed: list[float] = []           # [since when the dead-man counts, when it was last asked]
+
         def should_stop() -> str:
             if self._stop.is_set():
                 return self._stop_reason or "stopped on the station"
-            if self._deadman and time.monotonic() - self._keepalive_s > KEEPALIVE_S:
+            now = time.monotonic()
+            if not armed or now - armed[1] > 0.05:
+                # the first question, or this process itself was held up (connecting, a ur_rtde call
+                # holding the GIL, the machine pausing us): the page's keep-alives may be waiting
+                # unread, so its silence is counted from now on
+                armed[:] = [now, now]
+            armed[1] = now
+            # nor is the approach: move_joint blocks (and ur_rtde holds the GIL), the page's
+            # keep-alives wait unread; the dead-man counts again from its end
+            w = watched.get("robot")
+            since = max(self._keepalive_s, armed[0], w.move_ended_s if w is not None else 0.0)
+            if self._deadman and now - since > KEEPALIVE_S:
                 self.stop(f"no keep-alive from the page for over {KEEPALIVE_S * 1e3:.0f} ms (page closed or "
                           f"connection lost)")
                 return self._stop_reason
@@ -659,7 +682,8 @@ class Station:
         self.hub.publish({"type": "replay", "phase": "streaming", "run_id": rid, "sample": 0, "samples": n,
                           "t_s": 0.0, "duration_s": streamed.duration_s})
         try:
-            out = run_replay(prep, address, cell=settings.cell, stall_timeout_s=stall_s, on_period=on_period,
+            out = run_replay(prep, address, cell=settings.cell, ur_settings=ur_settings, stall_timeout_s=stall_s,
+                             on_period=on_period,
                              should_stop=should_stop, speed_scale=lambda: self._override, wrap=wrap)
         except BaseException as e:
             self.store.execute("UPDATE runs SET state = 'fault', ended_s = ?, cause = ? WHERE id = ?",
@@ -691,6 +715,10 @@ class Station:
                 "stopped_at": out.stopped_at, "summary": res.summary(), "file": run_path.name,
                 "stop_latency_ms": None if stop_latency is None else stop_latency * 1e3,
                 "stop_periods": stop_periods,
+                # on this computer's monotonic clock [s], for tests and benches in other processes
+                "stop_requested_monotonic_s": self._stop_requested_s,
+                "stop_called_monotonic_s": w.stop_calls[0][0] if w is not None and w.stop_calls else None,
+                "last_keepalive_monotonic_s": self._keepalive_s,
                 "period_ms": streamed.period_s * 1e3, "stopped": state == "stopped"}
 
     # ------------------------------------------------------------------ data for the page
@@ -740,10 +768,14 @@ class Station:
         worst = None
         if rep.first is not None:
             worst = {"sample": rep.first.sample, "t_s": rep.first.t_s, "what": str(rep.first)}
-        elif "min_clearance_sample" in f:
+        elif int(f.get("min_clearance_sample", -1)) >= 0:
             k = int(f["min_clearance_sample"])
             worst = {"sample": k, "what": f"closest approach {f['min_clearance_m'] * 1e3:.1f} mm "
                                           f"({f['min_clearance_pair']})"}
+        elif int(f.get("max_tracking_error_sample", -1)) >= 0:
+            k = int(f["max_tracking_error_sample"])
+            worst = {"sample": k, "what": f"largest simulated tracking error {f['max_tracking_error_m'] * 1e3:.4f} mm "
+                                          f"(nothing of the cell within {f['min_clearance_m'] * 1e3:.0f} mm)"}
         return {"dry_run_id": rid, "trajectory_id": row["trajectory_id"], "passed": rep.passed,
                 "summary": rep.summary(), "findings": [dataclasses.asdict(x) for x in rep.findings],
                 "figures": json.loads(json.dumps(f, default=float)), "worst": worst}

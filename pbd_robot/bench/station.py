@@ -1,0 +1,205 @@
+"""``pbd-robot bench station``: the operator's station, measured through a real
+``pbd-robot serve`` process.
+
+1. **Live view**, in a headless Chromium showing the page while teaching on the synthetic
+   rig: frames shown per second in the page, and the latency from the moment a frame pair
+   was read from the source to the moment the page has drawn it (the page's clock and the
+   station's are this computer's). Yardstick in the same run: the teach loop's own frame
+   rate (the page cannot show more frames than the tracker makes).
+2. **Stop** mid-replay on the simulated arm (and with ``--standin`` through the UR
+   controller stand-in and ur_rtde): control periods between the request reaching the
+   service and the arm's stop call (1 at most by construction), and the same in wall time.
+3. With ``--standin``: the keep-alive dead-man, time from the last keep-alive to the stop
+   call (200 ms by design), and the page killed mid-replay: time from the kill to the stop.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+from . import format_table, write_results
+
+
+def _api(served, method, path, body=None, timeout=300):
+    data = None if body is None else (body if isinstance(body, bytes) else json.dumps(body).encode())
+    req = urllib.request.Request(served.base + path, method=method, data=data,
+                                 headers={"Authorization": f"Bearer {served.token}", "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=timeout) as r:
+        return json.load(r)
+
+
+def _job(served, job, timeout=600):
+    return _api(served, "GET", f"/api/jobs/{job['id']}?wait_s={timeout}", timeout=timeout + 10)
+
+
+def _truth_demo(path: Path, holes: int = 3, seed: int = 4) -> Path:
+    from ..demonstration import DemoRecorder
+    from ..sim.operator import hole_task
+    script = hole_task(holes=holes, seed=seed)
+    t = np.arange(int(script.duration_s * 30)) / 30.0
+    with DemoRecorder(path, {"source": "scripted operator, true poses"}) as rec:
+        for tk, Tk in zip(t, script.T_cam_tool(t)):
+            rec.add(tk, Tk, markers=5, residual_m=1e-4, reproj_px=0.1)
+    return path
+
+
+def _live(served, seconds: float) -> dict:
+    from ..station.browser import chromium, wait_for
+    driver = chromium()
+    try:
+        driver.get(served.url)
+        wait_for(lambda: driver.find_element("id", "message").text == "ready", 120, "the page")
+        job = _api(served, "POST", "/api/teach/start", {})
+        wait_for(lambda: driver.execute_script("return window.station.stats.frames") >= 3, 300, "the first frames")
+        f0 = driver.execute_script("return window.station.stats.frames")
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        st = driver.execute_script("return window.station.stats")
+        wall = time.monotonic() - t0
+        meta = st["lastMeta"]
+        _api(served, "POST", "/api/teach/stop")
+        done = _job(served, job)
+        lat = np.array(st["latencyMs"][-(st["frames"] - f0):]) if st["frames"] > f0 else np.array([np.nan])
+        return {"page_fps": (st["frames"] - f0) / wall, "tracker_fps": float(meta["fps"]),
+                "latency_ms_p50": float(np.nanpercentile(lat, 50)), "latency_ms_p95": float(np.nanpercentile(lat, 95)),
+                "latency_ms_max": float(np.nanmax(lat)), "frames": int(st["frames"] - f0), "seconds": wall,
+                "recorded_frames": done["result"].get("frames")}
+    finally:
+        driver.quit()
+
+
+def _stops(served, tid: int, robot: str, n: int, rng, extra=None) -> list[dict]:
+    out = []
+    for _ in range(n):
+        body = {"trajectory_id": tid, "robot": robot, **(extra or {})}
+        if robot != "sim":
+            c = _api(served, "GET", f"/api/replay/confirmation?trajectory_id={tid}&robot={robot}")
+            body["confirm"] = {"robot": robot, "trajectory_hash": c["trajectory_hash"], "approach": True}
+        job = _api(served, "POST", "/api/replay", body)
+        wait = float(rng.uniform(0.3, 1.0))
+        deadline = time.monotonic() + 120
+        t_stream = None
+        while True:
+            if robot != "sim":
+                _api(served, "POST", "/api/keepalive")
+            p = _api(served, "GET", "/api/status")["progress"]
+            if p and p.get("sample", 0) > 0 and t_stream is None:
+                t_stream = time.monotonic()
+            if t_stream is not None and time.monotonic() - t_stream >= wait:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError("the replay did not stream")
+            time.sleep(0.02)
+        _api(served, "POST", "/api/stop")
+        r = _job(served, job)["result"]
+        out.append({"periods": r["stop_periods"], "latency_ms": r["stop_latency_ms"], "cause": r["cause"]})
+    return out
+
+
+def _deadman(served, tid: int, host: str, n: int) -> list[float]:
+    out = []
+    robot = f"ur://{host}"
+    for _ in range(n):
+        c = _api(served, "GET", f"/api/replay/confirmation?trajectory_id={tid}&robot={robot}")
+        job = _api(served, "POST", "/api/replay", {"trajectory_id": tid, "robot": robot, "stall_limit_ms": 250, "watchdog_ms": 500,
+                                                   "confirm": {"robot": robot, "trajectory_hash": c["trajectory_hash"],
+                                                               "approach": True}})
+        while True:
+            _api(served, "POST", "/api/keepalive")
+            p = _api(served, "GET", "/api/status")["progress"]
+            if p and p.get("sample", 0) > 200:
+                break
+            time.sleep(0.02)
+        r = _job(served, job)["result"]          # no more keep-alives
+        out.append((r["stop_called_monotonic_s"] - r["last_keepalive_monotonic_s"]) * 1e3)
+    return out
+
+
+def _page_killed(served, tid: int, host: str) -> float:
+    from ..station.browser import browser_pid, chromium, wait_for
+    robot = f"ur://{host}"
+    driver = chromium()
+    try:
+        driver.get(served.url)
+        wait_for(lambda: driver.find_element("id", "message").text == "ready", 120, "the page")
+        c = _api(served, "GET", f"/api/replay/confirmation?trajectory_id={tid}&robot={robot}")
+        job = _api(served, "POST", "/api/replay", {"trajectory_id": tid, "robot": robot, "stall_limit_ms": 250, "watchdog_ms": 500,
+                                                   "confirm": {"robot": robot, "trajectory_hash": c["trajectory_hash"],
+                                                               "approach": True}})
+        wait_for(lambda: (_api(served, "GET", "/api/status")["progress"] or {}).get("sample", 0) > 200, 120,
+                 "streaming")
+        browser = browser_pid(driver)
+        t_kill = time.monotonic()
+        os.kill(browser, signal.SIGKILL)
+        r = _job(served, job)["result"]
+        return (r["stop_called_monotonic_s"] - t_kill) * 1e3, r["cause"]
+    finally:
+        try:
+            driver.quit()
+        except Exception:
+            pass
+
+
+def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=None, seed: int = 0) -> dict:
+    from ..station.browser import Served, browser_missing
+    rng = np.random.default_rng(seed)
+    load = os.getloadavg()
+    results: dict = {"load_average_1min": load[0], "cpus": os.cpu_count()}
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="pbd-bench-station-") as tmp:
+        tmp = Path(tmp)
+        served = Served(tmp / "data")
+        try:
+            why = browser_missing()
+            if why:
+                results["live"] = {"skipped": why}
+            else:
+                live = results["live"] = _live(served, live_s)
+                rows.append(("live view: frames shown in the page", f"{live['page_fps']:.1f} /s",
+                             f"{live['page_fps'] / max(live['tracker_fps'], 1e-9):.2f} x the teach loop's "
+                             f"{live['tracker_fps']:.1f} /s"))
+                rows.append(("live view: frame read -> drawn in the page", f"p50 {live['latency_ms_p50']:.0f} ms",
+                             f"p95 {live['latency_ms_p95']:.0f}, max {live['latency_ms_max']:.0f} ms"))
+            pid = _api(served, "POST", "/api/programs")["program_id"]
+            demo = _truth_demo(tmp / "truth.jsonl")
+            did = _api(served, "POST", f"/api/programs/{pid}/demonstrations", demo.read_bytes())["id"]
+            planned = _job(served, _api(served, "POST", "/api/plan", {"demonstration_id": did}))["result"]
+            tid = planned["trajectory_id"]
+            sim = results["stop_sim"] = _stops(served, tid, "sim", stops, rng)
+            rows.append(_stop_row("Stop on SimRobot", sim))
+            if standin:
+                from ..sim.ur_controller import ControllerProcess, free_loopback_host
+                host = free_loopback_host()
+                with ControllerProcess(robot="ur5e", host=host, unlock_delay_s=0.5):
+                    ur = results["stop_standin"] = _stops(served, tid, f"ur://{host}", stops, rng,
+                                                          {"stall_limit_ms": 250, "watchdog_ms": 500})
+                    rows.append(_stop_row("Stop through the stand-in", ur))
+                    dm = results["deadman_ms"] = _deadman(served, tid, host, max(3, stops // 3))
+                    rows.append(("keep-alives stop -> stop call", f"median {np.median(dm):.0f} ms",
+                                 f"max {max(dm):.0f} ms (200 ms by design) over {len(dm)}"))
+                    if not why:
+                        ms, cause = _page_killed(served, tid, host)
+                        results["page_killed"] = {"ms": ms, "cause": cause}
+                        rows.append(("page killed -> stop call", f"{ms:.1f} ms", cause))
+        finally:
+            served.stop()
+    print(format_table(f"station (pbd-robot serve), load average {load[0]:.1f} on {os.cpu_count()} cores",
+                       ("what", "figure", "detail"), rows))
+    path = write_results("station", results, output)
+    print(f"wrote {path}")
+    return results
+
+
+def _stop_row(name, trials):
+    periods = [t["periods"] for t in trials]
+    lat = np.array([t["latency_ms"] for t in trials])
+    return (f"{name}: periods from request to stop", f"max {max(periods)} of {len(trials)} trials",
+            f"wall time p50 {np.median(lat):.1f} ms, max {lat.max():.1f} ms (period 2 ms)")
