@@ -64,8 +64,9 @@ class PlanOptions:
         rv = np.radians(np.array(self.tool_tcp_rotvec_deg or (0.0, 0.0, 0.0), dtype=float))
         return make_T(matrix_from_rotvec(rv), p)
 
-    def request(self, demo, T_base_cam: np.ndarray):
-        """The PlanRequest for ``demo`` (a Demonstration) and ``T_base_cam`` (4, 4) [m]."""
+    def request(self, demo, T_base_cam: np.ndarray, process=None):
+        """The PlanRequest for ``demo`` (a Demonstration) and ``T_base_cam`` (4, 4) [m];
+        ``process``: the cell's process map (event -> output), or None."""
         from .kinematics import load_robot
         from .trajectory import PathSettings, PlanRequest, WaypointSettings
         return PlanRequest(demo=demo, robot=load_robot(self.robot), T_base_cam=T_base_cam,
@@ -73,17 +74,22 @@ class PlanOptions:
                            tcp_speed_max_m_s=self.tcp_speed_mm_s * 1e-3, keep_timing=self.keep_timing,
                            q_seed=None if self.q_start_rad is None else np.array(self.q_start_rad, dtype=float),
                            waypoint=WaypointSettings(dwell_s=self.dwell_s, dwell_m=self.dwell_tolerance_mm * 1e-3),
-                           path=PathSettings(stop_at_dwells=not self.no_stops, hold_s=self.hold_s))
+                           path=PathSettings(stop_at_dwells=not self.no_stops, hold_s=self.hold_s),
+                           **({} if process is None else {"process": process}))
 
 
-def plan_demonstration(demo, options: PlanOptions = PlanOptions(), handeye_path: str | os.PathLike | None = None):
+def plan_demonstration(demo, options: PlanOptions = PlanOptions(), handeye_path: str | os.PathLike | None = None,
+                       cell_path: str | os.PathLike | None = None):
     """Plan ``demo`` (a Demonstration, e.g. ``read_demo(path).demo``) with ``options``;
     the PlanResult.
 
-    handeye_path : the hand-eye calibration with T_base_cam (default: calib/handeye.yaml,
-    or the shipped one)."""
+    handeye_path : the hand-eye calibration with T_base_cam; cell_path : the cell file whose
+    process section maps the demonstration's events to outputs (defaults: calib/handeye.yaml,
+    calib/cell.yaml, or the shipped ones)."""
     from .handeye import load_handeye
+    from .process import load_process_map
     from .resources import default_file
     from .trajectory import plan
     T_base_cam = load_handeye(handeye_path or default_file("calib", "handeye.yaml")).T_base_cam
-    return plan(options.request(demo, T_base_cam))
+    process = load_process_map(cell_path or default_file("calib", "cell.yaml"))
+    return plan(options.request(demo, T_base_cam, process))

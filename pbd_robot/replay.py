@@ -76,13 +76,15 @@ def run_replay(prep: PreparedReplay, address: str, *, cell=None, q0=None, faults
                on_period: Callable[[int, float, float], None] | None = None,
                should_stop: Callable[[], str] | None = None,
                speed_scale: Callable[[], float] | None = None,
+               safe_outputs: dict | None = None,
                wrap: Callable | None = None) -> ReplayOutcome:
     """Stream ``prep.streamed`` to the robot at ``address`` ("sim" | "ur://HOST").
 
     sim: ``cell`` (the dry run's Cell), ``q0`` (6,) start joints [rad] (default: the first
     sample), ``faults`` (SimFaults); ur: ``ur_settings`` (URSettings). ``wrap(robot)`` may
     wrap the connected robot (e.g. to pace a simulated one on the wall clock). The hooks
-    go to :func:`~pbd_robot.robot.stream`. Raises DryRunFailed if the dry run did not pass."""
+    go to :func:`~pbd_robot.robot.stream`, and so do ``safe_outputs`` (output name -> the
+    value it takes on a stop or fault). Raises DryRunFailed if the dry run did not pass."""
     from .dryrun import tcp_offset_of
     from .robot import connect_robot, parse_address, stream
     if not prep.report.passed:
@@ -100,7 +102,7 @@ def run_replay(prep: PreparedReplay, address: str, *, cell=None, q0=None, faults
     with connect_robot(address, robot_model, streamed.period_s, **options) as robot:
         arm = wrap(robot) if wrap is not None else robot
         result = stream(arm, streamed, approval=prep.report, on_period=on_period, stall_timeout_s=stall_timeout_s,
-                        should_stop=should_stop, speed_scale=speed_scale)
+                        should_stop=should_stop, speed_scale=speed_scale, safe_outputs=safe_outputs)
     stopped_at = None
     if not result.completed:
         t = np.asarray(prep.trajectory.t)

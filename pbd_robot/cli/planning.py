@@ -30,6 +30,9 @@ def register(commands, groups) -> None:
     p.add_argument("--hold-s", type=float, default=0.2,
                    help="continuous mode: rest this long at each dwell [s] (--keep-timing: as long as shown; default 0.2)")
     p.add_argument("--no-stops", action="store_true", help="continuous mode: pass the dwells without stopping")
+    p.add_argument("--cell", type=input_path,
+                   help="cell file whose process section maps the demonstration's events to outputs "
+                        "(default ./calib/cell.yaml or the shipped one)")
     p.add_argument("--out", required=True, help="trajectory file to write (JSON)")
     p.set_defaults(run=_plan)
 
@@ -62,7 +65,7 @@ def _plan(args) -> int:
                           tool_tcp_mm=args.tool_tcp_mm, tool_tcp_rotvec_deg=args.tool_tcp_rotvec_deg,
                           q_start_rad=args.q_start_rad, dwell_s=args.dwell_s,
                           dwell_tolerance_mm=args.dwell_tolerance_mm, hold_s=args.hold_s, no_stops=args.no_stops)
-    result = plan_demonstration(read.demo, options, args.handeye)
+    result = plan_demonstration(read.demo, options, args.handeye, args.cell)
     what = "the waypoints" if args.mode == "waypoints" else "the path's knots"
     print(f"reachability of {what}: " + result.reachability.summary())
     print(result.summary())

@@ -142,7 +142,7 @@ def _replay(args) -> int:
     options = {"faults": faults, "cell": settings.cell,
                "q0": _sim_start(traj, prep.streamed, args.resume, state_path)} if kind == "sim" \
         else {"ur_settings": ur_settings}
-    result, stopped_at = _stream_with_progress(prep, args.address, stall_s, **options)
+    result, stopped_at = _stream_with_progress(prep, args.address, stall_s, _safe_outputs(args), **options)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
     save_execution(result, prep.streamed, csv_path)
     _write_state(state_path, traj, result, stopped_at, args.address)
@@ -162,7 +162,7 @@ def _plan_demo(path: Path, args):
         raise InputError(f"{path}: replaying a demonstration plans it first, which needs --handeye (T_base_cam)")
     read = read_demo(path)
     options = PlanOptions(robot=args.plan_robot, speed=0.5 if args.speed is None else args.speed)
-    result = plan_demonstration(read.demo, options, args.handeye)
+    result = plan_demonstration(read.demo, options, args.handeye, args.cell)
     print(result.summary())
     return result.trajectory
 
@@ -180,7 +180,15 @@ def _confirm(args, traj) -> None:
         raise DryRunFailed("not confirmed; the arm was not moved")
 
 
-def _stream_with_progress(prep, address, stall_s, **options):
+def _safe_outputs(args) -> dict:
+    """The safe state of every process output, from the cell file's process section."""
+    from ..process import load_process_map
+    from ..resources import default_file
+    pm = load_process_map(args.cell or default_file("calib", "cell.yaml"))
+    return {o.name: v for o, v in pm.safe.items()}
+
+
+def _stream_with_progress(prep, address, stall_s, safe_outputs=None, **options):
     """run_replay with a progress bar on a terminal; (ExecutionReport, stopped sample of the plan)."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn
@@ -198,7 +206,8 @@ def _stream_with_progress(prep, address, stall_s, **options):
             if k % every == 0 or k == len(traj) - 1:
                 bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
                                                        f"worst tracking {worst[0] * 1e3:.3f} mm")
-        out = run_replay(prep, address, stall_timeout_s=stall_s, on_period=on_period, **options)
+        out = run_replay(prep, address, stall_timeout_s=stall_s, on_period=on_period,
+                         safe_outputs=safe_outputs, **options)
     return out.execution, out.stopped_at
 
 

@@ -517,7 +517,7 @@ class Station:
         from ..planning import plan_demonstration
         row = self.demonstration(did)
         read = read_demo(self.store.root / row["path"])
-        result = plan_demonstration(read.demo, options, self.cell_file("handeye"))
+        result = plan_demonstration(read.demo, options, self.cell_file("handeye"), self.cell_file("cell"))
         folder = self.program_folder(row["program_id"])
         path = self.store.next_name(folder, "traj", ".json")
         traj = result.trajectory
@@ -681,9 +681,11 @@ class Station:
 
         self.hub.publish({"type": "replay", "phase": "streaming", "run_id": rid, "sample": 0, "samples": n,
                           "t_s": 0.0, "duration_s": streamed.duration_s})
+        from ..process import load_process_map
+        safe = {o.name: v for o, v in load_process_map(self.cell_file("cell")).safe.items()}
         try:
             out = run_replay(prep, address, cell=settings.cell, ur_settings=ur_settings, stall_timeout_s=stall_s,
-                             on_period=on_period,
+                             on_period=on_period, safe_outputs=safe,
                              should_stop=should_stop, speed_scale=lambda: self._override, wrap=wrap)
         except BaseException as e:
             self.store.execute("UPDATE runs SET state = 'fault', ended_s = ?, cause = ? WHERE id = ?",
