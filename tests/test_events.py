@@ -7,7 +7,6 @@ import re
 import numpy as np
 import pytest
 
-from pbd_robot.bench.trajectory import synthetic_demo
 from pbd_robot.demonstration import Demonstration
 from pbd_robot.errors import InputError
 from pbd_robot.export import export_trajectory, load_trajectory, save_trajectory
@@ -15,6 +14,7 @@ from pbd_robot.kinematics import load_robot
 from pbd_robot.process import Output, load_process_map, process_map_from
 from pbd_robot.resources import packaged_file
 from pbd_robot.robot.stream import resume_from, slow_down
+from pbd_robot.testing import synthetic_demo
 from pbd_robot.trajectory import PlanRequest, plan
 from pbd_robot.trajectory.events import at_time
 

@@ -40,6 +40,51 @@ def _job(served, job, timeout=600):
     return _api(served, "GET", f"/api/jobs/{job['id']}?wait_s={timeout}", timeout=timeout + 10)
 
 
+class KeepAlive:
+    """Keep-alives every 20 ms over the events WebSocket (as the page sends them) from a
+    thread of their own, until stopped; the connection stays open until closed."""
+
+    def __init__(self, served):
+        import threading
+        from websockets.sync.client import connect
+        self.ws = connect(served.base.replace("http://", "ws://") + "/api/events",
+                          additional_headers={"Authorization": f"Bearer {served.token}"}, proxy=None)
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while not self.stop_event.wait(0.02):
+            self.ws.send('{"type": "keepalive"}')
+            try:
+                while True:
+                    self.ws.recv(timeout=0)          # drain the station's messages
+            except TimeoutError:
+                pass
+
+    def stop(self):
+        self.stop_event.set()
+        self.thread.join(10)
+
+    def close(self):
+        self.stop()
+        self.ws.close()
+
+
+def _wait_streaming(served, job, min_sample=100, timeout_s=120):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = _api(served, "GET", "/api/status")
+        p = st["progress"]
+        if p and p.get("sample", 0) >= min_sample:
+            return
+        if st["job"]["id"] != job["id"] or st["job"]["state"] != "running":
+            raise RuntimeError(f"the replay ended before streaming: {st['job']['result'].get('cause')}")
+        if time.monotonic() > deadline:
+            raise RuntimeError("the replay did not stream")
+        time.sleep(0.05)
+
+
 def _truth_demo(path: Path, holes: int = 3, seed: int = 4) -> Path:
     from ..demonstration import DemoRecorder
     from ..sim.operator import hole_task
@@ -80,26 +125,20 @@ def _stops(served, tid: int, robot: str, n: int, rng, extra=None) -> list[dict]:
     out = []
     for _ in range(n):
         body = {"trajectory_id": tid, "robot": robot, **(extra or {})}
+        alive = None
         if robot != "sim":
             c = _api(served, "GET", f"/api/replay/confirmation?trajectory_id={tid}&robot={robot}")
             body["confirm"] = {"robot": robot, "trajectory_hash": c["trajectory_hash"], "approach": True}
-        job = _api(served, "POST", "/api/replay", body)
-        wait = float(rng.uniform(0.3, 1.0))
-        deadline = time.monotonic() + 120
-        t_stream = None
-        while True:
-            if robot != "sim":
-                _api(served, "POST", "/api/keepalive")
-            p = _api(served, "GET", "/api/status")["progress"]
-            if p and p.get("sample", 0) > 0 and t_stream is None:
-                t_stream = time.monotonic()
-            if t_stream is not None and time.monotonic() - t_stream >= wait:
-                break
-            if time.monotonic() > deadline:
-                raise RuntimeError("the replay did not stream")
-            time.sleep(0.02)
-        _api(served, "POST", "/api/stop")
-        r = _job(served, job)["result"]
+            alive = KeepAlive(served)
+        try:
+            job = _api(served, "POST", "/api/replay", body)
+            _wait_streaming(served, job, 1)
+            time.sleep(float(rng.uniform(0.3, 1.0)))
+            _api(served, "POST", "/api/stop")
+            r = _job(served, job)["result"]
+        finally:
+            if alive is not None:
+                alive.close()
         out.append({"periods": r["stop_periods"], "latency_ms": r["stop_latency_ms"], "cause": r["cause"]})
     return out
 
@@ -109,16 +148,19 @@ def _deadman(served, tid: int, host: str, n: int) -> list[float]:
     robot = f"ur://{host}"
     for _ in range(n):
         c = _api(served, "GET", f"/api/replay/confirmation?trajectory_id={tid}&robot={robot}")
-        job = _api(served, "POST", "/api/replay", {"trajectory_id": tid, "robot": robot, "stall_limit_ms": 250, "watchdog_ms": 500,
-                                                   "confirm": {"robot": robot, "trajectory_hash": c["trajectory_hash"],
-                                                               "approach": True}})
-        while True:
-            _api(served, "POST", "/api/keepalive")
-            p = _api(served, "GET", "/api/status")["progress"]
-            if p and p.get("sample", 0) > 200:
-                break
-            time.sleep(0.02)
-        r = _job(served, job)["result"]          # no more keep-alives
+        alive = KeepAlive(served)
+        try:
+            job = _api(served, "POST", "/api/replay", {"trajectory_id": tid, "robot": robot, "stall_limit_ms": 250,
+                                                       "watchdog_ms": 500,
+                                                       "confirm": {"robot": robot, "trajectory_hash": c["trajectory_hash"],
+                                                                   "approach": True}})
+            _wait_streaming(served, job, 200)
+            alive.stop()                          # silence, the connection open
+            r = _job(served, job)["result"]
+        finally:
+            alive.close()
+        if "keep-alive" not in r["cause"]:
+            raise RuntimeError(f"stopped for another reason: {r['cause']}")
         out.append((r["stop_called_monotonic_s"] - r["last_keepalive_monotonic_s"]) * 1e3)
     return out
 
@@ -134,8 +176,7 @@ def _page_killed(served, tid: int, host: str) -> float:
         job = _api(served, "POST", "/api/replay", {"trajectory_id": tid, "robot": robot, "stall_limit_ms": 250, "watchdog_ms": 500,
                                                    "confirm": {"robot": robot, "trajectory_hash": c["trajectory_hash"],
                                                                "approach": True}})
-        wait_for(lambda: (_api(served, "GET", "/api/status")["progress"] or {}).get("sample", 0) > 200, 120,
-                 "streaming")
+        _wait_streaming(served, job, 200)
         browser = browser_pid(driver)
         t_kill = time.monotonic()
         os.kill(browser, signal.SIGKILL)
@@ -154,6 +195,15 @@ def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=Non
     load = os.getloadavg()
     results: dict = {"load_average_1min": load[0], "cpus": os.cpu_count()}
     rows = []
+    def section(name, fn):
+        """Run one measurement; a failure is reported as such, and the others still run."""
+        try:
+            return fn()
+        except Exception as e:
+            results[name] = {"failed": f"{type(e).__name__}: {e}"}
+            rows.append((name, "FAILED", f"{type(e).__name__}: {str(e)[:120]}"))
+            return None
+
     with tempfile.TemporaryDirectory(prefix="pbd-bench-station-") as tmp:
         tmp = Path(tmp)
         served = Served(tmp / "data")
@@ -162,33 +212,43 @@ def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=Non
             if why:
                 results["live"] = {"skipped": why}
             else:
-                live = results["live"] = _live(served, live_s)
-                rows.append(("live view: frames shown in the page", f"{live['page_fps']:.1f} /s",
-                             f"{live['page_fps'] / max(live['tracker_fps'], 1e-9):.2f} x the teach loop's "
-                             f"{live['tracker_fps']:.1f} /s"))
-                rows.append(("live view: frame read -> drawn in the page", f"p50 {live['latency_ms_p50']:.0f} ms",
-                             f"p95 {live['latency_ms_p95']:.0f}, max {live['latency_ms_max']:.0f} ms"))
+                live = section("live", lambda: _live(served, live_s))
+                if live:
+                    results["live"] = live
+                    rows.append(("live view: frames shown in the page", f"{live['page_fps']:.1f} /s",
+                                 f"{live['page_fps'] / max(live['tracker_fps'], 1e-9):.2f} x the teach loop's "
+                                 f"{live['tracker_fps']:.1f} /s"))
+                    rows.append(("live view: frame read -> drawn in the page", f"p50 {live['latency_ms_p50']:.0f} ms",
+                                 f"p95 {live['latency_ms_p95']:.0f}, max {live['latency_ms_max']:.0f} ms"))
             pid = _api(served, "POST", "/api/programs")["program_id"]
             demo = _truth_demo(tmp / "truth.jsonl")
             did = _api(served, "POST", f"/api/programs/{pid}/demonstrations", demo.read_bytes())["id"]
             planned = _job(served, _api(served, "POST", "/api/plan", {"demonstration_id": did}))["result"]
             tid = planned["trajectory_id"]
-            sim = results["stop_sim"] = _stops(served, tid, "sim", stops, rng)
-            rows.append(_stop_row("Stop on SimRobot", sim))
+            sim = section("stop_sim", lambda: _stops(served, tid, "sim", stops, rng))
+            if sim:
+                results["stop_sim"] = sim
+                rows.append(_stop_row("Stop on SimRobot", sim))
             if standin:
                 from ..sim.ur_controller import ControllerProcess, free_loopback_host
                 host = free_loopback_host()
                 with ControllerProcess(robot="ur5e", host=host, unlock_delay_s=0.5):
-                    ur = results["stop_standin"] = _stops(served, tid, f"ur://{host}", stops, rng,
-                                                          {"stall_limit_ms": 250, "watchdog_ms": 500})
-                    rows.append(_stop_row("Stop through the stand-in", ur))
-                    dm = results["deadman_ms"] = _deadman(served, tid, host, max(3, stops // 3))
-                    rows.append(("keep-alives stop -> stop call", f"median {np.median(dm):.0f} ms",
-                                 f"max {max(dm):.0f} ms (200 ms by design) over {len(dm)}"))
+                    ur = section("stop_standin", lambda: _stops(served, tid, f"ur://{host}", stops, rng,
+                                                                 {"stall_limit_ms": 250, "watchdog_ms": 500}))
+                    if ur:
+                        results["stop_standin"] = ur
+                        rows.append(_stop_row("Stop through the stand-in", ur))
+                    dm = section("deadman_ms", lambda: _deadman(served, tid, host, max(3, stops // 3)))
+                    if dm:
+                        results["deadman_ms"] = dm
+                        rows.append(("keep-alives stop -> stop call", f"median {np.median(dm):.0f} ms",
+                                     f"max {max(dm):.0f} ms (200 ms by design) over {len(dm)}"))
                     if not why:
-                        ms, cause = _page_killed(served, tid, host)
-                        results["page_killed"] = {"ms": ms, "cause": cause}
-                        rows.append(("page killed -> stop call", f"{ms:.1f} ms", cause))
+                        killed = section("page_killed", lambda: _page_killed(served, tid, host))
+                        if killed:
+                            ms, cause = killed
+                            results["page_killed"] = {"ms": ms, "cause": cause}
+                            rows.append(("page killed -> stop call", f"{ms:.1f} ms", cause))
         finally:
             served.stop()
     print(format_table(f"station (pbd-robot serve), load average {load[0]:.1f} on {os.cpu_count()} cores",

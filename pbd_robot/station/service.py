@@ -430,7 +430,7 @@ class Station:
         from ..tool import load_tool
         from ..tracker import Tracker
         from ..vision.camera import load_stereo
-        from ..vision.sources import SimSource
+        from ..sim.source import SimSource
         from .live import LiveView, ReachLight
 
         rig = load_stereo(self.cell_file("stereo"))
