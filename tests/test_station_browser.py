@@ -41,8 +41,9 @@ def test_newcomer_path_in_a_browser(tmp_path):
         assert by_id("state").text == "idle"
 
         # 1 teach: the live view and the path grow; Mark and Process on/off record events.
-        # 3 s of the scripted operator (91 frames at 30 fps): the same demonstration every run
-        by_id("teach-max").send_keys("3")
+        # 6 s of the scripted operator (181 frames at 30 fps): the same demonstration every run, and
+        # time enough for the clicks while it records
+        by_id("teach-max").send_keys("6")
         by_id("teach-start").click()
         wait_for(lambda: by_id("state").text == "teaching", 30, "teaching")
         by_id("teach-mark").click()
@@ -59,7 +60,7 @@ def test_newcomer_path_in_a_browser(tmp_path):
         driver.save_screenshot(str(shots / "station-1-teach.png"))
         wait_for(lambda: by_id("state").text == "taught", 300, "the recording to end")
         result = by_id("teach-result").text
-        assert "91 samples, 3 events, 3.0 s (stopped by time limit)" in result, result
+        assert "181 samples, 3 events, 6.0 s (stopped by time limit)" in result, result
 
         # 2 plan
         by_id("plan").click()
