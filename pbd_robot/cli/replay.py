@@ -91,7 +91,7 @@ def _dry_run(args) -> int:
 
 
 def _replay(args) -> int:
-    from ..dryrun import report_path, save_report
+    from ..dryrun import dry_run, report_path, save_report
     from ..errors import DryRunFailed, InputError, RobotFault
     from ..export import load_trajectory, save_trajectory
     from ..kinematics import load_robot
@@ -136,13 +136,16 @@ def _replay(args) -> int:
     print(prep.report.summary())
     if not prep.report.passed:
         raise DryRunFailed(f"dry run failed ({prep.report.first}); the arm was not moved")
-    if kind != "sim":
-        _confirm(args, prep.streamed)
+    if kind != "sim" and not args.yes and not sys.stdin.isatty():
+        raise DryRunFailed(f"refusing to move {args.address} without confirmation: no terminal to ask on "
+                           f"(pass --yes to confirm in advance)")
 
     options = {"faults": faults, "cell": settings.cell,
                "q0": _sim_start(traj, prep.streamed, args.resume, state_path)} if kind == "sim" \
         else {"ur_settings": ur_settings}
-    result, stopped_at = _stream_with_progress(prep, args.address, stall_s, _safe_outputs(args), **options)
+    result, stopped_at = _stream_with_progress(prep, args.address, stall_s, _safe_outputs(args),
+                                               rehearse=lambda a: dry_run(a, settings, model),
+                                               confirm=_confirmation(args, kind, prep.streamed), **options)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
     save_execution(result, prep.streamed, csv_path)
     _write_state(state_path, traj, result, stopped_at, args.address)
@@ -167,17 +170,21 @@ def _plan_demo(path: Path, args):
     return result.trajectory
 
 
-def _confirm(args, traj) -> None:
+def _confirmation(args, kind: str, traj):
+    """The ``confirm`` of the stream: says what the approach will do (its dry run passed by
+    then) and, for a real arm without --yes, asks on the terminal."""
     from ..errors import DryRunFailed
-    if args.yes:
-        return
-    if not sys.stdin.isatty():
-        raise DryRunFailed(f"refusing to move {args.address} without confirmation: no terminal to ask on "
-                           f"(pass --yes to confirm in advance)")
-    answer = input(f"move the arm at {args.address} along trajectory {traj.trajectory_hash[:12]} "
-                   f"({traj.duration_s:.1f} s)? type 'yes': ")
-    if answer.strip().lower() != "yes":
-        raise DryRunFailed("not confirmed; the arm was not moved")
+
+    def confirm(move) -> None:
+        what = move.summary() if move is not None else "the arm is at the first sample (no approach)"
+        print(f"{what}; rehearsed: passed" if move is not None else what)
+        if kind == "sim" or args.yes:
+            return
+        answer = input(f"move the arm at {args.address}: {what}; then trajectory {traj.trajectory_hash[:12]} "
+                       f"({traj.duration_s:.1f} s)? type 'yes': ")
+        if answer.strip().lower() != "yes":
+            raise DryRunFailed("not confirmed; the arm was not moved")
+    return confirm
 
 
 def _safe_outputs(args) -> dict:
@@ -188,7 +195,7 @@ def _safe_outputs(args) -> dict:
     return {o.name: v for o, v in pm.safe.items()}
 
 
-def _stream_with_progress(prep, address, stall_s, safe_outputs=None, **options):
+def _stream_with_progress(prep, address, stall_s, safe_outputs=None, rehearse=None, confirm=None, **options):
     """run_replay with a progress bar on a terminal; (ExecutionReport, stopped sample of the plan)."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn
@@ -196,18 +203,26 @@ def _stream_with_progress(prep, address, stall_s, safe_outputs=None, **options):
     traj = prep.streamed
     console = Console(stderr=True)
     worst = [0.0]
-    with Progress(TextColumn("[bold]replay[/bold]"), BarColumn(), TextColumn("{task.fields[info]}"),
-                  console=console, transient=False, disable=not console.is_terminal) as bar:
-        task = bar.add_task("replay", total=len(traj), info="")
-        every = max(1, int(0.05 / traj.period_s))
+    bar = Progress(TextColumn("[bold]replay[/bold]"), BarColumn(), TextColumn("{task.fields[info]}"),
+                   console=console, transient=False, disable=not console.is_terminal)
+    task = bar.add_task("replay", total=len(traj), info="")
+    every = max(1, int(0.05 / traj.period_s))
 
-        def on_period(k, t, dev):
-            worst[0] = max(worst[0], dev)
-            if k % every == 0 or k == len(traj) - 1:
-                bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
-                                                       f"worst tracking {worst[0] * 1e3:.3f} mm")
-        out = run_replay(prep, address, stall_timeout_s=stall_s, on_period=on_period,
-                         safe_outputs=safe_outputs, **options)
+    def confirmed(move):            # the progress display starts once the operator said yes
+        if confirm is not None:
+            confirm(move)
+        bar.start()
+
+    def on_period(k, t, dev):
+        worst[0] = max(worst[0], dev)
+        if k % every == 0 or k == len(traj) - 1:
+            bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
+                                                   f"worst tracking {worst[0] * 1e3:.3f} mm")
+    try:
+        out = run_replay(prep, address, stall_timeout_s=stall_s, on_period=on_period, safe_outputs=safe_outputs,
+                         rehearse=rehearse, confirm=confirmed, **options)
+    finally:
+        bar.stop()
     return out.execution, out.stopped_at
 
 

@@ -608,6 +608,7 @@ class Station:
         from ..dryrun import save_report
         from ..export import load_trajectory
         from ..kinematics import load_robot
+        from ..dryrun import dry_run
         from ..replay import prepare_replay, run_replay
         from ..robot import parse_address, save_execution
         kind, _ = parse_address(address)
@@ -686,6 +687,7 @@ class Station:
         try:
             out = run_replay(prep, address, cell=settings.cell, ur_settings=ur_settings, stall_timeout_s=stall_s,
                              on_period=on_period, safe_outputs=safe,
+                             rehearse=lambda approach: dry_run(approach, settings, model),
                              should_stop=should_stop, speed_scale=lambda: self._override, wrap=wrap)
         except BaseException as e:
             self.store.execute("UPDATE runs SET state = 'fault', ended_s = ?, cause = ? WHERE id = ?",
