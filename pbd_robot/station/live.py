@@ -58,7 +58,9 @@ class ReachLight:
         if T_cam_tool is None:
             self._last = None
             return Reach("unknown", "the tool is not tracked")
-        T = self.T_base_cam @ T_cam_tool
+        T = self.T_base_cam @ np.asarray(T_cam_tool, dtype=float)
+        U, _, Vt = np.linalg.svd(T[:3, :3])          # the nearest rotation (a time-interpolated pose
+        T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt   # may be off it by rounding)
         q, why = self._ik(T, self._q)
         p = T[:3, 3]
         v = np.zeros(3)
