@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .files import atomic_write_text, check_format, load_document
+from .files import atomic_write_text, check_format, json_plain, load_document
 from .geometry import inv_T
 from .kinematics import SingularityThresholds, load_robot
 from .sim.arm import Cell, PyBulletArm, load_cell
@@ -108,6 +108,12 @@ class DryRunReport:
             f"worst: tracking {f['max_tracking_error_m'] * 1e3:.4f} mm, clearance {f['min_clearance_m'] * 1e3:.1f} mm "
             f"({f['min_clearance_pair']}), TCP speed {f['peak_tcp_speed_m_s'] * 1e3:.0f} mm/s, "
             f"|sin q5| {f['min_wrist']:.3f}, |sin q3| {f['min_elbow']:.3f}, shoulder {f['min_shoulder_m'] * 1e3:.0f} mm")
+        for e in f.get("process_events", ()):
+            v = ("on" if e["value"] else "off") if isinstance(e["value"], bool) else f"{e['value']:g}"
+            lines.append(f"process: {e['output']} {v} ({e['event']}) at t = {e['t_s']:.3f} s, "
+                         f"{e['path_s_m'] * 1e3:.1f} mm along the path, TCP ("
+                         + ", ".join(f"{x * 1e3:.1f}" for x in e["xyz_m"])
+                         + f") mm; commanded at sample {e['sample']} ({e['lead_s'] * 1e3:.0f} ms early)")
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -125,7 +131,7 @@ def report_path(trajectory_path: str | os.PathLike) -> Path:
 
 
 def save_report(report: DryRunReport, path: str | os.PathLike) -> Path:
-    return atomic_write_text(path, json.dumps(report.to_dict(), indent=2, default=_plain) + "\n")
+    return atomic_write_text(path, json.dumps(report.to_dict(), indent=2, default=json_plain) + "\n")
 
 
 def load_report(path: str | os.PathLike) -> DryRunReport:
@@ -141,27 +147,22 @@ def load_report(path: str | os.PathLike) -> DryRunReport:
         raise InputError(f"{path}: malformed dry-run report ({e})") from None
 
 
-def _plain(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(type(v).__name__)
-
-
 def tcp_offset_of(model, traj: Trajectory) -> np.ndarray:
     """T_flange_tcp (4, 4) the trajectory's TCP poses were computed with: from sample 0,
-    checked on every sample (InputError if one disagrees by more than 1e-6 in any matrix
-    entry: the trajectory is not of this robot description, or was changed)."""
+    checked on every sample and against the TCP the trajectory records (InputError if one
+    disagrees by more than 1e-6 in any matrix entry: the trajectory is not of this robot
+    description, or was changed). ``model``: the robot description (any TCP)."""
     T_fl = np.stack([model.fk(q) for q in traj.q])
     T_flange_tcp = inv_T(T_fl[0]) @ traj.T_base_tcp[0]
     err = np.abs(T_fl @ T_flange_tcp - traj.T_base_tcp).max(axis=(1, 2))
     if err.max() > 1e-6:
         k = int(np.argmax(err > 1e-6))
-        err = float(err[k])
-        if True:
-            raise InputError(f"trajectory sample {k}: T_base_tcp does not match {model.name}'s forward kinematics "
-                             f"of q (off by {err:.2e}); planned for another robot description?")
+        raise InputError(f"trajectory sample {k}: T_base_tcp does not match {model.name}'s forward kinematics "
+                         f"of q (off by {float(err[k]):.2e}); planned for another robot description?")
+    recorded = getattr(traj, "provenance", None)
+    if recorded is not None and np.abs(recorded.T_flange_tcp - T_flange_tcp).max() > 1e-6:
+        raise InputError(f"the trajectory records the TCP T_flange_tcp {recorded.T_flange_tcp[:3, 3].tolist()} m but "
+                         f"its poses are of {T_flange_tcp[:3, 3].tolist()} m; it was changed after planning")
     return T_flange_tcp
 
 
@@ -269,6 +270,11 @@ def dry_run(traj: Trajectory, settings: DryRunSettings = DryRunSettings(), model
         figures["max_tracking_error_m"] = float(dev.max())
         figures["max_tracking_error_sample"] = int(dev.argmax())
         figures["tracking_checked"] = bool(settings.tracking)
+    if traj.events:      # where each process output switches (the table of the report)
+        from .trajectory.events import at_time
+        figures["process_events"] = [{"event": e.name, "output": e.output, "value": e.value, "sample": e.sample,
+                                      "t_s": e.t, "lead_s": e.lead_s, "path_s_m": e.path_s,
+                                      "xyz_m": at_time(P, traj.period_s, e.t).tolist()} for e in traj.events]
     findings.sort(key=lambda f: (f.sample, KINDS.index(f.kind)))
     wall = time.perf_counter() - t_start
     return DryRunReport(traj.trajectory_hash, traj.robot, not findings, M, traj.duration_s, tuple(findings), figures,

@@ -47,15 +47,35 @@ class ReplayOutcome:
     stopped_at: int | None
 
 
-def prepare_replay(traj, settings, *, speed: float = 1.0, resume_sample: int | None = None,
-                   model=None) -> PreparedReplay:
-    """The streamed trajectory for ``traj`` at ``speed`` (0, 1], resumed from
-    ``resume_sample`` if given, and its dry run with ``settings`` (DryRunSettings)."""
-    from .dryrun import dry_run
+def replay_model(traj):
+    """The robot description of ``traj`` with the TCP its poses were computed with
+    (:func:`pbd_robot.dryrun.tcp_offset_of`: checked on every sample and against the TCP
+    the trajectory records)."""
+    from .dryrun import tcp_offset_of
     from .kinematics import load_robot
-    from .robot import resume_from, slow_down
-    model = model if model is not None else load_robot(traj.robot)
+    plain = load_robot(traj.robot)
+    return plain.with_tcp(tcp_offset_of(plain, traj))
+
+
+def prepare_replay(traj, settings, *, address: str = "sim", where: str = "the trajectory", speed: float = 1.0,
+                   resume_sample: int | None = None, model=None) -> PreparedReplay:
+    """The streamed trajectory for ``traj`` at ``speed`` (0, 1], resumed from
+    ``resume_sample`` if given, and its dry run with ``settings`` (DryRunSettings).
+
+    address : where it will run ("sim" | "ur://HOST"): a trajectory planned on a synthetic
+    calibration is refused for a UR arm (InputError), one without provenance gets a note;
+    where : its file name, for messages; model : the RobotModel (default
+    :func:`replay_model`)."""
+    from .dryrun import dry_run
+    from .provenance import refuse_synthetic_for_robot
+    from .robot import parse_address, resume_from, slow_down
+    kind, _ = parse_address(address)
+    refuse_synthetic_for_robot(traj, address, where)
+    model = model if model is not None else replay_model(traj)
     streamed, source_t, notes = traj, np.asarray(traj.t), []
+    if kind != "sim" and traj.provenance is None:
+        notes.append(f"warning: {where} records no TCP or calibrations (planned by an older version?): the TCP is "
+                     f"taken from its poses, and where its calibrations come from is unknown")
     if resume_sample is not None:
         res = resume_from(model, traj, resume_sample)
         streamed, source_t = res.trajectory, res.source_t_s
@@ -79,19 +99,28 @@ def run_replay(prep: PreparedReplay, address: str, *, cell=None, q0=None, faults
                safe_outputs: dict | None = None,
                rehearse: Callable | None = None,
                confirm: Callable | None = None,
-               wrap: Callable | None = None) -> ReplayOutcome:
+               wrap: Callable | None = None,
+               tcp_mismatch_ok: bool = False,
+               on_message: Callable[[str], None] | None = None) -> ReplayOutcome:
     """Stream ``prep.streamed`` to the robot at ``address`` ("sim" | "ur://HOST").
 
     sim: ``cell`` (the dry run's Cell), ``q0`` (6,) start joints [rad] (default: the first
     sample), ``faults`` (SimFaults); ur: ``ur_settings`` (URSettings). ``wrap(robot)`` may
     wrap the connected robot (e.g. to pace a simulated one on the wall clock). The hooks
     go to :func:`~pbd_robot.robot.stream`, and so do ``safe_outputs`` (output name -> the
-    value it takes on a stop or fault), ``rehearse`` (the approach's dry run) and ``confirm``. Raises DryRunFailed if the dry run did not pass."""
+    value it takes on a stop or fault), ``rehearse`` (the approach's dry run) and ``confirm``.
+    On a UR arm the controller's active TCP must be the trajectory's
+    (:func:`pbd_robot.tcp.check_active_tcp`; ``tcp_mismatch_ok`` moves anyway, the warning
+    goes to ``on_message``). Raises DryRunFailed if the dry run did not pass, InputError for
+    a trajectory of a synthetic calibration on a UR arm."""
     from .dryrun import tcp_offset_of
+    from .provenance import refuse_synthetic_for_robot
     from .robot import connect_robot, parse_address, stream
+    from .tcp import check_active_tcp
     if not prep.report.passed:
         raise DryRunFailed(f"dry run failed ({prep.report.first}); the arm was not moved")
     kind, _ = parse_address(address)
+    refuse_synthetic_for_robot(prep.trajectory, address, "the trajectory")
     streamed = prep.streamed
     if kind == "sim":
         from .robot.sim import SimFaults
@@ -102,6 +131,10 @@ def run_replay(prep: PreparedReplay, address: str, *, cell=None, q0=None, faults
         options = {"settings": ur_settings if ur_settings is not None else URSettings()}
     robot_model = prep.model.with_tcp(tcp_offset_of(prep.model, streamed))
     with connect_robot(address, robot_model, streamed.period_s, **options) as robot:
+        if kind != "sim":
+            warning = check_active_tcp(robot.active_tcp(), robot_model.T_flange_tcp, address, tcp_mismatch_ok)
+            if warning and on_message is not None:
+                on_message(warning)
         arm = wrap(robot) if wrap is not None else robot
         result = stream(arm, streamed, approval=prep.report, on_period=on_period, stall_timeout_s=stall_timeout_s,
                         should_stop=should_stop, speed_scale=speed_scale, safe_outputs=safe_outputs,

@@ -51,6 +51,8 @@ class TeachSettings:
     dwell_s, dwell_m : a dwell is the tool held within dwell_m [m] for dwell_s [s]
     preview_every : rewrite the preview every this many pairs
     max_duration_s : stop after this much source time [s] (None: until the source ends)
+    trigger_events : continuous mode: the event names a trigger records in turn (default
+        ``("mark",)``; a foot pedal switching a process: ``("process_on", "process_off")``)
     """
 
     mode: str = "continuous"
@@ -59,6 +61,7 @@ class TeachSettings:
     dwell_m: float = 1.5e-3
     preview_every: int = 10
     max_duration_s: float | None = None
+    trigger_events: tuple[str, ...] = ("mark",)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -69,6 +72,8 @@ class TeachSettings:
             raise InputError(f"dwell time and tolerance must be positive, got {self.dwell_s} s, {self.dwell_m} m")
         if self.max_duration_s is not None and not self.max_duration_s > 0:
             raise InputError(f"maximum duration must be positive, got {self.max_duration_s} s")
+        if not self.trigger_events or not all(isinstance(n, str) and n.isidentifier() for n in self.trigger_events):
+            raise InputError(f"trigger events must be names (letters, digits, _), got {self.trigger_events!r}")
         if int(self.preview_every) != self.preview_every or self.preview_every < 1:
             raise InputError(f"preview interval must be a positive number of frames, got {self.preview_every}")
 
@@ -387,7 +392,8 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
           on_message: Callable[[str], None] | None = None,
           on_pose: Callable[[FramePair, ToolPose], None] | None = None,
           named_events: Callable[[], list[str]] | None = None,
-          timing: CameraTiming | None = None, estimate_offset: bool = False) -> TeachResult:
+          timing: CameraTiming | None = None, estimate_offset: bool = False,
+          scripted_events: tuple[tuple[float, str], ...] = ()) -> TeachResult:
     """Record a demonstration from ``source`` into ``out_path`` (see the module docstring).
 
     The source must be opened by the caller (``with source: teach(source, ...)``).
@@ -398,6 +404,8 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     Poses are estimated at the left frames' times (:class:`~pbd_robot.vision.timing.TimedTracker`)
     with ``timing`` (default: the calibration's); ``estimate_offset`` estimates the clock
     offset from the moving tool once enough of it was seen, and uses it from then on.
+    ``scripted_events`` ((t [s], name), ...): events a script marks (the synthetic cell's
+    operator), recorded at their own times as the recording passes them.
     Raises InputError before recording when the first pair does not fit the calibration;
     camera faults and Ctrl-C end the recording and are reported in the result.
     """
@@ -412,6 +420,8 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     meta = {"source": source.name, "mode": settings.mode, "trigger": settings.trigger,
             "image_size": [width, height], **dict(metadata or {})}
     dwell = _DwellDetector(settings.dwell_s, settings.dwell_m) if settings.trigger == "dwell" else None
+    script_events = sorted(((float(t), str(n)) for t, n in scripted_events), key=lambda e: e[0])   # stable
+    fired_count = 0
     frames = samples = lost_frames = waypoints = events = unreachable = 0
     lost_spans: list[list] = []
     stopped_by, fault = "end of source", False
@@ -498,10 +508,14 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                                 flag = True
                                 waypoints += 1
                             else:
-                                rec.event(pair.t_s, "mark")
+                                rec.event(pair.t_s, settings.trigger_events[fired_count % len(settings.trigger_events)])
+                                fired_count += 1
                                 events += 1
                         for name in (named_events() if named_events is not None else ()):
                             rec.event(pair.t_s, name)
+                            events += 1
+                        while script_events and script_events[0][0] <= pair.t_s:
+                            rec.event(*script_events.pop(0))
                             events += 1
                         rec.add(pair.t_s, pose.T_cam_tool, markers=len(pose.markers), residual_m=pose.residual_m,
                                 reproj_px=pose.reproj_px, waypoint=flag, marker_ids=pose.markers)

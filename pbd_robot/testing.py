@@ -76,7 +76,7 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
                    rate_hz: float = 60.0, noise_m: float = 0.15e-3, noise_rad: float = math.radians(0.1),
                    sway_m: float = 0.15e-3, idle_s: float = 1.0, n_waypoints: int = 4, dwell_s: float = 1.0,
                    n_outliers: int = 0, n_poor: int = 0, size_m: float = 0.12,
-                   curviness: float = 1.0) -> SyntheticDemo:
+                   curviness: float = 1.0, centre_m=WORK_CENTRE_M) -> SyntheticDemo:
     """A noisy demonstration with its ground truth.
 
     form "continuous": idle, one smooth closed-form curve (random sinusoids, amplitude
@@ -93,14 +93,14 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
         f = rng.uniform(0.6, 1.3, 3) * curviness
         ph = rng.uniform(0, 2 * np.pi, 3)
         amp = size_m * np.array([1.0, 1.2, 0.4]) * rng.uniform(0.7, 1.0, 3)
-        P = WORK_CENTRE_M + amp * (np.sin(2 * np.pi * f * s[:, None] + ph) - np.sin(ph))
+        P = np.asarray(centre_m, dtype=float) + amp * (np.sin(2 * np.pi * f * s[:, None] + ph) - np.sin(ph))
         yaw = math.radians(25) * np.sin(2 * np.pi * 0.7 * s + rng.uniform(0, 6))
         tx = math.radians(12) * np.sin(2 * np.pi * 0.5 * s + rng.uniform(0, 6))
         ty = math.radians(12) * np.sin(2 * np.pi * 0.9 * s + rng.uniform(0, 6))
         R = _tool_down(yaw, tx, ty)
         W = np.zeros((0, 4, 4))
     elif form == "waypoints":
-        Pw = WORK_CENTRE_M + rng.uniform(-1, 1, (n_waypoints, 3)) * np.array([0.12, 0.15, 0.06])
+        Pw = np.asarray(centre_m, dtype=float) + rng.uniform(-1, 1, (n_waypoints, 3)) * np.array([0.12, 0.15, 0.06])
         Rw = _tool_down(rng.uniform(-0.6, 0.6, n_waypoints), rng.uniform(-0.3, 0.3, n_waypoints),
                         rng.uniform(-0.3, 0.3, n_waypoints))
         W = np.stack([make_T(r, p) for r, p in zip(Rw, Pw)])
@@ -334,9 +334,10 @@ def _gross(T: np.ndarray, rng, offset_m: float, angle_rad: float) -> np.ndarray:
 
 
 def simulate_pairs(cell: SyntheticCell, rng: np.random.Generator, n: int = 15,
-                   outlier: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   outlier: int | None = None, tracker_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Noisy (T_base_flange (n, 4, 4), T_cam_tool (n, 4, 4)) for a robot-held calibration;
-    pair ``outlier`` (if given) is grossly wrong."""
+    pair ``outlier`` (if given) is grossly wrong; the tracker's noise is ``tracker_scale``
+    times TRACKER_NOISE_M / TRACKER_NOISE_RAD (the solver's prior stays at 1x)."""
     X = cell.T_flange_tool
     guess = make_T(np.eye(3), [0.0, 0.0, 0.15])   # what the user knows of the tool mount
 
@@ -347,7 +348,7 @@ def simulate_pairs(cell: SyntheticCell, rng: np.random.Generator, n: int = 15,
                                                  seed=int(rng.integers(1 << 31))))
     B_true = np.array([inv_T(cell.T_base_cam) @ A @ X for A in A_true])
     A = np.array([_noisy(T, rng, ROBOT_NOISE_M, ROBOT_NOISE_RAD) for T in A_true])
-    B = np.array([_noisy(T, rng, TRACKER_NOISE_M, TRACKER_NOISE_RAD) for T in B_true])
+    B = np.array([_noisy(T, rng, tracker_scale * TRACKER_NOISE_M, tracker_scale * TRACKER_NOISE_RAD) for T in B_true])
     if outlier is not None:
         B[outlier] = _gross(B[outlier], rng, OUTLIER_M, OUTLIER_RAD)
     return A, B

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pbd_robot.trajectory.events import TrajectoryEvent, command_sample
-from ur_fixtures import ur_standin  # noqa: F401
+from ur_fixtures import approved, rehearse, ur_standin  # noqa: F401
 
 STALL_S = 0.25
 
@@ -30,18 +30,6 @@ def bead_traj(model):
                                    tuple(float(x) for x in P[int(round(t / tr.period_s))]))
                    for n, t, o, v, lead in spec)
     return replace(tr, events=events, trajectory_hash="")
-
-
-def _rehearse(model):
-    from pbd_robot.dryrun import DryRunSettings, dry_run
-    return lambda approach: dry_run(approach, DryRunSettings(tracking=False), model)
-
-
-def _approved(traj, model):
-    from pbd_robot.dryrun import DryRunSettings, dry_run
-    rep = dry_run(traj, DryRunSettings(tracking=False), model)
-    assert rep.passed
-    return rep
 
 
 BIT = {"digital_out[0]": 0, "tool_digital_out[1]": 17}
@@ -62,14 +50,15 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
     from pbd_robot.robot import connect_robot, stream
     from pbd_robot.robot.ur import URSettings
     with connect_robot(f"ur://{ur_standin.host}", model, bead_traj.period_s, settings=URSettings(watchdog_s=0.25)) as r:
-        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+        rep = stream(r, bead_traj, approval=approved(bead_traj, model), stall_timeout_s=STALL_S,
+                     rehearse=rehearse(model))
     assert rep.completed, rep.summary()
     changes = json.loads(ur_standin.control("outputs"))["changes"]
     errors = []
     for e in bead_traj.events:
         seen = [t for t, v in _switch_times(changes, e.output) if v == e.value]
-        planned = rep.stream_start_s + e.t - e.lead_s
+        # the arm reaches the place servoJ's lookahead after the stream sent it (output_lag_s)
+        planned = rep.stream_start_s + e.t + rep.output_lag_s - e.lead_s
         t_ctrl = min(seen, key=lambda t: abs(t - planned))
         errors.append(t_ctrl - planned)
     # the end of the stream put both outputs off
@@ -79,9 +68,11 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
           f"stream lateness p99 {lat['p99_s'] * 1e3:.2f} ms, max {lat['max_s'] * 1e3:.1f} ms")
     # rounding to a period (<= 1 ms) + the write; a machine pause of either process adds to it,
     # so the bound here is 2 ms plus how late the stream's period was (the report measures it)
+    assert rep.output_lag_s == pytest.approx(0.05)
     late = {int(k): float(x) for k, x in zip(rep.sample, rep.lateness_s)}
+    lag = round(rep.output_lag_s / bead_traj.period_s)
     for e, err in zip(bead_traj.events, errors):
-        assert -1.0e-3 - 1e-4 <= err <= 2e-3 + late.get(e.sample, 0.0) + 0.05, (e, err)
+        assert -1.0e-3 - 1e-4 <= err <= 2e-3 + late.get(e.sample + lag, 0.0) + 0.05, (e, err)
 
 
 def test_protective_stop_mid_bead_turns_the_dispenser_off(ur_standin, model, bead_traj):
@@ -97,8 +88,8 @@ def test_protective_stop_mid_bead_turns_the_dispenser_off(ur_standin, model, bea
             assert ur_standin.control("protective_stop") == "ok protective stop"
 
     with connect_robot(f"ur://{ur_standin.host}", model, bead_traj.period_s, settings=URSettings(watchdog_s=0.25)) as r:
-        rep = stream(r, bead_traj, approval=_approved(bead_traj, model), on_period=inject, stall_timeout_s=STALL_S,
-                     rehearse=_rehearse(model))
+        rep = stream(r, bead_traj, approval=approved(bead_traj, model), on_period=inject, stall_timeout_s=STALL_S,
+                     rehearse=rehearse(model))
     assert not rep.completed and "protective stop" in rep.cause, rep.summary()
     out = json.loads(ur_standin.control("outputs"))
     assert out["bits"] & 1 == 0                                   # the dispenser is off

@@ -17,8 +17,10 @@ def register(commands, groups) -> None:
     p.add_argument("--speed", type=float, default=0.5, help="speed factor in (0, 1] on the robot's limits (default 0.5)")
     p.add_argument("--tcp-speed-mm-s", type=float, default=250.0, help="TCP speed limit at speed 1 [mm/s] (default 250)")
     p.add_argument("--keep-timing", action="store_true", help="take at least as long as demonstrated (divided by --speed)")
+    tcp_options(p)
     p.add_argument("--tool-tcp-mm", nargs=3, type=float, metavar=("X", "Y", "Z"),
-                   help="robot TCP in the teaching tool's frame [mm] (default: the pointer tip)")
+                   help="where on the taught tool the robot's TCP goes, in the teaching tool's frame [mm] "
+                        "(default: the pointer tip)")
     p.add_argument("--tool-tcp-rotvec-deg", nargs=3, type=float, metavar=("RX", "RY", "RZ"),
                    help="rotation of the robot TCP in the tool frame, rotation vector [deg]")
     p.add_argument("--q-start-rad", nargs=6, type=float, metavar="Q",
@@ -31,7 +33,8 @@ def register(commands, groups) -> None:
                    help="continuous mode: rest this long at each dwell [s] (--keep-timing: as long as shown; default 0.2)")
     p.add_argument("--no-stops", action="store_true", help="continuous mode: pass the dwells without stopping")
     p.add_argument("--cell", type=input_path,
-                   help="cell file whose process section maps the demonstration's events to outputs "
+                   help="cell file: the arm's configuration is chosen to stay clear of its table and boxes, and "
+                        "its process section maps the demonstration's events to outputs "
                         "(default ./calib/cell.yaml or the shipped one)")
     p.add_argument("--out", required=True, help="trajectory file to write (JSON)")
     p.set_defaults(run=_plan)
@@ -48,9 +51,20 @@ def register(commands, groups) -> None:
     p = groups["bench"].add_parser("trajectory", help="duration vs TOPP-RA time-optimal; end-to-end planning time per stage")
     p.add_argument("--samples", type=int, default=2000, help="samples of the continuous demonstration (default 2000)")
     p.add_argument("--seeds", type=int, default=8, help="random demonstrations per case (default 8)")
+    p.add_argument("--cell-demos", type=int, default=50,
+                   help="random demonstrations in the default cell, some near the table, each dry-run (default 50)")
     p.add_argument("--robot", default="ur5e")
     p.add_argument("--output", help="JSON file (default bench_results/trajectory.json)")
     p.set_defaults(run=_bench)
+
+
+def tcp_options(p) -> None:
+    """--tcp / --tcp-file: the robot's TCP (``plan`` and ``replay DEMO``)."""
+    p.add_argument("--tcp", metavar="X,Y,Z,RX,RY,RZ",
+                   help="the robot's TCP as on the pendant: flange to TCP [m] and rotation vector [rad] "
+                        "(default: the hand-eye file's T_flange_tool, when calibrated with the teaching tool "
+                        "on the flange)")
+    p.add_argument("--tcp-file", type=input_path, help="the robot's TCP from a file (pbd-robot.tcp: xyz_m, rotvec_rad)")
 
 
 def _plan(args) -> int:
@@ -65,8 +79,9 @@ def _plan(args) -> int:
                           tcp_speed_mm_s=args.tcp_speed_mm_s, keep_timing=args.keep_timing,
                           tool_tcp_mm=args.tool_tcp_mm, tool_tcp_rotvec_deg=args.tool_tcp_rotvec_deg,
                           q_start_rad=args.q_start_rad, dwell_s=args.dwell_s,
-                          dwell_tolerance_mm=args.dwell_tolerance_mm, hold_s=args.hold_s, no_stops=args.no_stops)
-    result = plan_demonstration(read.demo, options, args.handeye, args.cell)
+                          dwell_tolerance_mm=args.dwell_tolerance_mm, hold_s=args.hold_s, no_stops=args.no_stops,
+                          tcp=args.tcp, tcp_file=args.tcp_file)
+    result = plan_demonstration(read.demo, options, args.handeye, args.cell, where=str(args.demo), on_message=print)
     what = "the waypoints" if args.mode == "waypoints" else "the path's knots"
     print(f"reachability of {what}: " + result.reachability.summary())
     print(result.summary())

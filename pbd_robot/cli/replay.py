@@ -16,6 +16,7 @@ import numpy as np
 
 from ..robot.servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from . import input_path
+from .planning import tcp_options
 
 
 def register(commands, groups) -> None:
@@ -27,15 +28,21 @@ def register(commands, groups) -> None:
 
     p = commands.add_parser("replay", help="dry-run, then replay a trajectory (or plan a demonstration first) on "
                                            "the simulated or a real arm")
-    p.add_argument("input", type=input_path, help="trajectory file (JSON) or demonstration (JSON Lines, needs --handeye)")
+    p.add_argument("input", type=input_path, help="trajectory file (JSON) or demonstration (JSON Lines: planned "
+                                                  "first, as 'plan' does)")
     p.add_argument("--robot", dest="address", default="sim", help="sim (default) or ur://HOST")
     p.add_argument("--speed", type=float, help="speed factor in (0, 1]: a demonstration is planned with it "
                                                "(default 0.5), a trajectory is slowed down by it (default 1)")
     p.add_argument("--yes", action="store_true", help="do not ask for confirmation before moving a real arm")
     p.add_argument("--resume", action="store_true", help="continue a replay that stopped, from where it stopped, "
                                                          "after a soft approach")
-    p.add_argument("--handeye", help="hand-eye calibration (T_base_cam) for planning a demonstration")
+    p.add_argument("--handeye", help="hand-eye calibration (T_base_cam) for planning a demonstration "
+                                     "(default: calib/handeye.yaml)")
     p.add_argument("--plan-robot", default="ur5e", help="robot to plan a demonstration for (default ur5e)")
+    tcp_options(p)
+    p.add_argument("--tcp-mismatch-ok", action="store_true",
+                   help="UR: move even when the controller's active TCP differs from the trajectory's (says what "
+                        "differs)")
     p.add_argument("--lookahead-s", type=float, default=SERVOJ_LOOKAHEAD_S,
                    help=f"UR servoJ lookahead time [s] (0.03..0.2, default {SERVOJ_LOOKAHEAD_S:g})")
     p.add_argument("--gain", type=float, default=SERVOJ_GAIN, help=f"UR servoJ gain (100..2000, default {SERVOJ_GAIN:g})")
@@ -94,7 +101,6 @@ def _replay(args) -> int:
     from ..dryrun import dry_run, report_path, save_report
     from ..errors import DryRunFailed, InputError, RobotFault
     from ..export import load_trajectory, save_trajectory
-    from ..kinematics import load_robot
     from ..replay import prepare_replay
     from ..robot import parse_address, save_execution
     from ..robot.ur import URSettings
@@ -121,15 +127,18 @@ def _replay(args) -> int:
         print(f"planned {traj_path} (trajectory {traj.trajectory_hash[:12]}, {traj.duration_s:.2f} s)")
         speed = 1.0
     else:
+        if args.tcp is not None or args.tcp_file is not None:
+            raise InputError(f"{src}: --tcp and --tcp-file are for planning a demonstration; a trajectory has its "
+                             f"TCP (plan the demonstration again for another)")
         traj_path = src
         traj = load_trajectory(src)
         speed = 1.0 if args.speed is None else args.speed
-    model = load_robot(traj.robot)
     state_path = traj_path.with_name(traj_path.stem + ".replay.json")
 
     # what will be streamed (resumed, slowed down), rehearsed
     stopped = _read_state(state_path, traj) if args.resume else None
-    prep = prepare_replay(traj, settings, speed=speed, resume_sample=stopped, model=model)
+    prep = prepare_replay(traj, settings, address=args.address, where=str(traj_path), speed=speed,
+                          resume_sample=stopped)
     for note in prep.notes:
         print(note)
     save_report(prep.report, report_path(traj_path))
@@ -144,8 +153,9 @@ def _replay(args) -> int:
                "q0": _sim_start(traj, prep.streamed, args.resume, state_path)} if kind == "sim" \
         else {"ur_settings": ur_settings}
     result, stopped_at = _stream_with_progress(prep, args.address, stall_s, _safe_outputs(args),
-                                               rehearse=lambda a: dry_run(a, settings, model),
-                                               confirm=_confirmation(args, kind, prep.streamed), **options)
+                                               rehearse=lambda a: dry_run(a, settings, prep.model),
+                                               confirm=_confirmation(args, kind, prep.streamed),
+                                               tcp_mismatch_ok=args.tcp_mismatch_ok, on_message=print, **options)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
     save_execution(result, prep.streamed, csv_path)
     _write_state(state_path, traj, result, stopped_at, args.address)
@@ -159,13 +169,13 @@ def _replay(args) -> int:
 
 def _plan_demo(path: Path, args):
     from ..demonstration import read_demo
-    from ..errors import InputError
     from ..planning import PlanOptions, plan_demonstration
-    if not args.handeye:
-        raise InputError(f"{path}: replaying a demonstration plans it first, which needs --handeye (T_base_cam)")
     read = read_demo(path)
-    options = PlanOptions(robot=args.plan_robot, speed=0.5 if args.speed is None else args.speed)
-    result = plan_demonstration(read.demo, options, args.handeye, args.cell)
+    if read.dropped:
+        print(f"warning: {read.summary(path)}")
+    options = PlanOptions(robot=args.plan_robot, speed=0.5 if args.speed is None else args.speed, tcp=args.tcp,
+                          tcp_file=args.tcp_file)
+    result = plan_demonstration(read.demo, options, args.handeye, args.cell, where=str(path), on_message=print)
     print(result.summary())
     return result.trajectory
 

@@ -138,6 +138,7 @@ class URRobot(RobotBase):
         self.name = model.name
         self.period_s = float(model.period_s if period_s is None else period_s)
         self.settings = settings
+        self.servo_lag_s = settings.lookahead_time_s    # servoJ brings the arm there this much later
         self.settle = Settle(min_s=settings.lookahead_time_s,
                              max_s=settings.lookahead_time_s + settings.settle_timeout_s,
                              tolerance_rad=settings.settle_tolerance_rad)
@@ -237,6 +238,16 @@ class URRobot(RobotBase):
             self._lose(f"connection lost ({e})")
             raise RobotFault(f"{self.address}: cannot read the TCP pose: {e}") from None
         return make_T(matrix_from_rotvec(x[3:6]), x[:3])
+
+    def active_tcp(self) -> np.ndarray:
+        """T_flange_tcp (4, 4) [m]: the TCP active on the controller (``getTCPOffset``, as
+        the pendant's TCP setting shows it)."""
+        from ..tcp import tcp_from_pose
+        try:
+            x = self._ctrl.getTCPOffset()
+        except Exception as e:
+            raise RobotFault(f"{self.address}: cannot read the active TCP: {e}") from None
+        return tcp_from_pose(x, f"{self.address}: the active TCP")
 
     # -- watchdog
     def _arm(self) -> bool:

@@ -187,7 +187,8 @@ def create_app(station: Station, token: str, allow_remote: bool = False):
 
     @app.post("/api/plan", status_code=202)
     def plan(body: PlanBody) -> dict:
-        fields = {f.name for f in dataclasses.fields(PlanOptions)}
+        # tcp_file names a file: over HTTP the TCP comes as text (tcp), never as a path
+        fields = {f.name for f in dataclasses.fields(PlanOptions)} - {"tcp_file"}
         unknown = set(body.options) - fields
         if unknown:
             raise InputError(f"unknown plan option(s): {', '.join(sorted(unknown))}")

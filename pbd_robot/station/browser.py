@@ -15,11 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import pbd_robot
-
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
-PKG_ROOT = str(Path(pbd_robot.__file__).resolve().parent.parent)
+PKG_ROOT = str(Path(__file__).resolve().parents[2])      # the folder holding pbd_robot/
 
 
 def browser_missing() -> str:

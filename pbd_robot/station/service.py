@@ -517,7 +517,9 @@ class Station:
         from ..planning import plan_demonstration
         row = self.demonstration(did)
         read = read_demo(self.store.root / row["path"])
-        result = plan_demonstration(read.demo, options, self.cell_file("handeye"), self.cell_file("cell"))
+        notes: list[str] = []
+        result = plan_demonstration(read.demo, options, self.cell_file("handeye"), self.cell_file("cell"),
+                                    where=row["path"], on_message=notes.append)
         folder = self.program_folder(row["program_id"])
         path = self.store.next_name(folder, "traj", ".json")
         traj = result.trajectory
@@ -529,7 +531,7 @@ class Station:
              settings_json(dataclasses.asdict(options)), traj.duration_s, time.time()))
         return {"trajectory_id": tid, "file": path.name, "trajectory_hash": traj.trajectory_hash,
                 "duration_s": traj.duration_s, "samples": len(traj), "summary": result.summary(),
-                "reachability": result.reachability.summary(), "dropped_lines": len(read.dropped)}
+                "reachability": result.reachability.summary(), "dropped_lines": len(read.dropped), "notes": notes}
 
     # ------------------------------------------------------------------ dry run
     def dry_run_settings(self, tracking_tolerance_mm: float = 1.0, tcp_speed_mm_s: float | None = None):
@@ -605,19 +607,18 @@ class Station:
                            self.dry_run_settings(**settings))
 
     def _replay(self, job: Job, tid: int, address: str, speed: float, stall_s, ur_settings, settings) -> dict:
-        from ..dryrun import save_report
+        from ..dryrun import dry_run, save_report
         from ..export import load_trajectory
-        from ..kinematics import load_robot
-        from ..dryrun import dry_run
         from ..replay import prepare_replay, run_replay
         from ..robot import parse_address, save_execution
         kind, _ = parse_address(address)
         row = self.trajectory_row(tid)
         tpath = self.store.root / row["path"]
         traj = load_trajectory(tpath)
-        model = load_robot(traj.robot)
         self.hub.publish({"type": "replay", "phase": "rehearsing", "trajectory_id": tid})
-        prep = prepare_replay(traj, settings, speed=speed, model=model)
+        prep = prepare_replay(traj, settings, address=address, where=row["path"], speed=speed)
+        for note in prep.notes:
+            self.hub.publish({"type": "message", "text": note})
         folder = tpath.parent
         run_path = self.store.next_name(folder, "run", ".executed.csv")
         stem = run_path.name[:-len(".executed.csv")]
@@ -687,8 +688,9 @@ class Station:
         try:
             out = run_replay(prep, address, cell=settings.cell, ur_settings=ur_settings, stall_timeout_s=stall_s,
                              on_period=on_period, safe_outputs=safe,
-                             rehearse=lambda approach: dry_run(approach, settings, model),
-                             should_stop=should_stop, speed_scale=lambda: self._override, wrap=wrap)
+                             rehearse=lambda approach: dry_run(approach, settings, prep.model),
+                             should_stop=should_stop, speed_scale=lambda: self._override, wrap=wrap,
+                             on_message=lambda t: self.hub.publish({"type": "message", "text": t}))
         except BaseException as e:
             self.store.execute("UPDATE runs SET state = 'fault', ended_s = ?, cause = ? WHERE id = ?",
                                (time.time(), f"{type(e).__name__}: {e}", rid))
@@ -755,10 +757,10 @@ class Station:
         """Link frames of the arm along the trajectory's joint samples (what the dry run
         rehearses), ``fps`` frames per second of trajectory time."""
         from ..export import load_trajectory
-        from ..kinematics import load_robot
+        from ..replay import replay_model
         row = self.trajectory_row(tid)
         traj = load_trajectory(self.store.root / row["path"])
-        model = load_robot(traj.robot)
+        model = replay_model(traj)
         step = max(1, int(round(1.0 / (fps * traj.period_s))))
         idx = np.r_[np.arange(0, len(traj), step), len(traj) - 1]
         frames = [link_points(model, traj.q[k]) for k in idx]

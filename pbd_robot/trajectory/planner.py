@@ -17,9 +17,11 @@ from scipy.spatial.transform import Rotation
 from ..demonstration import Demonstration, demo_hash
 from ..errors import InputError, PlanError, UnreachableError
 from ..geometry import closest_on_polyline, pose_error
+from ..provenance import Provenance
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
 from .events import Placed, place_events
+from .branches import choose_branch
 from .timing import Timed, concatenate, time_path, time_ptp
 from .waypoints import WaypointSettings, collapse_dwells, decimate, find_waypoints
 
@@ -50,6 +52,11 @@ class PlanRequest:
     :meth:`Limits.scaled`); ``tcp_speed_max_m_s`` caps the TCP speed before that scaling.
     ``keep_timing``: segments take at least as long as demonstrated (divided by speed).
     ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home).
+    The robot's own TCP is ``robot.T_flange_tcp`` (``load_robot(...).with_tcp(T)``);
+    ``tcp_source`` says where it came from and ``calibrations`` (CalibrationRecord, ...)
+    what the plan rests on: both go into the trajectory's provenance. ``cell``: the dry
+    run's Cell; the arm's configuration is chosen to keep every link clear of it
+    (:mod:`.branches`; None: reachability and singularities only).
     ``process``: the cell's :class:`~pbd_robot.process.ProcessMap`; the demonstration's
     events are placed on the trajectory by their place on the path (:mod:`.events`); an
     event it does not name is refused (the neutral marker ``mark`` is left out, with a note)."""
@@ -67,6 +74,9 @@ class PlanRequest:
     filter: FilterSettings = FilterSettings()
     waypoint: WaypointSettings = WaypointSettings()
     path: PathSettings = PathSettings()
+    tcp_source: str = "robot description"
+    calibrations: tuple = ()
+    cell: Any = None
     process: Any = None
 
 
@@ -166,18 +176,19 @@ def _rotation_deviation(P: np.ndarray, R: Rotation, ref_P: np.ndarray, ref_R: Ro
 def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np.ndarray, q_start: np.ndarray,
                    limits: Limits, period_s: float, settings: PathSettings, min_speed_time: float | None,
                    where: Callable[[int], str], what: str, stops: np.ndarray = np.zeros(0, dtype=int),
-                   holds_s: np.ndarray = np.zeros(0)) -> _PathLeg:
+                   holds_s: np.ndarray = np.zeros(0), scale0: np.ndarray | None = None) -> _PathLeg:
     """Knots on a reference path ref_T (R, 4, 4): IK, time, check the TCP path against the
     reference and the TCP speed; add knots / slow down where needed; repeat. ``stops``
     (indices into the reference, each one of the knots): the robot rests there for
-    ``holds_s``."""
+    ``holds_s``. ``scale0`` (K,): the path speed at each knot starts as this fraction
+    (segment speeds); default 1."""
     ik = robot.ik_path(ref_T[knots], q_start)
     if not ik.report.ok:
         raise PlanError(f"{what}: part of the path cannot be reached, refusing to plan: "
                         + _describe_unreachable(ik.report, lambda i: where(int(knots[i]))))
     q_knots = ik.q
     knots = np.asarray(knots)
-    scale = np.ones(len(knots))
+    scale = np.ones(len(knots)) if scale0 is None else np.asarray(scale0, dtype=np.float64).copy()
     ref_P = ref_T[:, :3, 3]
     ref_R = Rotation.from_matrix(ref_T[:, :3, :3])
     for attempt in range(settings.max_refinements + 1):
@@ -384,12 +395,23 @@ def plan(req: PlanRequest) -> PlanResult:
                 span = f"{holds.min():.2f}" if holds.max() - holds.min() < 5e-3 else f"{holds.min():.2f}-{holds.max():.2f}"
                 notes.append(f"stops at {len(stops)} dwell(s) of the demonstration, holding {span} s at each")
             lap("dwells")
+        ref_factor = segment_speed(demo.speeds, times[sl][ref_index])
+        edges = np.flatnonzero(np.diff(ref_factor) != 0)          # knots where a segment speed starts or ends
+        keep = np.unique(np.concatenate([stops, edges, edges + 1])).astype(int)
         knots = decimate(ref_T, req.path.decimate_m, req.path.decimate_rad, req.path.max_step_m, req.path.max_step_rad,
-                         keep=stops)
+                         keep=keep)
         lap("decimate")
+        choice = choose_branch(robot, ref_T[knots], q_seed, req.cell,
+                               lambda i: sample_name(int(ref_index[knots[i]]), sl.start), "the continuous path")
+        q_seed = choice.q_start
+        notes.append(choice.note())
+        lap("configuration")
+        if demo.speeds:
+            notes.append(f"{len(demo.speeds)} segment speed(s) of the demonstration: "
+                         + ", ".join(f"{a:.2f}-{b:.2f} s x{f:g}" for a, b, f in demo.speeds))
         leg = _plan_path_leg(robot, ref_T, ref_t, knots, q_seed, limits, period, req.path, timing_speed,
                              lambda i: sample_name(int(ref_index[i]), sl.start), "continuous path",
-                             stops=stops, holds_s=holds)
+                             stops=stops, holds_s=holds, scale0=ref_factor[knots])
         stage["ik+timing+verify"] = time.perf_counter() - clock
         clock = time.perf_counter()
         timed, report = leg.timed, leg.reachability
@@ -403,6 +425,10 @@ def plan(req: PlanRequest) -> PlanResult:
             raise PlanError(f"found {len(wps)} waypoint(s); at least 2 are needed (hold the tool still for "
                             f"{req.waypoint.dwell_s:g} s within {req.waypoint.dwell_m * 1e3:g} mm, or flag samples)")
         W = np.stack([w.T_base_tcp for w in wps])
+        choice = choose_branch(robot, W, q_seed, req.cell, lambda i: f"waypoint {i} ({wps[i].kind} at t = "
+                               f"{wps[i].t_s:.2f} s)", "the waypoints", max_joint_step=2 * math.pi)
+        notes.append(choice.note())
+        q_seed = choice.q_start
         ik = robot.ik_path(W, q_seed, max_joint_step=2 * math.pi)  # big joint moves between waypoints are fine
         report = ik.report
         if not report.ok:
@@ -410,7 +436,11 @@ def plan(req: PlanRequest) -> PlanResult:
                 report, lambda i: f"waypoint {i} ({wps[i].kind} at t = {wps[i].t_s:.2f} s)"))
         lap("ik")
         parts, dev_m, dev_rad = [], 0.0, 0.0
+        full_limits = limits
+        seg_factor = segment_speed(demo.speeds, np.array([0.5 * (wps[i].t_s + wps[i + 1].t_s)
+                                                          for i in range(len(wps) - 1)]))
         for i in range(len(wps) - 1):
+            limits = full_limits.scaled(float(seg_factor[i])) if seg_factor[i] < 1.0 else full_limits
             what = f"segment {i} (waypoint {i} -> {i + 1})"
             demo_T = times[wps[i + 1].first] - times[wps[i].last]
             min_dur = demo_T / req.speed if req.keep_timing else None
@@ -427,6 +457,7 @@ def plan(req: PlanRequest) -> PlanResult:
                 dev_m, dev_rad = max(dev_m, leg.deviation_m), max(dev_rad, leg.deviation_rad)
             # every leg ends exactly where the next starts
             ik.q[i + 1] = parts[-1].q[-1]
+        limits = full_limits
         whole = concatenate(parts, period)
         # keep only the waypoints as knots (intermediate knots of linear legs are internal)
         ends = np.cumsum([0] + [len(p.q) - 1 for p in parts])
@@ -441,7 +472,9 @@ def plan(req: PlanRequest) -> PlanResult:
     traj = Trajectory(robot=str(robot.name), period_s=period, t=np.arange(len(timed.q)) * period,
                       q=timed.q, qd=timed.qd, qdd=timed.qdd, T_base_tcp=T_traj, limits=limits,
                       speed=float(req.speed), mode=req.mode, demo_hash=demo_hash(demo),
-                      knots=np.asarray(timed.knot), segments=segments, events=placed.events)
+                      knots=np.asarray(timed.knot), segments=segments, events=placed.events,
+                      provenance=Provenance(np.array(robot.T_flange_tcp, dtype=float), req.tcp_source,
+                                            tuple(req.calibrations)))
     if req.mode == "waypoints":
         errs = [pose_error(T_traj[k], w.T_base_tcp) for k, w in zip(traj.knots, wps)]
         waypoint_errors = np.asarray(errs)
@@ -456,6 +489,17 @@ def plan(req: PlanRequest) -> PlanResult:
                       peak_tcp_speed_m_s=float(speed.max(initial=0.0)), worst_deviation_m=float(dev_m),
                       worst_deviation_rad=float(dev_rad), waypoint_errors=waypoint_errors, outliers=outliers,
                       trimmed_s=trimmed_s, stage_s=stage, notes=tuple(notes), event_offsets_m=placed.offset_m)
+
+
+def segment_speed(speeds, t: np.ndarray) -> np.ndarray:
+    """(N,) the segment-speed factor at demonstration times t (N,) [s]: the smallest factor of
+    the spans (t0, t1, factor) that contain it, 1 outside every span."""
+    t = np.asarray(t, dtype=np.float64)
+    f = np.ones(len(t))
+    for t0, t1, factor in speeds:
+        inside = (t >= t0) & (t <= t1)
+        f[inside] = np.minimum(f[inside], factor)
+    return f
 
 
 NEUTRAL_EVENT = "mark"     # what teach records for a trigger in continuous mode: no output
