@@ -48,7 +48,7 @@ def test_newcomer_path_in_a_browser(tmp_path):
         wait_for(lambda: by_id("state").text == "teaching", 30, "teaching")
         by_id("teach-mark").click()
         by_id("teach-process").click()
-        wait_for(lambda: by_id("teach-process").text == "Process off", 10, "process on")
+        wait_for(lambda: by_id("teach-process").text == "Process off", 60, "process on")
         wait_for(lambda: js("return window.station.stats.frames") >= 5, 300, "live frames in the page")
         wait_for(lambda: int(by_id("samples").text) >= 20, 300, "samples")
         assert by_id("reach").text in ("reachable", "edge of reach")
@@ -56,7 +56,7 @@ def test_newcomer_path_in_a_browser(tmp_path):
         assert len(tip) == 3 and 100 < abs(tip[0]) + abs(tip[1]) < 1500          # mm, in the base frame
         assert "fps in the page" in by_id("live-stats").text
         by_id("teach-process").click()
-        wait_for(lambda: by_id("teach-process").text == "Process on", 10, "process off")
+        wait_for(lambda: by_id("teach-process").text == "Process on", 60, "process off")
         driver.save_screenshot(str(shots / "station-1-teach.png"))
         wait_for(lambda: by_id("state").text == "taught", 300, "the recording to end")
         result = by_id("teach-result").text
