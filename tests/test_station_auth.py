@@ -136,10 +136,8 @@ def test_uploads_are_size_limited_and_read_by_the_cli_readers(app, tmp_path):
     r = c.put("/api/cell/files/handeye", content=b"T_base_cam: [1, 2, 3]\n")
     assert r.status_code == 400 and "handeye" in r.json()["detail"]
     before = c.get("/api/cell").json()["files"]["handeye"]["version"]
-    good = (Path(pbd_robot.__file__).resolve().parent.parent / "calib" / "handeye.yaml")
-    if not good.is_file():
-        from pbd_robot.resources import default_file
-        good = Path(default_file("calib", "handeye.yaml"))
+    from pbd_robot.resources import packaged_file
+    good = packaged_file("calib", "handeye.yaml")
     r = c.put("/api/cell/files/handeye", content=good.read_bytes())
     assert r.status_code == 200 and r.json()["version"] == before + 1
     pid = c.post("/api/programs").json()["program_id"]
