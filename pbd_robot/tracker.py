@@ -107,6 +107,7 @@ class Tracker:
         self._detector = replace(det, r_min_px=max(det.r_min_px, 0.8 * r_min_px), r_max_px=min(det.r_max_px, 1.2 * r_max_px))
         self._lookup = [RayLookup(rig.left), RayLookup(rig.right)]
         self.last_details: TrackDetails | None = None
+        self._turns = None          # per camera (markers, 3): each centre ray's turn over the exposure
 
     # ------------------------------------------------------------------ public
     def with_right_camera(self, T_cam2_cam: np.ndarray) -> "Tracker":
@@ -118,6 +119,15 @@ class Tracker:
         T_cam2_cam = np.asarray(T_cam2_cam, dtype=np.float64)
         other.rig = replace(self.rig, R=T_cam2_cam[:3, :3].copy(), T=T_cam2_cam[:3, 3].copy())
         other._T_cams_cam = [np.eye(4), other.rig.T_cam2_cam]
+        return other
+
+    def with_motion_blur(self, turns) -> "Tracker":
+        """This tracker for one frame pair whose markers moved during the exposure:
+        ``turns`` per camera, (markers, 3) how far each marker's centre ray turns over the
+        exposure (camera frame; see :mod:`pbd_robot.vision.timing`); the outline fit
+        models the streak. None: no motion blur."""
+        other = copy.copy(self)
+        other._turns = None if turns is None else [np.asarray(t, dtype=np.float64) for t in turns]
         return other
 
     def track(self, left: np.ndarray, right: np.ndarray, previous: ToolPose | None = None) -> ToolPose:
@@ -185,7 +195,8 @@ class Tracker:
                     depth = np.linalg.norm(transform_points(T, self.tool.P_tool), axis=1)
                     strips = np.column_stack([towards / np.maximum(dist, 1e-9)[:, None],
                                               np.where(dist > 1.0, self._f[c] * self.config.rod_strip_m / depth, 0.0)])
-            jobs.append((images[c], self._lookup[c], axes[seen], alphas[seen], noise[c], strips[seen]))
+            jobs.append((images[c], self._lookup[c], axes[seen], alphas[seen], noise[c], strips[seen],
+                         None if self._turns is None else self._turns[c][seen]))
             which.append(seen)
         fits: dict[tuple[int, int], MarkerFit] = {}
         for c, (seen, found) in enumerate(zip(which, measure_markers_many(jobs, self._detector, coarse=coarse))):

@@ -109,7 +109,7 @@ def test_clock_offset_is_estimated_from_the_moving_tool_and_refused_for_a_still_
     recs, _ = _records(rig, tool, Sweep(0.2), 45, 0.011, 0.0072, 0.0, rng)
     est = estimate_time_offset(recs, tracker)
     assert est.offset_s == pytest.approx(0.0072, abs=0.3e-3)
-    assert est.sigma_s < 0.3e-3 and est.frames > 30
+    assert est.statistical_s < 0.3e-3 and est.sigma_s < 0.5e-3 and est.frames > 30
     recs, _ = _records(rig, tool, Sweep(0.0), 45, 0.011, 0.0072, 0.0, rng)
     with pytest.raises(InputError, match="a still tool says nothing"):
         estimate_time_offset(recs, tracker)
@@ -144,10 +144,12 @@ def test_clock_offset_within_its_bound_and_its_stated_uncertainty(rig_tool, seed
     white = estimate_time_offset(recs, tracker)
     shared = estimate_time_offset(_block_biased(rig, recs, rng, 0.15), tracker)
     for est in (white, shared):
+        # these outlines carry no bias that varies with the place: the statistical part holds alone
         assert abs(est.offset_s - offset) < 0.5e-3, (est.line(), offset)
-        assert abs(est.offset_s - offset) < 3 * est.sigma_s, (est.line(), offset)
-    assert white.sigma_s < 0.1e-3
-    assert shared.sigma_s > 1.5 * white.sigma_s, (white.line(), shared.line())
+        assert abs(est.offset_s - offset) < 3 * est.statistical_s, (est.line(), offset)
+        assert est.sigma_s >= est.statistical_s
+    assert white.statistical_s < 0.1e-3
+    assert shared.statistical_s > 1.5 * white.statistical_s, (white.line(), shared.line())
 
 
 def test_batched_offset_costs_are_refine_timed(rig_tool):

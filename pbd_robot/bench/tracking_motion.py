@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from dataclasses import replace as _replace
 
 from ..sim.stereo_rig import default_rig
 from ..tool import load_tool
@@ -50,6 +51,29 @@ MOTION_CASES = (
 )
 
 
+class _Pairs:
+    """Rendered pairs as a finite source (read again on every ``with``)."""
+
+    name = "rendered pairs"
+    dropped_pairs = 0
+
+    def __init__(self, pairs):
+        self._pairs = pairs
+
+    def __enter__(self):
+        self._next = 0
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def read(self):
+        if self._next >= len(self._pairs):
+            return None
+        self._next += 1
+        return self._pairs[self._next - 1]
+
+
 def _motion_summary(poses, truths, given=None) -> dict:
     pos, rot = [], []
     for pose, T in zip(poses, truths):
@@ -64,12 +88,10 @@ def run_motion(frames: int = 90, seed: int = 0, cases=MOTION_CASES, workers: int
     """The tool moving, filmed by free-running cameras: every case tracked with the
     compensation (live, as ``teach``, and offline, as ``track``) and, where asked, with
     the plain tracker; with the offset estimated where the case hides it."""
-    from dataclasses import replace as _replace
-
     from ..sim.filming import Filming, Sweep, frame_times
     from ..sim.source import process_pool, render_pair_moving
     from ..vision.sources import FramePair
-    from ..vision.timing import CameraTiming, TimedTracker, estimate_time_offset, refine_records
+    from ..vision.timing import CameraTiming, TimedTracker, refine_records, track_recording
     rig, tool = default_rig(), load_tool()
     tracker = Tracker(rig, tool)
     out = {"frames": frames, "seed": seed, "cases": {}}
@@ -103,26 +125,31 @@ def run_motion(frames: int = 90, seed: int = 0, cases=MOTION_CASES, workers: int
                 per_pair = (time.perf_counter() - t0) / frames
                 return tt, live, per_pair
 
-            timing = CameraTiming(time_offset_s=case.offset_s, line_delay_s=case.line_delay_s)
+            # the exposure is a camera setting the tracker is told (the marker fit models the streak)
+            timing = CameraTiming(time_offset_s=case.offset_s, line_delay_s=case.line_delay_s,
+                                  exposure_s=case.exposure_s)
             tt, live, per_pair = compensated(timing)
             res["live"] = _motion_summary(live, truths)
             res["offline"] = _motion_summary(refine_records(tt.records, tracker, timing), truths)
             res["compensated_s_per_pair"] = per_pair
             if case.offset_s:
-                # the offset unknown: tracked with 0, estimated, refined with the estimate
-                tt0, _, _ = compensated(CameraTiming(line_delay_s=case.line_delay_s))
-                try:
-                    est = estimate_time_offset(tt0.records, tracker, tt0.timing)
-                    res["offset_estimated_ms"] = est.offset_s * 1e3
-                    res["offset_sigma_ms"] = est.sigma_s * 1e3
-                    res["offline_estimated_offset"] = _motion_summary(
-                        refine_records(tt0.records, tracker, _replace(tt0.timing, time_offset_s=est.offset_s)), truths)
-                except Exception as e:          # reported, not hidden
-                    res["offset_error"] = str(e)
+                # the offset unknown: as track does it (tracked with 0, estimated, tracked again
+                # with the estimate and estimated again, refined with it)
+                result = track_recording(_Pairs(pairs), tracker, _replace(timing, time_offset_s=0.0))
+                if result.offset is not None:
+                    res["offset_estimated_ms"] = result.offset.offset_s * 1e3
+                    res["offset_sigma_ms"] = result.offset.sigma_s * 1e3
+                    res["offset_statistical_ms"] = result.offset.statistical_s * 1e3
+                    res["offline_estimated_offset"] = _motion_summary(result.poses, truths)
+                else:                           # reported, not hidden
+                    res["offset_error"] = result.offset_note
             if case.line_delay_s:
-                tt1, live1, _ = compensated(CameraTiming(time_offset_s=case.offset_s))
+                tt1, live1, _ = compensated(_replace(timing, line_delay_s=0.0))
                 res["offline_line_delay_not_modelled"] = _motion_summary(
                     refine_records(tt1.records, tracker, tt1.timing), truths)
+            if case.plain and case.exposure_s:
+                tb, _, _ = compensated(_replace(timing, exposure_s=0.0))
+                res["offline_blur_not_modelled"] = _motion_summary(refine_records(tb.records, tracker, tb.timing), truths)
             if case.plain:
                 tp = TimedTracker(tracker, timing, compensate=False)
                 previous, plain = None, []
@@ -152,9 +179,13 @@ def report_motion(results: dict) -> str:
         rows.append(_motion_row("    compensated, live (teach)", r["live"]))
         if "offline_estimated_offset" in r:
             rows.append(_motion_row(f"    offset unknown, estimated {r['offset_estimated_ms']:.2f} ms "
-                                    f"(+-{r['offset_sigma_ms']:.2f})", r["offline_estimated_offset"]))
+                                    f"(+-{r['offset_sigma_ms']:.2f}, {r['offset_statistical_ms']:.2f} stat.; "
+                                    f"{r['offset_estimated_ms'] - r['clock_offset_ms']:+.2f} off)",
+                                    r["offline_estimated_offset"]))
         if "offset_error" in r:
             rows.append([f"    offset not estimated: {r['offset_error']}", "", "", "", ""])
+        if "offline_blur_not_modelled" in r:
+            rows.append(_motion_row("    motion blur not modelled", r["offline_blur_not_modelled"]))
         if "offline_line_delay_not_modelled" in r:
             rows.append(_motion_row("    rolling shutter not modelled", r["offline_line_delay_not_modelled"]))
         if "plain" in r:

@@ -52,6 +52,8 @@ def register(commands, groups) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="frame rate when the images carry no times [1/s]")
     p.add_argument("--line-delay-us", type=float,
                    help="rolling shutter: each row exposed this much after the one above [us]; stored as line_delay_s")
+    p.add_argument("--exposure-ms", type=float,
+                   help="the cameras' exposure time [ms] (motion blur in the marker fit); stored as exposure_s")
     p.set_defaults(run=_calibrate_time_offset)
 
     p = groups["bench"].add_parser("tracking", help="tracker accuracy, robustness and speed on the synthetic rig")
@@ -113,6 +115,9 @@ def _timing_arguments(p) -> None:
                         "else estimated from the moving tool)")
     p.add_argument("--line-delay-us", type=float,
                    help="rolling shutter line delay [us] (default: stereo.yaml's line_delay_s, else 0)")
+    p.add_argument("--exposure-ms", type=float,
+                   help="the cameras' exposure time [ms]: the marker fit models the motion blur of a moving tool "
+                        "(default: stereo.yaml's exposure_s, else 0 = not modelled)")
 
 
 def _timing(args, rig):
@@ -122,6 +127,8 @@ def _timing(args, rig):
     timing = CameraTiming.from_rig(rig)
     if args.line_delay_us is not None:
         timing = replace(timing, line_delay_s=args.line_delay_us * 1e-6)
+    if args.exposure_ms is not None:
+        timing = replace(timing, exposure_s=args.exposure_ms * 1e-3)
     if args.time_offset_ms is not None:
         return replace(timing, time_offset_s=args.time_offset_ms * 1e-3), False
     return timing, "time_offset_s" not in rig.extra
@@ -182,11 +189,14 @@ def _calibrate_time_offset(args) -> int:
     timing = replace(CameraTiming.from_rig(rig), time_offset_s=0.0)
     if args.line_delay_us is not None:
         timing = replace(timing, line_delay_s=args.line_delay_us * 1e-6)
+    if args.exposure_ms is not None:
+        timing = replace(timing, exposure_s=args.exposure_ms * 1e-3)
     _, result = _run_tracking(args, rig, tool, timing, True)
     if result.offset is None:
         raise InputError(f"time offset: {result.offset_note}")
     out = args.out or path
-    extra = {**rig.extra, "time_offset_s": float(result.offset.offset_s), "line_delay_s": float(timing.line_delay_s)}
+    extra = {**rig.extra, "time_offset_s": float(result.offset.offset_s), "line_delay_s": float(timing.line_delay_s),
+             "exposure_s": float(timing.exposure_s)}
     save_stereo(replace(rig, extra=extra), out)
     print(result.offset.line())
     print(f"written {out} (time_offset_s {result.offset.offset_s:.6f}, line_delay_s {timing.line_delay_s:.3e})")

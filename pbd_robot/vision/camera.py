@@ -124,8 +124,8 @@ class StereoRig:
 
 # ---------------------------------------------------------------------------- files
 _NODES = ("image_width", "image_height", "K1", "D1", "K2", "D2", "R", "T")
-#: optional nodes: the right camera's clock offset and the rolling shutter's line delay [s]
-_TIMING_NODES = ("time_offset_s", "line_delay_s")
+#: optional nodes: the right camera's clock offset, the rolling shutter's line delay and the exposure [s]
+_TIMING_NODES = ("time_offset_s", "line_delay_s", "exposure_s")
 
 
 def save_stereo(rig: StereoRig, path: str | os.PathLike, comment: str | None = None, method: str = "chessboard") -> Path:

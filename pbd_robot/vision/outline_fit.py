@@ -18,6 +18,12 @@ free) follows by Gauss-Newton with variable projection, under Tukey weights that
 what the model does not describe (a sharp highlight, the rod carrying the sphere, a
 neighbour, an occluder); saturated pixels are left out. All markers of an image are
 fitted together, as flat arrays: no per-pixel Python.
+
+A marker moving during the exposure is a streak: when the job gives how far its centre
+ray turns over the exposure, the blur across the outline at each pixel widens by that
+streak's component along the pixel's direction from the centre (a box of length L as a
+Gaussian of its variance L^2 / 12); without it a streak's limbs, lit unequally, pulled
+the centre along the motion by up to a fifth of the streak.
 """
 
 from __future__ import annotations
@@ -188,9 +194,10 @@ def measure_markers(image: np.ndarray, camera, axes: np.ndarray, alphas: np.ndar
 def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), fit_size: bool = False,
                          coarse: bool = False, gate_px: float | None = None) -> list[list[MarkerFit]]:
     """:func:`measure_markers` of several images at once (one set of array operations for
-    all their markers): ``jobs`` = [(image, camera, axes, alphas, noise[, strips]), ...];
-    a list of fits per job."""
-    prepared, f_all, ax_all, al_all, uv_all, noise_all, sizes = [], [], [], [], [], [], []
+    all their markers): ``jobs`` = [(image, camera, axes, alphas, noise[, strips[, turns]]), ...]
+    with ``turns`` (K, 3) how far each centre ray turns over the exposure (the unit ray's
+    change, camera frame; zeros: no motion blur); a list of fits per job."""
+    prepared, f_all, ax_all, al_all, uv_all, noise_all, sizes, turns_all = [], [], [], [], [], [], [], []
     widen = 2.0 if coarse else 1.0
     for job in jobs:
         image, camera, axes, alphas, noise = job[:5]
@@ -206,6 +213,8 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
                          np.asarray(strips, float).reshape(-1, 3)))
         f_all.append(np.full(len(axes), f))
         ax_all.append(axes)
+        turns_all.append(np.zeros((len(axes), 3)) if len(job) < 7 or job[6] is None
+                         else np.asarray(job[6], np.float64).reshape(-1, 3))
         al_all.append(alphas)
         uv_all.append(uv)
         noise_all.append(np.full(len(axes), max(float(noise), 0.3)))
@@ -217,7 +226,8 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
     f = np.concatenate(f_all)
     cam_of = np.repeat(np.arange(len(jobs)), sizes)
     fits = _fit(crops, [j[1] for j in jobs], cam_of, np.concatenate(ax_all), np.concatenate(al_all).copy(),
-                np.concatenate(uv_all), f, np.concatenate(noise_all), config, fit_size, coarse, gate_px, widen)
+                np.concatenate(uv_all), f, np.concatenate(noise_all), config, fit_size, coarse, gate_px, widen,
+                np.concatenate(turns_all))
     out, i = [], 0
     for n in sizes:
         out.append(fits[i:i + n])
@@ -234,7 +244,7 @@ def _project_all(cameras, cam_of, axes):
     return uv
 
 
-def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen):
+def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen, turns=None):
     K, n = crops.d.shape
     U, X, Y = crops.U, crops.x, crops.y
     fk = f[:, None]
@@ -264,12 +274,18 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         p1, p2, p3 = p[..., 0], p[..., 1], p[..., 2]
         sin_t = np.hypot(p1, p2)
         theta = np.arctan2(sin_t, p3)
+        sig = sigma
+        if turns is not None and turns.any():
+            # motion blur: the streak's length along this pixel's direction from the centre [px]
+            along = (p1 * (turns * e1).sum(axis=1, keepdims=True) + p2 * (turns * e2).sum(axis=1, keepdims=True)) \
+                / np.maximum(sin_t, 1e-12) * f[:, None]
+            sig = np.sqrt(sigma * sigma + along * along / 12.0)
         al = alphas[:, None]
         rk = r[:, None]
         s = (theta - al) * fk                                       # signed distance to the outline [px]
-        t = s / sigma
+        t = s / sig
         C = ndtr(-t)
-        dC = np.exp(-0.5 * t * t) * (-1.0 / (np.sqrt(2 * np.pi) * sigma))
+        dC = np.exp(-0.5 * t * t) * (-1.0 / (np.sqrt(2 * np.pi) * sig))
         sa = np.sin(al)
         rho_raw = sin_t / sa
         inside = rho_raw < 1.0
@@ -277,7 +293,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         shrink = np.where(inside, 1.0, 1.0 / np.maximum(rho_raw, 1e-12))
         q1, q2 = p1 / sa * shrink, p2 / sa * shrink
         h, dh = _limb(t)
-        rootr = np.sqrt(sigma / rk)
+        rootr = np.sqrt(sig / rk)
         root1 = np.sqrt(1.0 + rho)
         nz = rootr * root1 * h
         dx, dy = (X - uv[:, :1]) / rk, (Y - uv[:, 1:]) / rk
@@ -305,7 +321,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         in_shadow = (g < 0) * cc[12] * C                                # times dg
         cn = cc[3] + cc[7] * q1 + cc[8] * q2                          # times d nz
         sin_safe = np.maximum(sin_t, 1e-9)
-        dnz_ds = rootr * root1 * dh / sigma
+        dnz_ds = rootr * root1 * dh / sig
         dnz_drho = rootr * h * 0.5 / root1
         mask = inside.astype(np.float64)
         cols = []

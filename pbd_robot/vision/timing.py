@@ -44,28 +44,34 @@ LEFT, RIGHT = 0, 1
 @dataclass(frozen=True)
 class CameraTiming:
     """The temporal calibration of a stereo rig (``stereo.yaml``: ``time_offset_s``,
-    ``line_delay_s``).
+    ``line_delay_s``, ``exposure_s``).
 
     time_offset_s : the right camera's stamp minus the left camera's for frames exposed at
         the same instant [s]
     line_delay_s : rolling shutter: row v is exposed v * line_delay_s after row 0 [s]
         (0 = global shutter)
+    exposure_s : the cameras' exposure time [s]: the marker fit models the streak a
+        moving marker leaves over it (0 = not modelled)
     """
 
     time_offset_s: float = 0.0
     line_delay_s: float = 0.0
+    exposure_s: float = 0.0
 
     def __post_init__(self):
         if not np.isfinite(self.time_offset_s) or abs(self.time_offset_s) > 1.0:
             raise InputError(f"time offset must be a finite number of seconds within +-1 s, got {self.time_offset_s}")
         if not (np.isfinite(self.line_delay_s) and 0.0 <= self.line_delay_s < 1e-3):
             raise InputError(f"line delay must be in [0, 1 ms) per row, got {self.line_delay_s} s")
+        if not (np.isfinite(self.exposure_s) and 0.0 <= self.exposure_s <= 0.1):
+            raise InputError(f"exposure must be in 0..100 ms, got {self.exposure_s * 1e3:g} ms")
 
     @staticmethod
     def from_rig(rig) -> "CameraTiming":
         """The timing stored with a stereo calibration (``rig.extra``; absent: zero)."""
         extra = getattr(rig, "extra", {}) or {}
-        return CameraTiming(float(extra.get("time_offset_s", 0.0)), float(extra.get("line_delay_s", 0.0)))
+        return CameraTiming(float(extra.get("time_offset_s", 0.0)), float(extra.get("line_delay_s", 0.0)),
+                            float(extra.get("exposure_s", 0.0)))
 
     def observed_at(self, camera: int, frame_t_s: float, row_px: float) -> float:
         """When an outline centred in row ``row_px`` of camera ``camera``'s frame stamped
@@ -271,6 +277,9 @@ class TimedTracker:
             T_at_R = T_pred @ inv_T(B0) @ B[1]
             delta = T_at_R @ inv_T(T_at_L)                     # left camera frame, left seen -> right seen
             tracker = self.tracker.with_right_camera(self._T_cams_cam[RIGHT] @ delta)
+            if self.timing.exposure_s > 0:
+                tracker = tracker.with_motion_blur(self._turns(motion, T_pred @ inv_T(B0), t_L - motion.t_s,
+                                                               (dt_L, dt_R)))
             start = ToolPose(T_at_L)
         pose = tracker.track(pair.left, pair.right, start)
         if not pose.valid and (motion is None or motion.p_coef.shape[1] < 2) \
@@ -310,6 +319,22 @@ class TimedTracker:
             return ToolPose(None, reason=f"first frame pairs after acquisition: the cameras saw the tool "
                                          f"{self._seen_apart(obs) * 1e3:.1f} ms apart and its motion is not known yet")
         return pose
+
+    def _turns(self, motion: Motion, T_origin: np.ndarray, dt_pose: float, dts) -> list[np.ndarray]:
+        """Per camera, (markers, 3) how far each marker's centre ray turns over the
+        exposure around ``dt_pose + dts[camera]`` [s] (its camera's frame), with the pose
+        at motion time tau being ``T_origin @ motion.relative(tau)``."""
+        e = self.timing.exposure_s
+        out = []
+        for c, dt in enumerate(dts):
+            B = motion.relative(np.array([dt - e / 2, dt + e / 2]) + dt_pose)
+            rays = []
+            for Bk in B:
+                T = self._T_cams_cam[c] @ T_origin @ Bk
+                P = self.tracker.tool.P_tool @ T[:3, :3].T + T[:3, 3]
+                rays.append(P / np.linalg.norm(P, axis=1, keepdims=True))
+            out.append(rays[1] - rays[0])
+        return out
 
     def _seen_apart(self, obs) -> float:
         """Largest time between two of the outlines [s]."""
@@ -394,18 +419,29 @@ def refine_records(records, tracker, timing: CameraTiming, half_window_s: float 
 @dataclass(frozen=True)
 class OffsetEstimate:
     """offset_s : the right camera's clock minus the left one's [s]; sigma_s : its
-    1-sigma uncertainty [s]; frames : moving frames it rests on; median_speed_m_s : the
-    tool tip's median speed over the recording [m/s]"""
+    1-sigma uncertainty [s] (statistical_s and OFFSET_SYSTEMATIC_S together);
+    statistical_s : the part the recording shows (:func:`offset_uncertainty`); frames :
+    moving frames it rests on; median_speed_m_s : the tool tip's median speed over the
+    recording [m/s]"""
 
     offset_s: float
     sigma_s: float
     frames: int
     median_speed_m_s: float
+    statistical_s: float = float("nan")
 
     def line(self) -> str:
-        return (f"clock offset {self.offset_s * 1e3:+.2f} ms (+-{self.sigma_s * 1e3:.2f} ms) from {self.frames} "
-                f"frames of the moving tool (median speed {self.median_speed_m_s * 1e3:.0f} mm/s)")
+        return (f"clock offset {self.offset_s * 1e3:+.2f} ms (+-{self.sigma_s * 1e3:.2f} ms, of which "
+                f"{self.statistical_s * 1e3:.2f} ms statistical) from {self.frames} frames of the moving tool "
+                f"(median speed {self.median_speed_m_s * 1e3:.0f} mm/s)")
 
+
+#: The part of the clock offset's uncertainty a recording does not show [s]: biases of the
+#: marker measurement that vary with the place in the image, not from frame to frame, and
+#: that the tool's motion turns into an offset. On the synthetic rig (0.2 m/s figure of
+#: eight, 90 pairs, 8 ms exposure, offsets 0 and 7 ms) the estimate is 0.22-0.28 ms low
+#: where its statistical part says +-0.06-0.08 ms (``bench tracking --motion``).
+OFFSET_SYSTEMATIC_S = 0.3e-3
 
 #: Frames of one block of the offset's uncertainty estimate [s]: errors of neighbouring
 #: frames (the detector on a marker seen the same way, the motion model over the same
@@ -556,7 +592,8 @@ def estimate_time_offset(records, tracker, timing: CameraTiming = CameraTiming()
     refined to its minimum; then the poses and their motion are refined again with that
     offset and the minimum is looked for once more near it (the motion fitted to poses
     made with a wrong offset is slightly wrong too). Only frames where the tip moves
-    faster than ``min_speed_m_s`` count. The uncertainty: :func:`offset_uncertainty`.
+    faster than ``min_speed_m_s`` count. The uncertainty: :func:`offset_uncertainty` and
+    OFFSET_SYSTEMATIC_S.
     Raises InputError when the tool hardly moved or the minimum is not sharp enough
     (uncertainty over ``max_sigma_s``): a still tool says nothing about the offset."""
     usable = [r for r in records if r.observations]
@@ -595,12 +632,14 @@ def estimate_time_offset(records, tracker, timing: CameraTiming = CameraTiming()
     costs = _FrameCosts(moving, Tm, mm, tracker, timing)
     c_lo, c_mid, c_hi = (costs(o) for o in (offset - h, offset, offset + h))
     n_res = sum(2 * len(r.observations) for r in moving)
-    sigma = offset_uncertainty(np.array([r.t_s for r in moving]), c_lo, c_mid, c_hi, h, n_res, 6 * len(moving) + 1)
+    statistical = offset_uncertainty(np.array([r.t_s for r in moving]), c_lo, c_mid, c_hi, h, n_res,
+                                     6 * len(moving) + 1)
+    sigma = float(np.hypot(statistical, OFFSET_SYSTEMATIC_S))
     if not sigma <= max_sigma_s:
         raise InputError(f"clock offset: not determined by this recording (uncertainty {sigma * 1e3:.2f} ms, "
                          f"{len(moving_idx)} moving frames, median speed {median_speed * 1e3:.0f} mm/s); record the "
                          "tool moving in all directions or give it (--time-offset-ms)")
-    return OffsetEstimate(float(offset), sigma, len(moving_idx), median_speed)
+    return OffsetEstimate(float(offset), sigma, len(moving_idx), median_speed, statistical)
 
 
 # ------------------------------------------------------------------------ recordings
@@ -622,12 +661,8 @@ class OfflineTrack:
     offset_note: str = ""
 
 
-def track_recording(source, tracker, timing: CameraTiming = CameraTiming(), *, estimate_offset: bool = True,
-                    compensate: bool = True, progress=None) -> OfflineTrack:
-    """Track every pair of an (opened or not) finite ``source``; estimate the clock offset
-    from the moving tool when ``estimate_offset`` (else keep ``timing``'s), then refine
-    every pose at its left frame's time. ``progress(pairs done)`` after each pair.
-    Frames of another size than the calibration raise InputError."""
+def _track_pass(source, tracker, timing: CameraTiming, compensate: bool, progress) -> TimedTracker:
+    """One pass of a TimedTracker over every pair of ``source`` (opened here)."""
     from ..errors import TrackingError
     from .sources import check_size
     tt = TimedTracker(tracker, timing, compensate=compensate)
@@ -644,12 +679,38 @@ def track_recording(source, tracker, timing: CameraTiming = CameraTiming(), *, e
                 raise InputError(f"{source.name}, pair {pair.index}: {e}") from None
             if progress is not None:
                 progress(len(tt.records))
+    return tt
+
+
+#: A clock offset estimated this far [s] from the one the pairs were tracked with is
+#: estimated again from a second pass tracked with it (see track_recording).
+RETRACK_OFFSET_S = 0.1e-3
+
+
+def track_recording(source, tracker, timing: CameraTiming = CameraTiming(), *, estimate_offset: bool = True,
+                    compensate: bool = True, progress=None) -> OfflineTrack:
+    """Track every pair of a finite ``source`` (opened here, and again for a second
+    pass); estimate the clock offset from the moving tool when ``estimate_offset`` (else
+    keep ``timing``'s), then refine every pose at its left frame's time.
+
+    The outlines are measured where the tracker expects them, and those expectations of
+    the right camera's depend on the offset: measured with a wrong one they keep a trace
+    of it (0.49 ms of a 7 ms offset on the synthetic rig). So when the estimate differs
+    from the offset tracked with by more than RETRACK_OFFSET_S, the source is tracked
+    again with the estimate and the offset estimated again from that pass (0.22 ms off).
+    ``progress(pairs done)`` after each pair. Frames of another size than the calibration
+    raise InputError."""
+    tt = _track_pass(source, tracker, timing, compensate, progress)
     offset, note = None, ""
     if estimate_offset and compensate:
         try:
             offset = estimate_time_offset(tt.records, tracker, timing)
+            if abs(offset.offset_s - timing.time_offset_s) > RETRACK_OFFSET_S:
+                first = replace(timing, time_offset_s=offset.offset_s)
+                tt = _track_pass(source, tracker, first, compensate, progress)
+                offset = estimate_time_offset(tt.records, tracker, first)
             timing = replace(timing, time_offset_s=offset.offset_s)
         except InputError as e:
-            note = str(e)
+            offset, note = None, str(e)
     poses = refine_records(tt.records, tracker, timing) if compensate else [r.pose for r in tt.records]
     return OfflineTrack(tt.records, poses, timing, offset, note)
