@@ -206,6 +206,51 @@ def test_rendered_skewed_pairs_are_tracked_at_the_left_time(rig_tool):
     assert len(old_err) < 3 or max(old_err) > 2e-3
 
 
+def test_motion_blur_modelled_in_the_outline_fit(rig_tool):
+    """0.3 m/s, 8 ms exposure: each marker a 3-4 px streak. Told how far each centre ray
+    turns over the exposure, the fit's centres are nearer the truth along the motion
+    (without it the unequally lit limbs pull them along by up to 0.6 px)."""
+    from pbd_robot.vision.camera import RayLookup
+    from pbd_robot.vision.detect import estimate_noise
+    from pbd_robot.vision.outline_fit import measure_markers_many
+    rig, tool = rig_tool
+    sweep, e = Sweep(0.3), 0.008
+    lookup = RayLookup(rig.left)
+
+    def rays(t):
+        P = transform_points(sweep.T_cam_tool([t])[0], tool.P_tool)
+        return P / np.linalg.norm(P, axis=1, keepdims=True)
+
+    bias = {False: [], True: []}
+    for t in (0.6, 1.0):
+        img = render_view_moving(rig, Scene(np.eye(4), tool), 0, np.random.default_rng(1), sweep.T_cam_tool, t,
+                                 Filming(exposure_s=e), 2)
+        axes = rays(t)
+        alphas = np.arcsin(tool.radii_m / np.linalg.norm(transform_points(sweep.T_cam_tool([t])[0], tool.P_tool), axis=1))
+        uv_true = rig.left.project(axes / axes[:, 2:3])
+        along = rig.left.project(rays(t + 1e-3) / rays(t + 1e-3)[:, 2:3]) - uv_true
+        along /= np.linalg.norm(along, axis=1, keepdims=True)
+        for modelled in (False, True):
+            turns = rays(t + e / 2) - rays(t - e / 2) if modelled else None
+            fits = measure_markers_many([(img, lookup, axes, alphas, estimate_noise(img), None, turns)])[0]
+            assert all(f.circle is not None for f in fits), [f.reason for f in fits]
+            bias[modelled] += [float((f.circle.uv - uv_true[k]) @ along[k]) for k, f in enumerate(fits)]
+    plain, modelled = np.abs(bias[False]).mean(), np.abs(bias[True]).mean()
+    assert modelled < 0.7 * plain, (bias[False], bias[True])
+    assert np.abs(bias[True]).max() < 0.45, bias[True]
+
+
+def test_exposure_is_part_of_the_timing_calibration(rig_tool, tmp_path):
+    from dataclasses import replace as _replace
+    from pbd_robot.vision.camera import load_stereo
+    rig, _ = rig_tool
+    path = save_stereo(_replace(rig, extra={"time_offset_s": 0.007, "exposure_s": 0.008}), tmp_path / "stereo.yaml")
+    timing = CameraTiming.from_rig(load_stereo(path))
+    assert timing == CameraTiming(time_offset_s=0.007, exposure_s=0.008)
+    with pytest.raises(InputError, match="exposure must be in 0..100 ms"):
+        CameraTiming(exposure_s=0.2)
+
+
 def _write_stamped(folder, stamps_ns, images):
     folder.mkdir()
     for ns, img in zip(stamps_ns, images):

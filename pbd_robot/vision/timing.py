@@ -223,6 +223,7 @@ class TimedTracker:
         self.records: list[TimedRecord] = []
         self.last_details = None
         self._history: list[tuple[float, np.ndarray, tuple]] = []     # (t [s], T_cam_tool, observations)
+        self._seeds: list = []             # the pairs that seeded the motion, to be measured again
         self._wide_tracker = tracker
         self._T_cams_cam = [np.eye(4), tracker.rig.T_cam2_cam]
         self._f = [tracker.rig.left.f_px, tracker.rig.right.f_px]
@@ -235,6 +236,7 @@ class TimedTracker:
     def reset(self) -> None:
         """Forget the motion so far (a new recording)."""
         self._history.clear()
+        self._seeds.clear()
         self.records.clear()
 
     def _motion(self, t_s: float, extra: tuple[float, np.ndarray] | None = None) -> Motion | None:
@@ -250,27 +252,21 @@ class TimedTracker:
         c = self._T_cams_cam[camera][:3, :3] @ c + self._T_cams_cam[camera][:3, 3]
         return float(self.rig.camera(camera).project(c[None])[0, 1])
 
-    def track(self, pair, previous=None):
-        """The tool's pose at ``pair.t_s`` (a ToolPose). ``previous``: a pose to search
-        from when this tracker has no motion of its own yet (e.g. the caller's prediction)."""
+    def _measure(self, pair, motion: Motion | None, start):
+        """Track ``pair`` with the right camera's pose corrected for ``motion`` (and the
+        streaks of the exposure modelled) when one is known, else from ``start``, widened
+        when no motion is known. Returns (pose, the tracker used, dt_L: when the left
+        camera saw the tool's rows after the left frame's time [s])."""
         from ..tracker import ToolPose
         t_L = float(pair.t_s)
-        t_R_stamp = float(pair.t_right_s)
-        if not self.compensate:
-            pose = self.tracker.track(pair.left, pair.right, previous)
-            self.last_details = self.tracker.last_details
-            self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma) if pose.valid else ())
-            return pose
-        motion = self._motion(t_L)
         tracker = self.tracker
-        start = previous
         dt_L = 0.0
         if motion is not None:
             T_pred = motion.T_at([t_L - motion.t_s])[0]
             # the tool's motion from when the left camera saw it to when the right one did,
             # folded into the right camera's pose for this pair
             dt_L = self.timing.line_delay_s * self._row(LEFT, T_pred)
-            dt_R = self.timing.observed_at(RIGHT, t_R_stamp, self._row(RIGHT, T_pred)) - t_L
+            dt_R = self.timing.observed_at(RIGHT, float(pair.t_right_s), self._row(RIGHT, T_pred)) - t_L
             B = motion.relative(np.array([dt_L, dt_R]) + (t_L - motion.t_s))
             B0 = motion.relative([t_L - motion.t_s])[0]
             T_at_L = T_pred @ inv_T(B0) @ B[0]                 # the pose when the left camera saw it
@@ -288,6 +284,21 @@ class TimedTracker:
             # its epipolar line; look again with the line widened by what a hand can move
             pose = self._wide(abs(pair.skew_s - self.timing.time_offset_s)).track(pair.left, pair.right, start)
             tracker = self._wide_tracker
+        return pose, tracker, dt_L
+
+    def track(self, pair, previous=None):
+        """The tool's pose at ``pair.t_s`` (a ToolPose). ``previous``: a pose to search
+        from when this tracker has no motion of its own yet (e.g. the caller's prediction)."""
+        from ..tracker import ToolPose
+        t_L = float(pair.t_s)
+        t_R_stamp = float(pair.t_right_s)
+        if not self.compensate:
+            pose = self.tracker.track(pair.left, pair.right, previous)
+            self.last_details = self.tracker.last_details
+            self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma) if pose.valid else ())
+            return pose
+        motion = self._motion(t_L)
+        pose, tracker, dt_L = self._measure(pair, motion, previous)
         self.last_details = tracker.last_details
         if not pose.valid:
             self._keep(pair, t_L, pose, ())
@@ -305,6 +316,11 @@ class TimedTracker:
         earlier = sum(1 for h in self._history if t_L - 2 * self.half_window_s <= h[0] < t_L)
         self._history.append((t_L, T, obs))
         del self._history[:-8]
+        seed = earlier < 2 and self._seen_apart(obs) > 1e-3
+        if seed:
+            self._seeds.append(pair)
+        elif self._seeds:
+            self._measure_seeds()
         if self._rerefine():
             # the earlier poses are better now: the motion through them, and this pose again
             m = self._motion(t_L)
@@ -312,13 +328,43 @@ class TimedTracker:
             self._history[-1] = (t_L, T, obs)
         pose = replace(pose, T_cam_tool=T, reproj_px=float(np.sqrt(np.mean(res ** 2))))
         self._keep(pair, t_L, pose, obs)
-        if earlier < 2 and self._seen_apart(obs) > 1e-3:
+        if seed:
             # the first two poses after (re)acquisition: their frames were seen apart in
             # time and the motion in between is not known well enough yet. They seed the
             # motion, they are not given (offline, refine_records gives them).
             return ToolPose(None, reason=f"first frame pairs after acquisition: the cameras saw the tool "
                                          f"{self._seen_apart(obs) * 1e3:.1f} ms apart and its motion is not known yet")
         return pose
+
+    def _measure_seeds(self) -> None:
+        """The pairs that seeded the motion measured again, now that it is known: found
+        without it, their outlines were measured from a pose the skew had pulled off (and
+        with no streaks modelled), millimetres off in depth, and the motion fitted
+        through them predicted the next pairs as far off (at 0.3 m/s and 20 ms of
+        exposure, further than the marker fit reaches). Their kept poses and outlines
+        (history and records) are replaced where the new measurement holds."""
+        from ..tracker import ToolPose
+        times = np.array([h[0] for h in self._history])
+        Ts = np.array([h[1] for h in self._history])
+        for pair in self._seeds:
+            t = float(pair.t_s)
+            k = int(np.argmin(np.abs(times - t)))
+            if abs(times[k] - t) > 1e-9:
+                continue                                   # no longer in the history
+            m = fit_motion(times, Ts, t, self.half_window_s)
+            pose, tracker, dt_L = self._measure(pair, m, ToolPose(Ts[k]))
+            if not pose.valid:
+                continue
+            obs = observations_from(tracker.last_details, t, float(pair.t_right_s), self._min_sigma)
+            T0 = pose.T_cam_tool @ inv_T(m.relative([dt_L])[0]) if dt_L else pose.T_cam_tool
+            T, _ = refine_timed(T0, obs, self.timing, t, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+            self._history[k] = (t, T, obs)
+            for j in range(len(self.records) - 1, max(len(self.records) - 8, -1), -1):
+                r = self.records[j]
+                if r.index == int(pair.index) and r.observations:
+                    self.records[j] = replace(r, pose=replace(r.pose, T_cam_tool=T), observations=obs)
+                    break
+        self._seeds.clear()
 
     def _turns(self, motion: Motion, T_origin: np.ndarray, dt_pose: float, dts) -> list[np.ndarray]:
         """Per camera, (markers, 3) how far each marker's centre ray turns over the
