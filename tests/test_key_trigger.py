@@ -25,7 +25,7 @@ from pbd_robot.teach import KeyTrigger, TeachSettings, teach
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import Tracker
 from pbd_robot.sim.source import SimSource
-from pbd_robot.vision.sources import ImageFolderSource
+from pbd_robot.vision.file_sources import ImageFolderSource
 
 FPS = 20.0
 N = 5              # pairs: the first 0.2 s of the one-hole task, the tool still (cheap to track)

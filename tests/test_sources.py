@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from pbd_robot.errors import InputError
-from pbd_robot.vision.sources import (CameraSettings, CameraSource, FramePair, ImageFolderSource, SourceFault,
-                                      check_size)
+from pbd_robot.vision.camera_source import CameraSettings, CameraSource
+from pbd_robot.vision.file_sources import ImageFolderSource
+from pbd_robot.vision.sources import FramePair, SourceFault, check_size
 
 
 def _write(folder, n, size=(64, 48), value=100):

@@ -16,7 +16,8 @@ from pbd_robot.sim.stereo_rig import Scene, default_rig, render_stereo
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import ToolPose, Tracker
 from pbd_robot.vision.camera import save_stereo
-from pbd_robot.vision.sources import FramePair, ImageFolderSource
+from pbd_robot.vision.file_sources import ImageFolderSource
+from pbd_robot.vision.sources import FramePair
 from pbd_robot.vision.timing import (CameraTiming, Observation, TimedRecord, TimedTracker, estimate_time_offset,
                                      fit_motion, refine_records)
 

@@ -14,7 +14,8 @@ from pbd_robot.errors import InputError
 from pbd_robot.resources import packaged_file
 from pbd_robot.sim.operator import hole_task
 from pbd_robot.sim.source import SimSource
-from pbd_robot.vision.sources import SourceFault, VideoSource
+from pbd_robot.vision.file_sources import VideoSource
+from pbd_robot.vision.sources import SourceFault
 
 FPS = 4.0          # the videos' frame rate; 2 s of the one-hole task: 9 pairs, the tool moving and dwelling
 DURATION_S = 2.0

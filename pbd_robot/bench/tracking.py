@@ -316,7 +316,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
     """``teach`` from two 1080p cameras at real rate: a clip of the synthetic rig (the
     tool circling 15 mm in ``clip_s``, a closed loop) rendered to two MJPG videos and
     served by :class:`~pbd_robot.sim.camera_standin.PacedVideoCapture` through
-    :class:`~pbd_robot.vision.sources.CameraSource`, the same code path as webcams
+    :class:`~pbd_robot.vision.camera_source.CameraSource`, the same code path as webcams
     (capture and JPEG decoding in its threads), looped for ``seconds``. Reports the
     share of the cameras' frames that became samples, frames dropped (unpaired, and
     pushed out because tracking fell behind), latency from a frame's arrival to its
@@ -327,7 +327,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
     from ..sim.camera_standin import paced_stereo_factory
     from ..teach import TeachSettings, teach
     from ..sim.source import process_pool, render_pair
-    from ..vision.sources import CameraSettings, CameraSource
+    from ..vision.camera_source import CameraSettings, CameraSource
 
     n = int(round(clip_s * fps))
     T0 = random_tool_pose(np.random.default_rng(seed + 3), 20.0, rig)

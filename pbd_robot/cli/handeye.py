@@ -228,12 +228,12 @@ def _record_robot(args, kind, host, flange, touch, jogged, stack):
 
 
 def _record_source(args, source_kind, robot, flange, extra, tool):
-    from ..vision import sources as S
+    from ..vision.camera_source import CameraSettings, CameraSource
     if source_kind == "cameras":
         rest = args.source[1:]
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
-        return S.CameraSource(rest[0].split(","), S.CameraSettings(
+        return CameraSource(rest[0].split(","), CameraSettings(
             width=args.width, height=args.height, exposure=args.exposure,
             auto_exposure=False if args.exposure is not None else None))
     if len(args.source) != 1:

@@ -46,7 +46,8 @@ def register(commands, groups) -> None:
 
 def _source(args, rig):
     from ..errors import InputError
-    from ..vision import sources as S
+    from ..vision.camera_source import CameraSettings, CameraSource
+    from ..vision.file_sources import ImageFolderSource, VideoSource
     kind, rest = args.source[0], args.source[1:]
     if kind == "sim":
         if rest:
@@ -58,19 +59,19 @@ def _source(args, rig):
     if kind == "cameras":
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
-        settings = S.CameraSettings(width=args.width, height=args.height, exposure=args.exposure, gain=args.gain,
+        settings = CameraSettings(width=args.width, height=args.height, exposure=args.exposure, gain=args.gain,
                                     auto_exposure=False if args.exposure is not None else None,
                                     pair_tolerance_s=args.pair_tolerance_ms * 1e-3,
                                     time_offset_s=(args.time_offset_ms or 0.0) * 1e-3)
-        return S.CameraSource(rest[0].split(","), settings), False
+        return CameraSource(rest[0].split(","), settings), False
     if kind == "video":
         if len(rest) != 2:
             raise InputError("--source video needs two files: 'video L.mp4 R.mp4'")
-        return S.VideoSource(*rest), False
+        return VideoSource(*rest), False
     if kind == "images":
         if len(rest) != 2:
             raise InputError("--source images needs two glob patterns: images 'L/*.png' 'R/*.png'")
-        return S.ImageFolderSource(rest[0], rest[1], fps=args.fps), False
+        return ImageFolderSource(rest[0], rest[1], fps=args.fps), False
     raise InputError(f"--source must be sim, cameras, video or images, got {kind!r}")
 
 

@@ -1,6 +1,6 @@
 """A camera stand-in for the live pipeline: a video file served as a webcam serves its
 frames, each at its own time (real rate, not as fast as the file decodes), through the
-same ``cv2.VideoCapture`` code path that :class:`~pbd_robot.vision.sources.CameraSource`
+same ``cv2.VideoCapture`` code path that :class:`~pbd_robot.vision.camera_source.CameraSource`
 uses for a real camera. Two of them opened with one ``start_s`` are a synchronised
 stereo pair. A file cannot take camera settings: ``set`` answers False, as a driver
 does for a property it does not support.

@@ -1,0 +1,261 @@
+"""Live frame pairs: :class:`CameraSource`, two ``cv2.VideoCapture`` devices read by a
+thread each, with their capture settings (:class:`CameraSettings`); the
+:class:`~.sources.StereoSource` protocol."""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import cv2
+
+from ..errors import InputError
+from .sources import SIDES, FramePair, SourceFault, grey_frame
+
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """Capture settings; None leaves the driver's value.
+
+    width, height : frame size [px]; fps : frame rate [1/s]
+    exposure : the driver's CAP_PROP_EXPOSURE value (units are the driver's: log2 s for
+        V4L2/DirectShow, e.g. -6 = 1/64 s); auto_exposure : False turns auto exposure off
+    gain : the driver's CAP_PROP_GAIN value (units are the driver's)
+    pair_tolerance_s : a left frame is paired with the right frame nearest in time; further
+        apart than this, it is dropped [s] (free-running 30 fps cameras are up to 16.7 ms apart)
+    time_offset_s : the right camera's stamps run this much ahead of the left one's [s]
+    timeout_s : a camera with no frame for this long has stopped delivering [s]
+    newest : when the reader falls behind, skip to the newest frames (the skipped ones
+        are counted in ``overruns``): latency stays at a frame or two instead of the
+        buffer's length
+    """
+
+    width: int | None = None
+    height: int | None = None
+    fps: float | None = None
+    exposure: float | None = None
+    auto_exposure: bool | None = None
+    gain: float | None = None
+    pair_tolerance_s: float = 0.025
+    time_offset_s: float = 0.0
+    timeout_s: float = 2.0
+    newest: bool = True
+
+    def __post_init__(self):
+        if not (self.pair_tolerance_s > 0 and self.timeout_s > 0):
+            raise InputError(f"pair tolerance and timeout must be positive, got {self.pair_tolerance_s} s, "
+                             f"{self.timeout_s} s")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if v is not None and (int(v) != v or v <= 0):
+                raise InputError(f"camera {name} must be a positive integer, got {v!r}")
+
+
+class _Grabber(threading.Thread):
+    """Reads one capture as fast as it delivers; keeps the newest frames with their
+    arrival time (monotonic clock [s])."""
+
+    def __init__(self, cap, what: str, keep: int = 8):
+        super().__init__(daemon=True, name=f"grab {what}")
+        self.cap, self.what = cap, what
+        self.frames: collections.deque = collections.deque(maxlen=keep)
+        self.lock = threading.Lock()
+        self.running = True
+        self.overruns = 0                # frames pushed out unread: the consumer was too slow
+        self.last_frame_s = time.monotonic()
+        self.failures = 0
+        self.error = ""
+        self.count = 0
+        self.stamped = 0          # frames timed by the driver's timestamp (the others: arrival)
+
+    def run(self) -> None:
+        while self.running:
+            try:
+                ok, frame = self.cap.read()
+            except Exception as e:           # a driver error: report it, stop this camera
+                self.error = f"{type(e).__name__}: {e}"
+                return
+            now = time.monotonic()
+            if ok and frame is not None:
+                stamp = self._driver_time(now)
+                with self.lock:
+                    if len(self.frames) == self.frames.maxlen:
+                        self.overruns += 1
+                    self.frames.append((now if stamp is None else stamp, frame))
+                    self.last_frame_s = now
+                    self.count += 1
+                self.failures = 0
+            else:
+                self.failures += 1
+                time.sleep(0.002)
+
+    def _driver_time(self, arrival_s: float) -> float | None:
+        """The driver's capture timestamp of the frame just read (V4L2 gives the buffer's
+        time on the monotonic clock as CAP_PROP_POS_MSEC), when it is one: on the same
+        clock, at most a second before the arrival. None: use the arrival time."""
+        try:
+            ms = float(self.cap.get(cv2.CAP_PROP_POS_MSEC) or 0.0)
+        except Exception:
+            return None
+        t = ms * 1e-3
+        if 0.0 <= arrival_s - t < 1.0:
+            self.stamped += 1
+            return t
+        return None
+
+    def skip_to_newest(self, keep: int) -> None:
+        """Drop all but the newest ``keep`` frames (counted as overruns)."""
+        with self.lock:
+            while len(self.frames) > keep:
+                self.frames.popleft()
+                self.overruns += 1
+
+    def take_oldest(self):
+        with self.lock:
+            return self.frames[0] if self.frames else None
+
+    def pop(self):
+        with self.lock:
+            return self.frames.popleft()
+
+    def snapshot(self) -> list:
+        with self.lock:
+            return list(self.frames)
+
+    def drop_through(self, k: int) -> None:
+        """Drop the k + 1 oldest frames."""
+        with self.lock:
+            for _ in range(min(k + 1, len(self.frames))):
+                self.frames.popleft()
+
+
+class CameraSource:
+    """Two live cameras, e.g. ``CameraSource(["0", "1"], CameraSettings(1920, 1080))``.
+
+    devices : two device indices ("0") or URLs/paths ("rtsp://...")
+    capture_factory : makes a capture from an int index or a string (default
+        ``cv2.VideoCapture``; tests pass fakes)
+    """
+
+    def __init__(self, devices: Sequence[str], settings: CameraSettings = CameraSettings(),
+                 capture_factory: Callable[[Any], Any] = cv2.VideoCapture, clock: Callable[[], float] = time.monotonic):
+        if len(devices) != 2:
+            raise InputError(f"cameras: expected two devices (left,right), got {list(devices)}")
+        self.devices = tuple(str(d) for d in devices)
+        self.settings = settings
+        self.name = f"cameras {self.devices[0]},{self.devices[1]}"
+        self.dropped_pairs = 0
+        self._factory = capture_factory
+        self._clock = clock
+        self._grabbers: list[_Grabber] = []
+        self._n = 0
+        self._t0: float | None = None
+        self.timing = "frame times on arrival"
+        self.unsupported: list[str] = []      # settings the drivers refused (exposure, gain)
+        self._overruns_closed = 0
+
+    @property
+    def overruns(self) -> int:
+        """Frames the cameras delivered that were pushed out before they were read (the
+        consumer, e.g. the tracker, was slower than the cameras)."""
+        return sum(g.overruns for g in self._grabbers) + self._overruns_closed
+
+    @property
+    def t0_s(self) -> float | None:
+        """Monotonic clock time [s] of the first pair: pair.t_s + t0_s is when it arrived."""
+        return self._t0
+
+    def _open(self, device: str, side: str):
+        arg: Any = int(device) if device.isdigit() else device
+        cap = self._factory(arg)
+        if cap is None or not cap.isOpened():
+            raise InputError(f"{self.name}: cannot open the {side} camera {device!r} (is it connected, and not in "
+                             "use by another program?)")
+        s = self.settings
+        for prop, value in ((cv2.CAP_PROP_FRAME_WIDTH, s.width), (cv2.CAP_PROP_FRAME_HEIGHT, s.height),
+                            (cv2.CAP_PROP_FPS, s.fps)):
+            if value is not None:
+                cap.set(prop, float(value))
+        if s.auto_exposure is not None:
+            # V4L2: 1 = manual, 3 = aperture priority (auto); other backends map these
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3.0 if s.auto_exposure else 1.0)
+        for prop, value, name in ((cv2.CAP_PROP_EXPOSURE, s.exposure, "exposure"), (cv2.CAP_PROP_GAIN, s.gain, "gain")):
+            if value is not None:
+                # where the backend ignores it, say so (the operator sets the light instead)
+                if not cap.set(prop, float(value)):
+                    self.unsupported.append(f"the {side} camera's driver does not set {name}")
+        return cap
+
+    def __enter__(self):
+        caps = []
+        try:
+            for device, side in zip(self.devices, SIDES):
+                caps.append(self._open(device, side))
+        except BaseException:
+            for cap in caps:
+                cap.release()
+            raise
+        self._grabbers = [_Grabber(cap, side) for cap, side in zip(caps, SIDES)]
+        for g in self._grabbers:
+            g.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for g in self._grabbers:
+            g.running = False
+        for g in self._grabbers:
+            g.join(timeout=1.0)
+            g.cap.release()
+            self._overruns_closed += g.overruns
+        self._grabbers = []
+
+    def read(self) -> FramePair | None:
+        if not self._grabbers:
+            raise InputError(f"{self.name}: not open (use it in a with-block)")
+        tol = self.settings.pair_tolerance_s
+        while True:
+            now = time.monotonic()
+            if self.settings.newest:
+                for g in self._grabbers:
+                    g.skip_to_newest(2)
+            left_head = self._grabbers[0].take_oldest()
+            rights = self._grabbers[1].snapshot()
+            off = self.settings.time_offset_s
+            for g, side, device in zip(self._grabbers, SIDES, self.devices):
+                if g.error:
+                    raise SourceFault(f"{self.name}: the {side} camera ({device}) failed: {g.error}")
+                # stalled, with nothing left that could still be paired
+                pending = (left_head is not None if g is self._grabbers[0] else
+                           bool(rights) and (left_head is None or left_head[0] <= rights[-1][0] - off + tol))
+                if not pending and now - g.last_frame_s > self.settings.timeout_s:
+                    raise SourceFault(f"{self.name}: the {side} camera ({device}) stopped delivering frames "
+                                      f"(nothing for {now - g.last_frame_s:.1f} s, after {g.count} frames)")
+            if left_head is None or not rights:
+                time.sleep(0.001)
+                continue
+            tl, fl = left_head
+            if rights[-1][0] - off < tl and now - rights[-1][0] < self.settings.timeout_s:
+                time.sleep(0.001)          # a right frame nearer to this left one may still come
+                continue
+            k = min(range(len(rights)), key=lambda k: abs(rights[k][0] - off - tl))
+            tr, fr = rights[k]
+            self._grabbers[0].pop()
+            if abs(tr - off - tl) <= tol:
+                self._grabbers[1].drop_through(k)
+                break
+            self.dropped_pairs += 1        # no right frame near this left one
+        if self._t0 is None:
+            self._t0 = tl
+        n = self._n
+        self._n += 1
+        g = self._grabbers
+        self.timing = (f"frame times from the cameras' driver timestamps" if g[0].stamped and g[1].stamped
+                       else "frame times on arrival (the driver gives no timestamps)"
+                       if not (g[0].stamped or g[1].stamped) else "frame times from one camera's driver timestamps, "
+                       "the other's on arrival")
+        return FramePair(n, tl - self._t0, grey_frame(fl, f"{self.devices[0]} frame"), grey_frame(fr, f"{self.devices[1]} frame"),
+                         t_right_s=tr - self._t0)
