@@ -48,7 +48,8 @@ from scipy.spatial.transform import Rotation
 from .errors import InputError, UnreachableError
 from .files import open_new
 from .geometry import inv_T, make_T
-from .handeye import POINTS_FORMAT, SAMPLES_FORMAT, generate_calibration_poses, pose_diversity
+from .handeye import generate_calibration_poses, pose_diversity
+from .handeye_files import POINTS_FORMAT, SAMPLES_FORMAT
 
 VERSION = 1
 

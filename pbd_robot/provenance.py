@@ -178,7 +178,7 @@ def plan_inputs(metadata: Mapping[str, Any], where: str, handeye_path: str | os.
     the hand-eye file ``handeye_path`` (default ./calib/handeye.yaml, else the shipped one);
     the TCP from ``tcp`` / ``tcp_file`` (see :func:`pbd_robot.tcp.choose_tcp`). Refuses a
     demonstration from real images on a synthetic calibration."""
-    from .handeye import load_handeye
+    from .handeye_files import load_handeye
     from .resources import default_file
     from .tcp import choose_tcp
     path = handeye_path or default_file("calib", "handeye.yaml")

@@ -194,7 +194,8 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     from .demonstration import load_demo
     from .dryrun import DryRunSettings, dry_run, save_report
     from .export import save_trajectory
-    from .handeye import calibrate_robot_held, generate_calibration_poses, save_handeye
+    from .handeye import calibrate_robot_held, generate_calibration_poses
+    from .handeye_files import save_handeye
     from .provenance import SYNTHETIC_SOURCE, demo_metadata, demo_records, handeye_record, stereo_record
     from .kinematics import load_robot
     from .robot.sim import SimRobot

@@ -12,7 +12,7 @@ import numpy as np
 
 from pbd_robot.cli import main
 from pbd_robot.geometry import pose_error
-from pbd_robot.handeye import load_handeye
+from pbd_robot.handeye_files import load_handeye
 from pbd_robot.kinematics import load_robot
 from pbd_robot.robot import RobotState, connect_robot
 from pbd_robot.robot.ur import URMonitor

@@ -124,6 +124,6 @@ def test_stops_keep_the_limits_by_construction(robot):
 
 
 def load_handeye_default():
-    from pbd_robot.handeye import load_handeye
+    from pbd_robot.handeye_files import load_handeye
     from pbd_robot.resources import packaged_file
     return load_handeye(packaged_file("calib", "handeye.yaml"))

@@ -11,7 +11,8 @@ from pbd_robot.errors import InputError
 from pbd_robot.export import (UR_JOINT_NAMES, export_trajectory, load_trajectory, read_csv, save_trajectory,
                               trajectory_ros_yaml, trajectory_urscript)
 from pbd_robot.geometry import transform_points
-from pbd_robot.handeye import calibrate_touch_points, save_handeye
+from pbd_robot.handeye import calibrate_touch_points
+from pbd_robot.handeye_files import save_handeye
 from pbd_robot.kinematics import load_robot
 from pbd_robot.testing import synthetic_demo
 from pbd_robot.trajectory import PlanRequest, plan

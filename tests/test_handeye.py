@@ -17,8 +17,8 @@ from pbd_robot.cli import main
 from pbd_robot.errors import CalibrationError, InputError
 from pbd_robot.geometry import inv_T, make_T, pose_error
 from pbd_robot.handeye import (METHOD_ROBOT_HELD, METHOD_TOUCH, calibrate_robot_held, calibrate_touch_points,
-                               closed_form_axzb, generate_calibration_poses, load_handeye, load_pose_pairs,
-                               pose_diversity, save_handeye)
+                               closed_form_axzb, generate_calibration_poses, pose_diversity)
+from pbd_robot.handeye_files import load_handeye, load_pose_pairs, save_handeye
 
 SEEDS = (1, 2, 3, 4, 5)
 

@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation
 from pbd_robot.cli import main
 from pbd_robot.errors import DryRunFailed, InputError
 from pbd_robot.geometry import inv_T, make_T, pose_error
-from pbd_robot.handeye import calibrate_robot_held, calibrate_touch_points, load_handeye, load_pose_pairs, load_touch_points
+from pbd_robot.handeye import calibrate_robot_held, calibrate_touch_points
+from pbd_robot.handeye_files import load_handeye, load_pose_pairs, load_touch_points
 from pbd_robot.handeye_record import (RecordSettings, ToolMeasurement, TourSettings, plan_tour, record_jogged,
                                       record_touch, record_tour)
 from pbd_robot.kinematics import load_robot

@@ -25,7 +25,7 @@ LAYERS: list[set[str]] = [
     # the stages that move things: tracking, planning the motion, the arm and its stand-ins
     {"tracker", "trajectory", "robot", "dryrun", "export", "report", "sim"},
     # models and estimators
-    {"vision", "kinematics", "handeye", "pose", "tool", "demonstration", "process", "provenance", "tcp"},
+    {"vision", "kinematics", "handeye", "handeye_files", "pose", "tool", "demonstration", "process", "provenance", "tcp"},
     # plumbing
     {"geometry", "files", "errors", "tables", "resources"},
 ]

@@ -70,7 +70,8 @@ def test_the_checkouts_top_level_folders_hold_no_second_copy():
 
 def test_shipped_handeye_is_the_synthetic_cells_true_pose():
     import numpy as np
-    from pbd_robot.handeye import METHOD_SYNTHETIC, load_handeye
+    from pbd_robot.handeye import METHOD_SYNTHETIC
+    from pbd_robot.handeye_files import load_handeye
     from pbd_robot.sim.operator import SyntheticCell
     he = load_handeye(packaged_file("calib", "handeye.yaml"))
     assert he.method == METHOD_SYNTHETIC

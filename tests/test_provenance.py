@@ -12,7 +12,8 @@ from pbd_robot.cli import main
 from pbd_robot.demonstration import save_demo
 from pbd_robot.export import load_trajectory, save_trajectory
 from pbd_robot.geometry import closest_on_polyline, make_T, matrix_from_rotvec, transform_points
-from pbd_robot.handeye import calibrate_touch_points, save_handeye
+from pbd_robot.handeye import calibrate_touch_points
+from pbd_robot.handeye_files import save_handeye
 from pbd_robot.kinematics import load_robot
 from pbd_robot.provenance import SYNTHETIC, handeye_record, stereo_record
 from pbd_robot.resources import packaged_file

@@ -91,7 +91,7 @@ def _edit(args) -> int:
             return 0
     name, params = op
     if name == "move_waypoint":
-        from ..handeye import load_handeye
+        from ..handeye_files import load_handeye
         from ..resources import default_file
         params["T_base_cam"] = load_handeye(args.handeye or default_file("calib", "handeye.yaml")).T_base_cam
     res = edit_file(args.demo, name, args.out, **params)

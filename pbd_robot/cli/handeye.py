@@ -11,8 +11,8 @@ import numpy as np
 from ..tables import format_table
 from ..errors import InputError
 from ..geometry import rotvec_from_matrix
-from ..handeye import (ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points, load_pose_pairs,
-                       load_touch_points, save_handeye)
+from ..handeye import ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points
+from ..handeye_files import load_pose_pairs, load_touch_points, save_handeye
 from . import input_path
 
 DEFAULT_OUT = "calib/handeye.yaml"

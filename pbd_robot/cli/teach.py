@@ -102,7 +102,7 @@ def _teach(args) -> int:
                              preview_every=args.preview_every, max_duration_s=args.max_duration_s,
                              trigger_events=tuple(n.strip() for n in args.trigger_events.split(",") if n.strip()))
     reach = None
-    from ..handeye import load_handeye
+    from ..handeye_files import load_handeye
     handeye_path = args.handeye or default_file("calib", "handeye.yaml")
     he = load_handeye(handeye_path)
     records.append(handeye_record(handeye_path, he.method))
