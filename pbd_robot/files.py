@@ -109,6 +109,13 @@ def as_array(value: Any, shape: tuple[int | None, ...], path: str | os.PathLike,
     return arr
 
 
+def as_int(value: Any, path: str | os.PathLike, name: str) -> int:
+    """``value`` if it is an integer (true/false are not), else InputError naming the field."""
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise InputError(f"{path}: {name} must be an integer, got {value!r}")
+    return value
+
+
 def as_float(value: Any, path: str | os.PathLike, name: str, positive: bool = False) -> float:
     try:
         x = float(value)

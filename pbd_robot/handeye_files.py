@@ -15,7 +15,7 @@ import numpy as np
 import yaml
 
 from .errors import InputError
-from .files import as_array, as_float, atomic_write_text, check_format, field, load_document, read_text
+from .files import as_array, as_float, as_int, atomic_write_text, check_format, field, load_document, read_text
 from .geometry import is_rigid
 from .handeye import METHOD_ROBOT_HELD, METHOD_SYNTHETIC, METHODS, RIGID_TOL, HandEyeResult, SampleResidual
 
@@ -65,16 +65,8 @@ def load_pose_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, li
     Returns (T_base_flange (N, 4, 4), T_cam_tool (N, 4, 4), labels ``PATH line K``).
     Rigidity is checked by :func:`~pbd_robot.handeye.calibrate_robot_held`, which names the same labels.
     """
-    A, B, labels = [], [], []
-    for k, obj in _read_jsonl(path, "samples file", SAMPLES_FORMAT):
-        where = f"{path} line {k}"
-        for name in ("T_base_flange", "T_cam_tool"):
-            if name not in obj:
-                raise InputError(f"{where}: missing {name!r} (expected a 4x4 list of lists) in the samples file")
-        A.append(as_array(obj["T_base_flange"], (4, 4), where, "T_base_flange"))
-        B.append(as_array(obj["T_cam_tool"], (4, 4), where, "T_cam_tool"))
-        labels.append(where)
-    return np.array(A), np.array(B), labels
+    return _read_pairs(path, "samples file", SAMPLES_FORMAT, ("T_base_flange", "T_cam_tool"), (4, 4),
+                       "a 4x4 list of lists")
 
 
 def load_touch_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -82,16 +74,23 @@ def load_touch_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
     (other fields are ignored), optionally after a header line (format POINTS_FORMAT).
 
     Returns (P_base (N, 3), P_cam (N, 3), labels ``PATH line K``)."""
-    Pb, Pc, labels = [], [], []
-    for k, obj in _read_jsonl(path, "points file", POINTS_FORMAT):
+    return _read_pairs(path, "points file", POINTS_FORMAT, ("p_base", "p_cam"), (3,), "[x, y, z] in metres")
+
+
+def _read_pairs(path, what: str, header_format: str, names: tuple[str, str], shape: tuple[int, ...],
+                expected: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The two arrays ``names`` (each of ``shape``) of every line of a JSON Lines file, and
+    the labels ``PATH line K``; a line without one of them is refused, saying ``expected``."""
+    first, second, labels = [], [], []
+    for k, obj in _read_jsonl(path, what, header_format):
         where = f"{path} line {k}"
-        for name in ("p_base", "p_cam"):
+        for name in names:
             if name not in obj:
-                raise InputError(f"{where}: missing {name!r} (expected [x, y, z] in metres) in the points file")
-        Pb.append(as_array(obj["p_base"], (3,), where, "p_base"))
-        Pc.append(as_array(obj["p_cam"], (3,), where, "p_cam"))
+                raise InputError(f"{where}: missing {name!r} (expected {expected}) in the {what}")
+        first.append(as_array(obj[names[0]], shape, where, names[0]))
+        second.append(as_array(obj[names[1]], shape, where, names[1]))
         labels.append(where)
-    return np.array(Pb), np.array(Pc), labels
+    return np.array(first), np.array(second), labels
 
 
 def handeye_to_dict(result: HandEyeResult) -> dict:
@@ -173,9 +172,7 @@ def load_handeye(path: str | os.PathLike) -> HandEyeResult:
         where = f"residuals[{k}]"
         if not isinstance(r, dict):
             raise InputError(f"{path}: {where} must be a mapping with index, label, position_mm, rotation_deg, used")
-        index = field(r, "index", path, f"{where}: ")
-        if not isinstance(index, int) or isinstance(index, bool):
-            raise InputError(f"{path}: {where}.index must be an integer, got {index!r}")
+        index = as_int(field(r, "index", path, f"{where}: "), path, f"{where}.index")
         rot = r.get("rotation_deg")
         used = field(r, "used", path, f"{where}: ")
         if not isinstance(used, bool):

@@ -16,7 +16,7 @@ import numpy as np
 import yaml
 
 from .errors import InputError
-from .files import as_array, as_float, atomic_write_text, check_format, field, load_document
+from .files import as_array, as_float, as_int, atomic_write_text, check_format, field, load_document
 from .resources import default_file
 
 FORMAT = "pbd-robot.tool"
@@ -104,9 +104,7 @@ def tool_from_dict(doc: dict, path: str | os.PathLike = "<tool>") -> Tool:
         where = f"markers[{k}]: "
         if not isinstance(m, dict):
             raise InputError(f"{path}: {where}expected a mapping with id, radius_m, center_m")
-        mid = field(m, "id", path, where)
-        if not isinstance(mid, int) or isinstance(mid, bool):
-            raise InputError(f"{path}: {where}id must be an integer, got {mid!r}")
+        mid = as_int(field(m, "id", path, where), path, f"markers[{k}].id")
         radius = as_float(field(m, "radius_m", path, where), path, f"markers[{k}].radius_m", positive=True)
         if radius > 0.1:
             raise InputError(f"{path}: markers[{k}].radius_m is {radius} m; radii are in metres (expected < 0.1)")

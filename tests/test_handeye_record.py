@@ -18,8 +18,8 @@ from pbd_robot.errors import DryRunFailed, InputError
 from pbd_robot.geometry import inv_T, make_T, pose_error
 from pbd_robot.handeye import calibrate_robot_held, calibrate_touch_points
 from pbd_robot.handeye_files import load_handeye, load_pose_pairs, load_touch_points
-from pbd_robot.handeye_record import (RecordSettings, ToolMeasurement, TourSettings, plan_tour, record_jogged,
-                                      record_touch, record_tour)
+from pbd_robot.handeye_record import RecordSettings, ToolMeasurement, record_jogged, record_touch, record_tour
+from pbd_robot.handeye_tour import TourSettings, plan_tour
 from pbd_robot.kinematics import load_robot
 from pbd_robot.robot.sim import SimFaults, SimRobot
 from pbd_robot.sim.arm import Box, Cell

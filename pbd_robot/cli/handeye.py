@@ -252,7 +252,7 @@ _SIM_TOUCH_TCP = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0.15], [0
 
 def _tour_settings(args):
     from ..geometry import make_T
-    from ..handeye_record import TourSettings
+    from ..handeye_tour import TourSettings
     _positive(args, "tilt_deg", "spin_deg", "spread_mm", "tool_offset_mm", "speed_rad_s", "acceleration_rad_s2")
     return TourSettings(poses=args.poses, tilt_rad=math.radians(args.tilt_deg), spin_rad=math.radians(args.spin_deg),
                         spread_m=args.spread_mm * 1e-3, T_flange_tool=make_T(np.eye(3), [0, 0, args.tool_offset_mm * 1e-3]),
@@ -274,7 +274,8 @@ def _center(args):
 def _record_tour(args, kind, robot, flange, camera, header):
     from ..dryrun import load_cell_or_default
     from ..errors import DryRunFailed
-    from ..handeye_record import plan_tour, record_tour
+    from ..handeye_record import record_tour
+    from ..handeye_tour import plan_tour
     settings = _tour_settings(args)
     start = camera.measure()
     if not start.valid:
@@ -303,7 +304,8 @@ def _ask(text: str) -> bool:
 
 
 def _record_jogged(args, robot, camera, header, extra):
-    from ..handeye_record import plan_tour, record_jogged
+    from ..handeye_record import record_jogged
+    from ..handeye_tour import plan_tour
     if "model" in extra:     # the simulated arm: the stand-in operator jogs it through generated poses
         from ..sim.calibration_view import SimulatedJogger
         tour = plan_tour(extra["model"], np.asarray(robot.joint_positions()), _tour_settings(args))
