@@ -153,6 +153,13 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
     return SyntheticDemo(demo, T_base_cam, T_true, W, bad)
 
 
+def with_events(demo: Demonstration, events) -> Demonstration:
+    """The samples of ``demo`` (poses, fit figures, waypoint flags) with the process events
+    ``events`` ((time [s], name) pairs, as a trigger marks them) and nothing else."""
+    return Demonstration.from_arrays(demo.times, demo.T_cam_tool, demo.markers, demo.residual_m, demo.reproj_px,
+                                     demo.waypoint, events=events)
+
+
 # -------------------------------------------------------------------------------------
 # trajectories
 # -------------------------------------------------------------------------------------

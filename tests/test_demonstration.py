@@ -136,7 +136,7 @@ def test_accepts_4x4_pose_lines(tmp_path, rng):
 # --- the demo's replay: where it was asked to run, or an error ---------------------------------
 
 def _demo_replay_inputs(tmp_path):
-    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.testing import waypoint_trajectory
     from pbd_robot.dryrun import DryRunSettings, dry_run
     from pbd_robot.kinematics import load_robot
     model = load_robot("ur5e")

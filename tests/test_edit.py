@@ -5,14 +5,14 @@ plans and replays, and a per-segment slow-down keeps the events at their places.
 import numpy as np
 import pytest
 
-from pbd_robot.bench.trajectory import synthetic_demo
 from pbd_robot.cli import main
-from pbd_robot.demonstration import Demonstration, demo_hash, read_demo, save_demo
+from pbd_robot.demonstration import demo_hash, read_demo, save_demo
 from pbd_robot.edit import (cut, delete_event, delete_waypoint, edit_file, history, move_event, move_waypoint,
                             set_speed, smooth_span, trim, waypoints)
 from pbd_robot.errors import InputError
 from pbd_robot.kinematics import load_robot
 from pbd_robot.process import process_map_from
+from pbd_robot.testing import synthetic_demo, with_events
 from pbd_robot.trajectory import PlanRequest, plan
 from pbd_robot.trajectory.events import at_time
 
@@ -28,10 +28,8 @@ def robot():
 @pytest.fixture(scope="module")
 def taught():
     sd = synthetic_demo(np.random.default_rng(5), "continuous", n_samples=600)
-    d = sd.demo
-    demo = Demonstration.from_arrays(d.times, d.T_cam_tool, d.markers, d.residual_m, d.reproj_px, d.waypoint,
-                                     events=[(d.times[220], "process_on"), (d.times[400], "process_off")])
-    return sd, demo
+    t = sd.demo.times
+    return sd, with_events(sd.demo, [(t[220], "process_on"), (t[400], "process_off")])
 
 
 def test_edits_do_what_they_say(taught):

@@ -7,14 +7,13 @@ import re
 import numpy as np
 import pytest
 
-from pbd_robot.demonstration import Demonstration
 from pbd_robot.errors import InputError
 from pbd_robot.export import export_trajectory, load_trajectory, save_trajectory
 from pbd_robot.kinematics import load_robot
 from pbd_robot.process import Output, load_process_map, process_map_from
 from pbd_robot.resources import packaged_file
 from pbd_robot.robot.stream import resume_from, slow_down
-from pbd_robot.testing import synthetic_demo
+from pbd_robot.testing import synthetic_demo, with_events
 from pbd_robot.trajectory import PlanRequest, plan
 from pbd_robot.trajectory.events import at_time
 
@@ -39,8 +38,7 @@ def taught():
     names = ["process_on", "flow", "blow", "process_off"]
     # events between samples, as a trigger fires between frames
     ev = [(float(d.times[i] + 0.4 * (d.times[i + 1] - d.times[i])), n) for i, n in zip(idx, names)]
-    demo = Demonstration.from_arrays(d.times, d.T_cam_tool, d.markers, d.residual_m, d.reproj_px, d.waypoint,
-                                     events=ev)
+    demo = with_events(d, ev)
     truth = [0.6 * sd.T_base_tcp_true[i, :3, 3] + 0.4 * sd.T_base_tcp_true[i + 1, :3, 3] for i in idx]
     return sd, demo, np.array(truth)
 

@@ -114,7 +114,7 @@ def test_gated_exports_refuse_an_unchecked_trajectory(tmp_path, planned, robot):
     and nothing written; --unchecked writes it with a warning on top."""
     from pbd_robot.dryrun import DryRunSettings, dry_run
     from pbd_robot.errors import DryRunFailed
-    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.testing import waypoint_trajectory
     from pbd_robot.robot.stream import slow_down
     tr = waypoint_trajectory(robot, 0.3, seed=1)
     ok = dry_run(tr, DryRunSettings(tracking=False), robot)

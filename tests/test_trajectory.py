@@ -408,7 +408,7 @@ def test_decimate_keeps_the_forced_knots():
 def test_check_limits_requires_rest_at_both_ends():
     """A trajectory that starts (or ends) moving is refused by check_limits and the dry run,
     naming the sample and the joint; the same path from rest passes."""
-    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.testing import waypoint_trajectory
     from pbd_robot.dryrun import DryRunSettings, dry_run
     from pbd_robot.kinematics import load_robot
     from pbd_robot.trajectory import Trajectory, check_limits
