@@ -39,7 +39,7 @@ from .files import atomic_write_text, check_format, json_plain, load_document
 from .geometry import inv_T
 from .kinematics import SingularityThresholds, load_robot
 from .sim.arm import Cell, PyBulletArm, load_cell
-from .trajectory.model import Limits, Trajectory, check_limits
+from .trajectory.model import JointLimits, Trajectory, check_limits
 
 REPORT_FORMAT = "pbd-robot.dryrun"
 KINDS = ("limit", "tcp speed", "singularity", "self collision", "cell collision", "tracking")
@@ -177,7 +177,7 @@ def dry_run(traj: Trajectory, settings: DryRunSettings = DryRunSettings(), model
     figures: dict = {}
 
     # limits: the trajectory's own, and the arm's
-    arm_limits = Limits.from_robot(model.limits)
+    arm_limits = JointLimits.from_robot(model.limits)
     every = 6 * M * 4 + 10     # all violations, so the earliest can be named
     viol = check_limits(traj, max_report=every) + check_limits(traj, arm_limits, max_report=every)
     viol = [v for v in viol if v.quantity != "tcp speed"]

@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from .demonstration import Demonstration, demo_hash, read_demo, save_demo
 from .errors import InputError
+from .geometry import min_jerk
 
 BLEND_S = 0.3        # a moved waypoint's neighbourhood follows it over this long each side [s]
 
@@ -129,7 +130,7 @@ def move_waypoint(demo: Demonstration, index: int, delta_base_m, T_base_cam) -> 
     before, after = t < a, t > b
     u[before] = np.clip(1 - (a - t[before]) / BLEND_S, 0, 1)
     u[after] = np.clip(1 - (t[after] - b) / BLEND_S, 0, 1)
-    u = u ** 3 * (10 - 15 * u + 6 * u ** 2)
+    u = min_jerk(u)
     T = demo.T_cam_tool.copy()
     T[:, :3, 3] += u[:, None] * d_cam
     return replace(demo, T_cam_tool=T)

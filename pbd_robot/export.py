@@ -38,7 +38,7 @@ from .files import as_array, as_float, atomic_write_text, check_format, field, l
 from .robot.servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from .robot.stream import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S
 from .trajectory.events import TrajectoryEvent
-from .trajectory.model import DOF, MODES, Limits, Trajectory
+from .trajectory.model import DOF, MODES, JointLimits, Trajectory
 
 FORMAT = "pbd-robot.trajectory"
 VERSION = 1
@@ -70,7 +70,7 @@ def save_trajectory(traj: Trajectory, path: str | os.PathLike) -> Path:
     return atomic_write_text(path, json.dumps(trajectory_to_dict(traj), separators=(",", ":")) + "\n")
 
 
-def _limits_from(doc: dict, path) -> Limits:
+def _limits_from(doc: dict, path) -> JointLimits:
     lim = field(doc, "limits", path)
     if not isinstance(lim, dict):
         raise InputError(f"{path}: limits must be a mapping")
@@ -81,7 +81,7 @@ def _limits_from(doc: dict, path) -> Limits:
     for k, a in zip(("qd_max_rad_s", "qdd_max_rad_s2", "qddd_max_rad_s3"), arrays[2:]):
         if np.any(a <= 0):
             raise InputError(f"{path}: limits.{k} must be positive")
-    return Limits(*arrays, tcp_speed_max=tcp)
+    return JointLimits(*arrays, tcp_speed_max=tcp)
 
 
 def load_trajectory(path: str | os.PathLike) -> Trajectory:

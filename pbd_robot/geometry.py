@@ -1,6 +1,9 @@
 """Rigid transforms and rotation conversions. A pose is a (4, 4) float64 matrix;
 ``T_a_b`` is frame b in frame a (``p_a = T_a_b @ p_b``). Every conversion to or from a
-bare vector (quaternion ``qx, qy, qz, qw``, UR rotation vector) happens here."""
+bare vector (quaternion ``qx, qy, qz, qw``, UR rotation vector) happens here, and so does
+rotation arithmetic (the log and exp maps of SO(3), through scipy's ``Rotation``). Also the
+two shapes of path every stage uses: the closest point on a polyline and the minimum-jerk
+time law."""
 
 from __future__ import annotations
 
@@ -45,6 +48,39 @@ def rotvec_from_matrix(R: np.ndarray) -> np.ndarray:
 
 def matrix_from_rotvec(r: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(r, dtype=float)).as_matrix()
+
+
+def _writable(a: np.ndarray) -> np.ndarray:
+    """``a`` itself, or a copy where it is a read-only (broadcast) view: scipy's Rotation needs that."""
+    return np.require(a, requirements=["C", "W"])
+
+
+def rotvec_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors [rad] of ``R_a^T R_b`` for rotations (..., 3, 3) (broadcast):
+    the turn from a to b in a's own frame, the log map of SO(3) at ``R_a`` (angle in [0, pi])."""
+    R_a, R_b = np.broadcast_arrays(np.asarray(R_a, dtype=np.float64), np.asarray(R_b, dtype=np.float64))
+    shape = R_a.shape[:-2]
+    r = (Rotation.from_matrix(_writable(R_a.reshape(-1, 3, 3))).inv()
+         * Rotation.from_matrix(_writable(R_b.reshape(-1, 3, 3)))).as_rotvec()
+    return r.reshape(*shape, 3)
+
+
+def local_rotation_means(R: np.ndarray, idx: np.ndarray, w: np.ndarray, iterations: int = 2) -> np.ndarray:
+    """(N, 3, 3) for each n the weighted mean of the rotations ``R[idx[n]]`` (R (M, 3, 3),
+    idx (N, W) indices, w (N, W) weights summing to 1; negative ones allowed, as a local
+    polynomial fit has): ``ref @ exp(sum_k w[n, k] log(ref^T R[idx[n, k]]))``, a weighted
+    fit in the tangent space of SO(3) at a reference ``ref`` that starts at ``R[n]`` (N == M)
+    and is the previous estimate in each of ``iterations`` rounds. Quaternion components
+    are never averaged."""
+    rots = Rotation.from_matrix(_writable(np.asarray(R, dtype=np.float64)))
+    idx = np.asarray(idx)
+    n, width = idx.shape
+    around = rots[idx.reshape(-1)]
+    ref = rots
+    for _ in range(iterations):
+        rel = (ref[np.repeat(np.arange(n), width)].inv() * around).as_rotvec().reshape(n, width, 3)
+        ref = ref * Rotation.from_rotvec(np.einsum("nk,nkd->nd", w, rel))
+    return ref.as_matrix()
 
 
 def rotation_angle(R: np.ndarray) -> float:
@@ -119,3 +155,10 @@ def closest_on_polyline(X: np.ndarray, V: np.ndarray, brute_max: int = 64
     j = dist.argmin(axis=1)
     rows = np.arange(n)
     return dist[rows, j], cand[rows, j], tau[rows, j]
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """The minimum-jerk time law ``10 s^3 - 15 s^4 + 6 s^5`` of a time fraction s (clipped to
+    [0, 1]): the fraction of the way covered, with zero velocity and acceleration at both ends."""
+    s = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
+    return np.clip(s ** 3 * (10 - 15 * s + 6 * s ** 2), 0.0, 1.0)   # the clip: rounding near s = 1

@@ -299,7 +299,7 @@ def joint_moves_trajectory(model, waypoints: np.ndarray, speed_rad_s: float, acc
     sampled at ``period_s`` (default the robot's). Its hash is what the dry run approves.
     Also returns the index of the sample at which each waypoint is reached."""
     from .sim.ur_motion import movej_path
-    from .trajectory import Limits, Trajectory
+    from .trajectory import JointLimits, Trajectory
     dt = model.period_s if period_s is None else float(period_s)
     W = np.asarray(waypoints, dtype=float)
     parts, at = [W[:1]], [0]
@@ -312,7 +312,7 @@ def joint_moves_trajectory(model, waypoints: np.ndarray, speed_rad_s: float, acc
     qdd = np.gradient(qd, dt, axis=0)
     qd[at], qdd[at] = 0.0, 0.0                       # every move starts and ends at rest
     L = model.limits
-    limits = Limits(L.q_min, L.q_max, np.minimum(L.qd_max, speed_rad_s * 1.001),
+    limits = JointLimits(L.q_min, L.q_max, np.minimum(L.qd_max, speed_rad_s * 1.001),
                     np.minimum(L.qdd_max, acceleration_rad_s2 * 1.001), L.qddd_max)
     T = np.stack([model.fk_tcp(x) for x in q])
     traj = Trajectory(robot=model.name, period_s=dt, t=np.arange(len(q)) * dt, q=q, qd=qd, qdd=qdd, T_base_tcp=T,

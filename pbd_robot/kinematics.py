@@ -30,6 +30,7 @@ import pinocchio as pin
 from .errors import InputError, UnreachableError
 from .files import as_array, as_float, check_format, field, load_document
 from .geometry import inv_T, is_rigid, make_T, matrix_from_rotvec
+from .limits import JointLimits
 from .resources import packaged_file
 
 ROBOT_FORMAT = "pbd-robot.robot"
@@ -49,27 +50,6 @@ UNREACHABLE_REASONS = (OUT_OF_REACH, JOINT_LIMIT, NO_CONVERGENCE)
 
 
 # --- plain values ---------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class JointLimits:
-    """Per-joint limits, (6,) arrays in joint order, SI: q [rad], qd [rad/s], qdd [rad/s^2], qddd [rad/s^3]."""
-    q_min: np.ndarray
-    q_max: np.ndarray
-    qd_max: np.ndarray
-    qdd_max: np.ndarray
-    qddd_max: np.ndarray
-
-    def within(self, q: np.ndarray, tol: float = 0.0) -> bool:
-        """True if every joint of ``q`` (6,) is within [q_min - tol, q_max + tol]."""
-        q = np.asarray(q, dtype=float)
-        return bool(np.all(q >= self.q_min - tol) and np.all(q <= self.q_max + tol))
-
-    def margin(self, q: np.ndarray) -> tuple[float, int]:
-        """(smallest distance to a position limit [rad], joint index 0..5); negative outside."""
-        m = np.minimum(np.asarray(q) - self.q_min, self.q_max - np.asarray(q))
-        j = int(np.argmin(m))
-        return float(m[j]), j
-
 
 HOME_Q_RAD = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)   # upper arm up, wrist down
 

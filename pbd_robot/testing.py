@@ -12,7 +12,7 @@ tests use the same generators on small sets):
   :func:`outside_limits_poses` (reachable only outside a reduced base-joint range; why,
   below), :func:`demo_path` (FK of a smooth joint curve kept away from every singularity,
   hence on one branch, plus tracking noise);
-- a hand-eye cell: :func:`make_cell`, :func:`simulate_pairs` (robot-held calibration),
+- a hand-eye cell: :func:`random_handeye_truth`, :func:`simulate_pairs` (robot-held calibration),
   :func:`simulate_touch` (touched points), with the noise of ``*_NOISE_*``.
 
 Only reachable outside the limits: a reduced-limit model (base joint within
@@ -33,9 +33,10 @@ from scipy.spatial.transform import Rotation
 
 from .demonstration import Demonstration
 from .errors import InputError
-from .geometry import inv_T, look_at, make_T, random_rotation, rotvec_from_matrix, transform_points
+from .geometry import inv_T, look_at, make_T, min_jerk, random_rotation, rotvec_from_matrix, transform_points
 from .handeye import generate_calibration_poses
-from .kinematics import JointLimits, RobotModel
+from .kinematics import RobotModel
+from .limits import JointLimits
 
 
 # -------------------------------------------------------------------------------------
@@ -58,11 +59,6 @@ class SyntheticDemo:
     T_base_tcp_true: np.ndarray     # (N, 4, 4) noise-free TCP poses (TCP = tool tip)
     waypoints_true: np.ndarray      # (W, 4, 4) dwell poses (waypoint form), else (0, 4, 4)
     outliers: np.ndarray            # (N,) bool, samples corrupted on purpose
-
-
-def _min_jerk(u: np.ndarray) -> np.ndarray:
-    u = np.clip(u, 0.0, 1.0)
-    return u**3 * (10 - 15 * u + 6 * u**2)
 
 
 def _tool_down(yaw: np.ndarray, tilt_x: np.ndarray, tilt_y: np.ndarray) -> np.ndarray:
@@ -89,7 +85,7 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
     if form == "continuous":
         t = np.arange(n_samples) * dt
         move = t[-1] - 2 * idle_s
-        s = _min_jerk((t - idle_s) / move)
+        s = min_jerk((t - idle_s) / move)
         f = rng.uniform(0.6, 1.3, 3) * curviness
         ph = rng.uniform(0, 2 * np.pi, 3)
         amp = size_m * np.array([1.0, 1.2, 0.4]) * rng.uniform(0.7, 1.0, 3)
@@ -111,7 +107,7 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
             pieces_P.append(np.repeat(Pw[i][None], n_dwell, 0))
             pieces_R.append(np.repeat(Rw[i][None], n_dwell, 0))
             if i + 1 < n_waypoints:
-                u = _min_jerk(np.arange(1, int(round(move_s * rate_hz))) / (move_s * rate_hz))
+                u = min_jerk(np.arange(1, int(round(move_s * rate_hz))) / (move_s * rate_hz))
                 pieces_P.append(Pw[i] + u[:, None] * (Pw[i + 1] - Pw[i]))
                 rv = (Rotation.from_matrix(Rw[i]).inv() * Rotation.from_matrix(Rw[i + 1])).as_rotvec()
                 pieces_R.append((Rotation.from_matrix(Rw[i]) * Rotation.from_rotvec(u[:, None] * rv)).as_matrix())
@@ -162,10 +158,10 @@ def waypoint_trajectory(model, duration_s: float, seed: int = 0, speed: float = 
     configurations within +-0.6 rad of ``q_home`` (default upper arm up, wrist down),
     |sin q3| and |sin q5| > 0.4, wrist centre > 0.15 m from the shoulder singularity,
     TCP at least 0.25 m above the base plane."""
-    from .trajectory import Limits, Trajectory, concatenate, time_ptp
+    from .trajectory import JointLimits, Trajectory, concatenate, time_ptp
     rng = np.random.default_rng(seed)
     home = np.array([0.0, -1.9, 1.9, -1.57, -1.57, 0.0]) if q_home is None else np.asarray(q_home, float)
-    lim = Limits.from_robot(model.limits).scaled(speed)
+    lim = JointLimits.from_robot(model.limits).scaled(speed)
     parts, q, total = [], home, 0.0
     while total < duration_s:
         for _ in range(1000):
@@ -284,8 +280,9 @@ TOUCH_BASE_NOISE_M = 0.2e-3
 
 
 @dataclass(frozen=True, eq=False)
-class SyntheticCell:
-    """Ground truth of a synthetic cell.
+class HandEyeTruth:
+    """Ground truth of a random camera-to-robot calibration problem (not the fixed synthetic
+    cell of :class:`pbd_robot.sim.operator.SyntheticCell`, which the rig renders).
 
     T_base_cam : (4, 4) left camera in the base frame [m]
     T_flange_tool : (4, 4) teaching tool on the flange [m]
@@ -296,7 +293,9 @@ class SyntheticCell:
     center_base: np.ndarray
 
 
-def make_cell(rng: np.random.Generator) -> SyntheticCell:
+def random_handeye_truth(rng: np.random.Generator) -> HandEyeTruth:
+    """A camera 1.4-1.6 m from a workspace centre near (0.45, 0, 0.25) m, within +/-40 deg of
+    the base x axis, and a tool 0.10-0.20 m out from the flange at a random turn."""
     center = np.array([0.45, 0.0, 0.25]) + rng.uniform(-0.05, 0.05, 3)
     az = math.radians(rng.uniform(-40.0, 40.0))
     dist = rng.uniform(1.4, 1.6)
@@ -307,7 +306,7 @@ def make_cell(rng: np.random.Generator) -> SyntheticCell:
     offset = np.array([*rng.uniform(-0.03, 0.03, 2), rng.uniform(0.10, 0.20)])
     R_ft = Rotation.from_rotvec([0, 0, rng.uniform(-math.pi, math.pi)]).as_matrix() @ \
         Rotation.from_rotvec(np.append(rng.normal(size=2), 0.0) * math.radians(5)).as_matrix()
-    return SyntheticCell(T_base_cam, make_T(R_ft, offset), center)
+    return HandEyeTruth(T_base_cam, make_T(R_ft, offset), center)
 
 
 def ur5e_like_reachable(T_base_flange: np.ndarray) -> bool:
@@ -333,7 +332,7 @@ def _gross(T: np.ndarray, rng, offset_m: float, angle_rad: float) -> np.ndarray:
     return T @ make_T(Rotation.from_rotvec(w / np.linalg.norm(w) * angle_rad).as_matrix(), u / np.linalg.norm(u) * offset_m)
 
 
-def simulate_pairs(cell: SyntheticCell, rng: np.random.Generator, n: int = 15,
+def simulate_pairs(cell: HandEyeTruth, rng: np.random.Generator, n: int = 15,
                    outlier: int | None = None, tracker_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Noisy (T_base_flange (n, 4, 4), T_cam_tool (n, 4, 4)) for a robot-held calibration;
     pair ``outlier`` (if given) is grossly wrong; the tracker's noise is ``tracker_scale``
@@ -354,7 +353,7 @@ def simulate_pairs(cell: SyntheticCell, rng: np.random.Generator, n: int = 15,
     return A, B
 
 
-def simulate_touch(cell: SyntheticCell, rng: np.random.Generator, n: int = 8,
+def simulate_touch(cell: HandEyeTruth, rng: np.random.Generator, n: int = 8,
                    outlier: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Noisy (P_base (n, 3), P_cam (n, 3)) touched points; point ``outlier`` is off by 10 mm."""
     P = cell.center_base + rng.uniform(-0.5, 0.5, (n, 3)) * [0.5, 0.5, 0.25]

@@ -11,7 +11,7 @@ from pbd_robot.errors import InputError
 from pbd_robot.geometry import make_T
 from pbd_robot.kinematics import load_robot
 from pbd_robot.sim.arm import Box, Cell, PyBulletArm, load_cell
-from pbd_robot.trajectory import Limits, Trajectory, concatenate, time_ptp
+from pbd_robot.trajectory import JointLimits, Trajectory, concatenate, time_ptp
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def traj(model):
 
 
 def _ptp(model, qs, speed=0.5):
-    lim = Limits.from_robot(model.limits).scaled(speed)
+    lim = JointLimits.from_robot(model.limits).scaled(speed)
     parts = [time_ptp(a, b, lim, model.period_s) for a, b in zip(qs[:-1], qs[1:])]
     w = concatenate(parts, model.period_s)
     n = len(w.q)
@@ -99,7 +99,7 @@ def test_singularity_and_tcp_speed(model):
 
 def test_limit_violation_names_joint(model, traj):
     lim = traj.limits
-    tight = Limits(lim.q_min, lim.q_max, lim.qd_max * 0.5, lim.qdd_max, lim.qddd_max)
+    tight = JointLimits(lim.q_min, lim.q_max, lim.qd_max * 0.5, lim.qdd_max, lim.qddd_max)
     bad = Trajectory(robot=traj.robot, period_s=traj.period_s, t=traj.t, q=traj.q, qd=traj.qd, qdd=traj.qdd,
                      T_base_tcp=traj.T_base_tcp, limits=tight, speed=traj.speed, mode=traj.mode,
                      demo_hash=traj.demo_hash, knots=traj.knots, segments=traj.segments)

@@ -25,7 +25,7 @@ SEEDS = (1, 2, 3, 4, 5)
 
 def cell_and_pairs(seed, outlier=None, noise=True):
     rng = np.random.default_rng(seed)
-    cell = testing.make_cell(rng)
+    cell = testing.random_handeye_truth(rng)
     if noise:
         A, B = testing.simulate_pairs(cell, rng, 15, outlier=outlier)
     else:
@@ -101,7 +101,7 @@ def test_keep_outliers_uses_every_pair():
 
 def test_rotations_about_one_axis_rejected():
     rng = np.random.default_rng(3)
-    cell = testing.make_cell(rng)
+    cell = testing.random_handeye_truth(rng)
     A = np.array([make_T(Rotation.from_rotvec([0, 0, a]).as_matrix() @ np.diag([1.0, -1, -1]),
                          cell.center_base + rng.uniform(-0.1, 0.1, 3)) for a in np.linspace(-1, 1, 12)])
     B = np.array([inv_T(cell.T_base_cam) @ a @ cell.T_flange_tool for a in A])
@@ -115,7 +115,7 @@ def test_rotations_about_one_axis_rejected():
 
 def test_poor_diversity_warned():
     rng = np.random.default_rng(4)
-    cell = testing.make_cell(rng)
+    cell = testing.random_handeye_truth(rng)
     # mostly about z, a little about x: solvable, but the axes are nearly parallel and the range small
     A = np.array([make_T(Rotation.from_rotvec([0.02 * math.sin(3 * a), 0, 0.2 * a]).as_matrix() @ np.diag([1.0, -1, -1]),
                          cell.center_base + rng.uniform(-0.15, 0.15, 3)) for a in np.linspace(-1, 1, 12)])
@@ -181,7 +181,7 @@ def test_touch_points_bound_and_outlier_named():
     errs = []
     for seed in SEEDS:
         rng = np.random.default_rng(seed)
-        cell = testing.make_cell(rng)
+        cell = testing.random_handeye_truth(rng)
         P_base, P_cam = testing.simulate_touch(cell, rng, 8)
         res = calibrate_touch_points(P_base, P_cam)
         assert res.method == METHOD_TOUCH and not res.dropped
@@ -198,7 +198,7 @@ def test_touch_points_bound_and_outlier_named():
 
 def test_touch_points_geometry_checks():
     rng = np.random.default_rng(21)
-    cell = testing.make_cell(rng)
+    cell = testing.random_handeye_truth(rng)
     line = cell.center_base + np.linspace(-0.2, 0.2, 6)[:, None] * [1.0, 0.5, 0.0]
     with pytest.raises(CalibrationError, match="collinear"):
         calibrate_touch_points(line, (inv_T(cell.T_base_cam) @ np.c_[line, np.ones(6)].T).T[:, :3])

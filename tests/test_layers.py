@@ -25,7 +25,7 @@ LAYERS: list[set[str]] = [
     # the stages that move things: tracking, planning the motion, the arm and its stand-ins
     {"tracker", "trajectory", "robot", "dryrun", "export", "report", "sim"},
     # models and estimators
-    {"vision", "kinematics", "handeye", "pose", "tool", "demonstration", "process"},
+    {"vision", "kinematics", "limits", "handeye", "pose", "tool", "demonstration", "process"},
     # plumbing
     {"geometry", "files", "errors", "tables", "resources"},
 ]

@@ -315,9 +315,9 @@ def test_gate_and_settings(model, traj, approval):
 
 def test_stream_checks_limits_first(model, traj):
     from pbd_robot.robot.sim import SimRobot
-    from pbd_robot.trajectory import Limits, Trajectory
+    from pbd_robot.trajectory import JointLimits, Trajectory
     lim = traj.limits
-    tight = Limits(lim.q_min, lim.q_max, lim.qd_max * 0.3, lim.qdd_max, lim.qddd_max)
+    tight = JointLimits(lim.q_min, lim.q_max, lim.qd_max * 0.3, lim.qdd_max, lim.qddd_max)
     bad = Trajectory(robot=traj.robot, period_s=traj.period_s, t=traj.t, q=traj.q, qd=traj.qd, qdd=traj.qdd,
                      T_base_tcp=traj.T_base_tcp, limits=tight, speed=traj.speed, mode=traj.mode, demo_hash="x",
                      knots=traj.knots, segments=traj.segments)
@@ -391,8 +391,8 @@ def test_stream_keeps_an_absolute_schedule(model, traj, approval):
 
 def _low_trajectory(model):
     """A short joint move starting with the wrist low over the table: [0, -1, 2.3, -0.5, -1.57, 0]."""
-    from pbd_robot.trajectory import Limits, Trajectory, time_ptp
-    lim = Limits.from_robot(model.limits).scaled(0.5)
+    from pbd_robot.trajectory import JointLimits, Trajectory, time_ptp
+    lim = JointLimits.from_robot(model.limits).scaled(0.5)
     qa = np.array([0.0, -1.0, 2.3, -0.5, -1.57, 0.0])
     t = time_ptp(qa, qa + [0.2, 0, 0, 0, 0, 0], lim, model.period_s)
     n = len(t.q)

@@ -16,7 +16,7 @@ from pbd_robot.teach import PreviewWriter, TeachSettings, predict_pose, teach
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import Tracker
 from pbd_robot.vision.camera import Camera, StereoRig
-from pbd_robot.sim.source import SimFaults, SimSource
+from pbd_robot.sim.source import CameraFaults, SimSource
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +83,7 @@ def test_teach_keeps_every_sample_when_the_tool_leaves_the_view(tmp_path, tracke
 
 def test_a_camera_that_stops_ends_the_recording_with_the_file_complete(tmp_path, tracker):
     script = hole_task(holes=1, seed=4)
-    src = SimSource(script, fps=5.0, seed=4, workers=2, faults=SimFaults(camera_stops=(1, 1.0)))
+    src = SimSource(script, fps=5.0, seed=4, workers=2, faults=CameraFaults(camera_stops=(1, 1.0)))
     out = tmp_path / "demo.jsonl"
     messages = []
     with src:

@@ -11,7 +11,7 @@ from pbd_robot.errors import InputError, PlanError
 from pbd_robot.geometry import inv_T, pose_error
 from pbd_robot.kinematics import load_robot
 from pbd_robot.testing import synthetic_demo
-from pbd_robot.trajectory import (REL_TOL, FilterSettings, Limits, PathSettings, PlanRequest, Trajectory,
+from pbd_robot.trajectory import (REL_TOL, FilterSettings, JointLimits, PathSettings, PlanRequest, Trajectory,
                                   WaypointSettings, check_limits, decimate, find_waypoints, plan, reject_outliers, smooth_path,
                                   tcp_poses, time_path, time_ptp, trim_idle)
 
@@ -25,10 +25,10 @@ def robot():
 
 @pytest.fixture(scope="module")
 def limits(robot):
-    return Limits.from_robot(robot.limits)
+    return JointLimits.from_robot(robot.limits)
 
 
-def assert_within_limits(q, dt, lim: Limits):
+def assert_within_limits(q, dt, lim: JointLimits):
     """Independent finite-difference check with the stated tolerance (REL_TOL + round-off)."""
     eps = 16 * np.finfo(float).eps * max(1.0, np.abs(q).max())
     assert np.all(q >= lim.q_min - 1e-9) and np.all(q <= lim.q_max + 1e-9)
@@ -205,7 +205,7 @@ def test_continuous_plan_follows_the_smoothed_path_within_limits(seed, robot):
     req = PlanRequest(sd.demo, robot, sd.T_base_cam, speed=speed)
     res = plan(req)
     tr = res.trajectory
-    lim = Limits.from_robot(robot.limits, 0.25).scaled(speed)
+    lim = JointLimits.from_robot(robot.limits, 0.25).scaled(speed)
     assert_within_limits(tr.q, tr.period_s, lim)
     # TCP pose per sample is the FK of q, the TCP speed within its limit
     for k in range(0, len(tr), 97):
@@ -234,7 +234,7 @@ def test_waypoint_plan_reaches_every_waypoint(segment, robot):
         sd = synthetic_demo(np.random.default_rng(10 + seed), "waypoints", n_waypoints=4, n_outliers=3)
         res = plan(PlanRequest(sd.demo, robot, sd.T_base_cam, mode="waypoints", segment=segment, speed=0.6))
         tr = res.trajectory
-        assert_within_limits(tr.q, tr.period_s, Limits.from_robot(robot.limits).scaled(0.6))
+        assert_within_limits(tr.q, tr.period_s, JointLimits.from_robot(robot.limits).scaled(0.6))
         assert len(tr.knots) == 4 and tr.segments == (segment,) * 3
         # waypoints found independently from the stages
         T = tcp_poses(sd.demo, sd.T_base_cam)

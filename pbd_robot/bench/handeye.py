@@ -29,7 +29,7 @@ from ..errors import InputError
 from ..geometry import inv_T, make_T, pose_error
 from ..handeye import calibrate_robot_held, calibrate_touch_points
 from ..testing import (OUTLIER_M, OUTLIER_RAD, ROBOT_NOISE_M, ROBOT_NOISE_RAD, TOUCH_BASE_NOISE_M, TOUCH_CAM_NOISE_M,
-                       TRACKER_NOISE_M, TRACKER_NOISE_RAD, make_cell, simulate_pairs, simulate_touch)
+                       TRACKER_NOISE_M, TRACKER_NOISE_RAD, random_handeye_truth, simulate_pairs, simulate_touch)
 from . import format_table, write_results
 
 PRIOR_MISMATCH = (0.5, 2.0)   # tracker noise / the solver's prior
@@ -86,7 +86,7 @@ def run(trials: int = 50, seed: int = 0, n_pairs: int = 15, n_points: int = 8) -
     touch_clean, touch_dirty, touch_detected, touch_false = [], [], 0, 0
 
     for _ in range(trials):
-        cell = make_cell(rng)
+        cell = random_handeye_truth(rng)
         k_out = int(rng.integers(n_pairs))
         A, B = simulate_pairs(cell, rng, n_pairs)
         A2, B2 = simulate_pairs(cell, rng, n_pairs, outlier=k_out)
@@ -121,7 +121,7 @@ def run(trials: int = 50, seed: int = 0, n_pairs: int = 15, n_points: int = 8) -
     for scale in PRIOR_MISMATCH:
         errs, bad, found, best_cv_errs = [], 0, 0, []
         for _ in range(trials):
-            cell = make_cell(rng)
+            cell = random_handeye_truth(rng)
             k_out = int(rng.integers(n_pairs))
             A, B = simulate_pairs(cell, rng, n_pairs, tracker_scale=scale)
             res = calibrate_robot_held(A, B)

@@ -58,7 +58,7 @@ from scipy.interpolate import CubicHermiteSpline
 
 from ..errors import DryRunFailed, InputError, PlanError
 from ..files import atomic_write_text
-from ..geometry import closest_on_polyline, rotvec_from_matrix
+from ..geometry import closest_on_polyline, min_jerk, rotvec_from_matrix
 from ..trajectory.events import retime_events
 from ..trajectory.model import Trajectory, check_limits
 from ..trajectory.timing import time_joint_line
@@ -764,7 +764,7 @@ def resume_from(robot_model, traj: Trajectory, from_sample: int, speed: float = 
         tau = np.arange(n) * dt
         x = np.clip(tau / T_r, 0.0, 1.0)
         in_ramp = tau < T_r
-        s_d = speed * x ** 3 * (10 - 15 * x + 6 * x ** 2)
+        s_d = speed * min_jerk(x)
         s_dd = np.where(in_ramp, speed * 30 * x ** 2 * (1 - x) ** 2 / T_r, 0.0)
         s = np.where(in_ramp, speed * T_r * x ** 4 * (2.5 - 3 * x + x ** 2), speed * (T_r / 2 + (tau - T_r)))
         sigma = np.minimum(t0 + s, traj.duration_s)

@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..errors import InputError
-from ..geometry import inv_T, look_at, make_T
+from ..geometry import inv_T, look_at, make_T, min_jerk
 from .stereo_rig import WORK_AXES_CAM, WORK_CENTER_CAM
 
 
@@ -165,11 +165,6 @@ class Segment:
     hole: int = -1
 
 
-def _min_jerk(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return np.clip(s ** 3 * (10 - 15 * s + 6 * s ** 2), 0.0, 1.0)
-
-
 @dataclass(frozen=True, eq=False)
 class OperatorScript:
     """What the operator does: segments covering [0, duration_s], the cell, the tremor.
@@ -212,7 +207,7 @@ class OperatorScript:
         for k in np.unique(idx):
             seg = self.segments[k]
             sel = idx == k
-            tau = _min_jerk((t[sel] - seg.t0_s) / max(seg.t1_s - seg.t0_s, 1e-9))
+            tau = min_jerk((t[sel] - seg.t0_s) / max(seg.t1_s - seg.t0_s, 1e-9))
             out[sel, :3, 3] = seg.T0[:3, 3] + tau[:, None] * (seg.T1[:3, 3] - seg.T0[:3, 3])
             rots = Rotation.from_matrix(np.stack([seg.T0[:3, :3], seg.T1[:3, :3]]))
             out[sel, :3, :3] = Slerp([0.0, 1.0], rots)(tau).as_matrix()

@@ -80,7 +80,7 @@ def render_pair_moving(rig, pose_at, tool, lighting, seed: int, index: int, supe
 
 
 @dataclass(frozen=True)
-class SimFaults:
+class CameraFaults:
     """Camera faults of the synthetic rig, for tests and demonstrations.
 
     camera_stops : (camera index 0/1, time [s]): that camera delivers nothing from then on
@@ -103,7 +103,7 @@ class SimSource:
     """
 
     def __init__(self, script, *, rig=None, tool=None, lighting=None, fps: float = 30.0, seed: int = 0,
-                 supersample: int = 2, workers: int = 2, executor=None, faults: SimFaults = SimFaults(),
+                 supersample: int = 2, workers: int = 2, executor=None, faults: CameraFaults = CameraFaults(),
                  duration_s: float | None = None, filming=None):
         from .stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, default_rig
         from ..tool import load_tool

@@ -39,14 +39,14 @@ The package: :mod:`.model` (limits, the trajectory value, the limit check),
 :mod:`.planner` (:func:`plan`, stage 7). Its public names are importable from here.
 """
 
-from .model import (DOF, MODES, REL_TOL, SEGMENT_KINDS, Limits, Trajectory, Violation, check_limits, finite_differences,
+from .model import (DOF, MODES, REL_TOL, SEGMENT_KINDS, JointLimits, Trajectory, Violation, check_limits, finite_differences,
                     trajectory_hash)
 from .filtering import FilterSettings, OutlierReport, local_poly_weights, reject_outliers, smooth_path, tcp_poses, trim_idle
 from .waypoints import Waypoint, WaypointSettings, collapse_dwells, decimate, find_waypoints
 from .timing import Timed, concatenate, knot_states, speed_profile, time_joint_line, time_path, time_ptp
 from .planner import PathSettings, PlanRequest, PlanResult, plan
 
-__all__ = ['DOF', 'MODES', 'SEGMENT_KINDS', 'Limits', 'Trajectory', 'trajectory_hash', 'Violation',
+__all__ = ['DOF', 'MODES', 'SEGMENT_KINDS', 'JointLimits', 'Trajectory', 'trajectory_hash', 'Violation',
            'REL_TOL', 'finite_differences', 'check_limits', 'FilterSettings', 'tcp_poses', 'OutlierReport',
            'reject_outliers', 'trim_idle', 'local_poly_weights', 'smooth_path', 'WaypointSettings',
            'Waypoint', 'find_waypoints', 'collapse_dwells', 'decimate', 'Timed', 'speed_profile',

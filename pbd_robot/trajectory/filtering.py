@@ -9,11 +9,10 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..demonstration import Demonstration
 from ..errors import InputError
-from ..geometry import is_rigid
+from ..geometry import is_rigid, local_rotation_means, rotvec_between
 
 
 @dataclass(frozen=True)
@@ -67,15 +66,14 @@ def _neighbour_index(n: int, half: int) -> np.ndarray:
     return idx[keep].reshape(n, w - 1)
 
 
-def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+def _jump_offsets(times: np.ndarray, P: np.ndarray, R: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
     """Per sample, how far it is off what its neighbours predict: position (N,) [m] and
     rotation (N,) [rad]. The prediction for sample i from the pair (i-k, i+k), k = 1..3, is
     the interpolation at t_i (position linear, rotation in the tangent space at i); the
     median over the pairs ignores one bad neighbour and is not fooled by fast motion.
     Samples with fewer than two pairs (the ends) use the median offset to their ``half``
-    neighbours on each side instead."""
+    neighbours on each side instead. P (N, 3) positions [m], R (N, 3, 3) rotations."""
     n = len(times)
-    conj = Q * np.array([-1.0, -1.0, -1.0, 1.0])
     idx = np.arange(n)
     dps, drs = [], []
     for k in (1, 2, 3):
@@ -83,7 +81,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) ->
         ok = (idx - k >= 0) & (idx + k < n)
         tau = ((times - times[lo]) / np.maximum(times[hi] - times[lo], 1e-12))[:, None]
         dp = P[lo] + tau * (P[hi] - P[lo]) - P
-        r_lo, r_hi = _qlog(_qmul(conj, Q[lo])), _qlog(_qmul(conj, Q[hi]))
+        r_lo, r_hi = rotvec_between(R, R[lo]), rotvec_between(R, R[hi])
         dr = (1 - tau) * r_lo + tau * r_hi
         dps.append(np.where(ok[:, None], dp, np.nan))
         drs.append(np.where(ok[:, None], dr, np.nan))
@@ -96,7 +94,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) ->
     if len(ends) and n >= 3:
         nb = _neighbour_index(n, half)[ends]
         e_pos[ends] = np.linalg.norm(np.median(P[nb] - P[ends, None, :], axis=1), axis=1)
-        rel = _qlog(_qmul(conj[ends][:, None, :], Q[nb]))
+        rel = rotvec_between(R[ends][:, None], R[nb])
         e_rot[ends] = np.linalg.norm(np.median(rel, axis=1), axis=1)
     return e_pos, e_rot
 
@@ -111,12 +109,11 @@ def reject_outliers(demo: Demonstration, T_base_tcp: np.ndarray, settings: Filte
             & (demo.reproj_px <= settings.max_reproj_px))
     poor = int((~good).sum())
     kept = good.copy()
-    quats = Rotation.from_matrix(T_base_tcp[:, :3, :3]).as_quat()
     for _ in range(10):
         idx_kept = np.flatnonzero(kept)
         if len(idx_kept) < 3:
             break
-        e_pos, e_rot = _jump_offsets(demo.times[idx_kept], T_base_tcp[idx_kept, :3, 3], quats[idx_kept],
+        e_pos, e_rot = _jump_offsets(demo.times[idx_kept], T_base_tcp[idx_kept, :3, 3], T_base_tcp[idx_kept, :3, :3],
                                      settings.jump_half_window)
         jump = (e_pos > settings.jump_m) | (e_rot > settings.jump_rad)
         if not jump.any():
@@ -194,33 +191,6 @@ def local_poly_weights(times: np.ndarray, window_s: float, order: int, max_point
     return idx, w
 
 
-def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions (..., 4), scalar last (x, y, z, w)."""
-    x1, y1, z1, w1 = np.moveaxis(p, -1, 0)
-    x2, y2, z2, w2 = np.moveaxis(q, -1, 0)
-    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
-
-
-def _qlog(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) (the shorter way round)."""
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., 3:4])
-    return v * np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
-
-
-def _qexp(r: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) of rotation vectors (..., 3) [rad]."""
-    angle = np.linalg.norm(r, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    k = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
-    return np.concatenate([r * k, np.cos(half)], axis=-1)
-
-
 def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: int = 3,
                 rot_window_s: float | None = None, iterations: int = 2) -> np.ndarray:
     """Smoothed poses (N, 4, 4): positions by a local polynomial in time (span window_s);
@@ -233,12 +203,5 @@ def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: 
     out[:, :3, 3] = np.einsum("nk,nkd->nd", w, T[idx, :3, 3])
     if rot_window_s is not None and rot_window_s != window_s:
         idx, w = local_poly_weights(times, rot_window_s, order)
-    Q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
-    ref = Q
-    for _ in range(iterations):
-        inv = ref * np.array([-1.0, -1.0, -1.0, 1.0])
-        rel = _qlog(_qmul(inv[:, None, :], Q[idx]))                      # (N, W, 3) in the tangent space at ref
-        ref = _qmul(ref, _qexp(np.einsum("nk,nkd->nd", w, rel)))
-        ref /= np.linalg.norm(ref, axis=1, keepdims=True)
-    out[:, :3, :3] = Rotation.from_quat(ref).as_matrix()
+    out[:, :3, :3] = local_rotation_means(T[:, :3, :3], idx, w, iterations)
     return out

@@ -1,60 +1,22 @@
-"""The trajectory value and its limits: :class:`Limits`, :class:`Trajectory` (and its
-hash), and the finite-difference check of every sample against the limits
-(:func:`check_limits`), reusable by every stage that holds a trajectory."""
+"""The trajectory value: :class:`Trajectory` (and its hash, its limits a
+:class:`~pbd_robot.limits.JointLimits`), and the finite-difference check of every sample
+against the limits (:func:`check_limits`), reusable by every stage that holds a trajectory."""
 
 from __future__ import annotations
 
 import hashlib
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import InputError
+from ..limits import JointLimits
 from .events import TrajectoryEvent, events_hash_bytes
 
 
 DOF = 6
 MODES = ("continuous", "waypoints")
 SEGMENT_KINDS = ("joint", "linear")
-
-
-# ---------------------------------------------------------------------------------------
-# limits
-# ---------------------------------------------------------------------------------------
-
-@dataclass(frozen=True, eq=False)
-class Limits:
-    """Joint limits (each (6,), SI: rad, rad/s, rad/s^2, rad/s^3) and the TCP speed limit [m/s]
-    (``inf``: none)."""
-
-    q_min: np.ndarray
-    q_max: np.ndarray
-    qd_max: np.ndarray
-    qdd_max: np.ndarray
-    qddd_max: np.ndarray
-    tcp_speed_max: float = math.inf
-
-    @staticmethod
-    def from_robot(robot_limits, tcp_speed_max: float = math.inf) -> "Limits":
-        """From the robot description's limits (attributes q_min ... qddd_max)."""
-        return Limits(*(np.asarray(getattr(robot_limits, n), dtype=np.float64).copy()
-                        for n in ("q_min", "q_max", "qd_max", "qdd_max", "qddd_max")),
-                      tcp_speed_max=float(tcp_speed_max))
-
-    def scaled(self, speed: float) -> "Limits":
-        """Limits for a speed factor 0 < speed <= 1: velocity x speed, acceleration x speed^2,
-        jerk x speed^3 (a uniform slow-down of time), TCP speed x speed."""
-        if not (0.0 < speed <= 1.0):
-            raise InputError(f"speed factor must be in (0, 1], got {speed}")
-        return Limits(self.q_min, self.q_max, self.qd_max * speed, self.qdd_max * speed**2,
-                      self.qddd_max * speed**3, self.tcp_speed_max * speed)
-
-    def to_dict(self) -> dict:
-        return {"q_min_rad": self.q_min.tolist(), "q_max_rad": self.q_max.tolist(),
-                "qd_max_rad_s": self.qd_max.tolist(), "qdd_max_rad_s2": self.qdd_max.tolist(),
-                "qddd_max_rad_s3": self.qddd_max.tolist(),
-                "tcp_speed_max_m_s": None if math.isinf(self.tcp_speed_max) else self.tcp_speed_max}
 
 
 # ---------------------------------------------------------------------------------------
@@ -81,7 +43,7 @@ class Trajectory:
     qd: np.ndarray
     qdd: np.ndarray
     T_base_tcp: np.ndarray
-    limits: Limits
+    limits: JointLimits
     speed: float
     mode: str
     demo_hash: str
@@ -168,7 +130,7 @@ def finite_differences(q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
 REST_SPEED_RAD_S = 1e-6   # the planned joint speed at the first and the last sample: at rest
 
 
-def check_limits(traj: Trajectory, limits: Limits | None = None, max_report: int = 20) -> list[Violation]:
+def check_limits(traj: Trajectory, limits: JointLimits | None = None, max_report: int = 20) -> list[Violation]:
     """Every sample against the position, velocity, acceleration and jerk limits (finite
     differences of the sampled q at the trajectory's period) and the TCP speed limit
     (differences of the sampled TCP positions), and rest at both ends: the arm stands still

@@ -18,7 +18,7 @@ from ..demonstration import Demonstration, demo_hash
 from ..errors import InputError, PlanError, UnreachableError
 from ..geometry import closest_on_polyline, pose_error
 from .filtering import FilterSettings, OutlierReport, reject_outliers, smooth_path, tcp_poses, trim_idle
-from .model import DOF, MODES, SEGMENT_KINDS, Limits, Trajectory, check_limits
+from .model import DOF, MODES, SEGMENT_KINDS, JointLimits, Trajectory, check_limits
 from .events import Placed, place_events
 from .timing import Timed, concatenate, time_path, time_ptp
 from .waypoints import WaypointSettings, collapse_dwells, decimate, find_waypoints
@@ -47,7 +47,7 @@ class PlanRequest:
     """What to plan. ``robot`` is a kinematics model (``load_robot``); ``T_base_cam`` (4, 4)
     the hand-eye calibration; ``T_tool_tcp`` (4, 4) the robot TCP in the teaching tool's
     frame (identity: the TCP is the pointer tip). ``speed`` scales the joint limits (see
-    :meth:`Limits.scaled`); ``tcp_speed_max_m_s`` caps the TCP speed before that scaling.
+    :meth:`JointLimits.scaled`); ``tcp_speed_max_m_s`` caps the TCP speed before that scaling.
     ``keep_timing``: segments take at least as long as demonstrated (divided by speed).
     ``q_seed`` (6,) [rad]: the robot's configuration to start the IK from (default: home).
     ``process``: the cell's :class:`~pbd_robot.process.ProcessMap`; the demonstration's
@@ -164,7 +164,7 @@ def _rotation_deviation(P: np.ndarray, R: Rotation, ref_P: np.ndarray, ref_R: Ro
 
 
 def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np.ndarray, q_start: np.ndarray,
-                   limits: Limits, period_s: float, settings: PathSettings, min_speed_time: float | None,
+                   limits: JointLimits, period_s: float, settings: PathSettings, min_speed_time: float | None,
                    where: Callable[[int], str], what: str, stops: np.ndarray = np.zeros(0, dtype=int),
                    holds_s: np.ndarray = np.zeros(0), scale0: np.ndarray | None = None) -> _PathLeg:
     """Knots on a reference path ref_T (R, 4, 4): IK, time, check the TCP path against the
@@ -237,13 +237,13 @@ def _plan_path_leg(robot, ref_T: np.ndarray, ref_t: np.ndarray | None, knots: np
 PTP_KNOT_STEP_RAD = 0.02   # knot spacing along a joint line timed as a path (largest joint) [rad]
 
 
-def _tcp_too_fast(robot, timed: Timed, limits: Limits, period_s: float) -> np.ndarray:
+def _tcp_too_fast(robot, timed: Timed, limits: JointLimits, period_s: float) -> np.ndarray:
     """(M-1,) True where the sampled TCP speed exceeds the limit."""
     P = _fk_many(robot, timed.q)[:, :3, 3]
     return np.linalg.norm(np.diff(P, axis=0), axis=1) / period_s > limits.tcp_speed_max * (1 + 1e-4)
 
 
-def _ptp_slowed_uniformly(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None,
+def _ptp_slowed_uniformly(robot, q0, q1, limits: JointLimits, period_s: float, min_duration: float | None,
                           what: str) -> Timed:
     """ruckig's rest-to-rest move with every limit slowed by one time scale until the
     sampled TCP speed keeps its limit."""
@@ -255,12 +255,12 @@ def _ptp_slowed_uniformly(robot, q0, q1, limits: Limits, period_s: float, min_du
         if peak <= limits.tcp_speed_max * (1 + 1e-4):
             return timed
         f = 0.97 * limits.tcp_speed_max / peak * (lim.qd_max[0] / limits.qd_max[0])
-        lim = Limits(limits.q_min, limits.q_max, limits.qd_max * f, limits.qdd_max * f**2,
+        lim = JointLimits(limits.q_min, limits.q_max, limits.qd_max * f, limits.qdd_max * f**2,
                      limits.qddd_max * f**3, limits.tcp_speed_max)
     raise PlanError(f"{what}: cannot keep the TCP speed limit {limits.tcp_speed_max * 1e3:.0f} mm/s")
 
 
-def _ptp_line_as_path(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None,
+def _ptp_line_as_path(robot, q0, q1, limits: JointLimits, period_s: float, min_duration: float | None,
                       what: str) -> Timed | None:
     """The straight joint line q0 -> q1 timed as a path (knots every PTP_KNOT_STEP_RAD), slowed
     knot by knot where the sampled TCP speed exceeds its limit; None if that does not settle."""
@@ -282,7 +282,7 @@ def _ptp_line_as_path(robot, q0, q1, limits: Limits, period_s: float, min_durati
     return None
 
 
-def _plan_ptp(robot, q0, q1, limits: Limits, period_s: float, min_duration: float | None, what: str) -> Timed:
+def _plan_ptp(robot, q0, q1, limits: JointLimits, period_s: float, min_duration: float | None, what: str) -> Timed:
     """A rest-to-rest joint move q0 -> q1: ruckig's time-optimal move under the joint limits
     if its TCP keeps the speed limit; otherwise the faster of two slower moves that keep it:
     the straight joint-space line (as movej) timed as a path, slowed only where the TCP is
@@ -341,7 +341,7 @@ def plan(req: PlanRequest) -> PlanResult:
 
     robot, demo = req.robot, req.demo
     period = float(robot.period_s)
-    limits = Limits.from_robot(robot.limits, req.tcp_speed_max_m_s).scaled(req.speed)
+    limits = JointLimits.from_robot(robot.limits, req.tcp_speed_max_m_s).scaled(req.speed)
     T_all = tcp_poses(demo, req.T_base_cam, req.T_tool_tcp)
     outliers = reject_outliers(demo, T_all, req.filter)
     kept = np.flatnonzero(outliers.kept)

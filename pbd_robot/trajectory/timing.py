@@ -14,7 +14,7 @@ import ruckig
 from scipy.interpolate import CubicSpline
 
 from ..errors import PlanError
-from .model import DOF, Limits
+from .model import DOF, JointLimits
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ STRETCH_HALF = 1        # knot_states: stretch +-1 segment around a violation ..
 STRETCH_POW = 0.5       # ... by the square root of the needed factor per iteration
 
 
-def _ruckig_input(limits: Limits) -> ruckig.InputParameter:
+def _ruckig_input(limits: JointLimits) -> ruckig.InputParameter:
     inp = ruckig.InputParameter(DOF)
     inp.max_velocity = limits.qd_max.tolist()
     inp.max_acceleration = limits.qdd_max.tolist()
@@ -120,7 +120,7 @@ def _ease(x: np.ndarray, ds: np.ndarray, window_s: float) -> np.ndarray:
     return out
 
 
-def speed_profile(q: np.ndarray, P: np.ndarray | None, limits: Limits, speed_scale: np.ndarray | None = None,
+def speed_profile(q: np.ndarray, P: np.ndarray | None, limits: JointLimits, speed_scale: np.ndarray | None = None,
                   full: bool = False):
     """Knot times (K,) [s] of a first path-speed profile for knots q (K, 6), at rest at both ends.
 
@@ -178,7 +178,7 @@ def speed_profile(q: np.ndarray, P: np.ndarray | None, limits: Limits, speed_sca
     return _knot_times(x, ds)
 
 
-def knot_states(q: np.ndarray, t: np.ndarray, limits: Limits, P: np.ndarray | None = None,
+def knot_states(q: np.ndarray, t: np.ndarray, limits: JointLimits, P: np.ndarray | None = None,
                 max_iterations: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pass-through states of knots q (K, 6) from a cubic spline q(t) in time, at rest at
     both ends (clamped), whose segment times are stretched until the spline itself is
@@ -226,7 +226,7 @@ def knot_states(q: np.ndarray, t: np.ndarray, limits: Limits, P: np.ndarray | No
     return t, qd, qdd
 
 
-def time_path(q: np.ndarray, limits: Limits, period_s: float, P: np.ndarray | None = None, *,
+def time_path(q: np.ndarray, limits: JointLimits, period_s: float, P: np.ndarray | None = None, *,
               speed_scale: np.ndarray | None = None, min_durations: np.ndarray | None = None,
               stops: Sequence[int] = (), holds_s: Sequence[float] = (), what: str = "path") -> Timed:
     """Time knots q (K, 6) that the robot passes through without stopping (at rest at the
@@ -288,7 +288,7 @@ def time_path(q: np.ndarray, limits: Limits, period_s: float, P: np.ndarray | No
     return Timed(Q, QD, QDD, knot, knot_t)
 
 
-def time_ptp(q0: np.ndarray, q1: np.ndarray, limits: Limits, period_s: float, *,
+def time_ptp(q0: np.ndarray, q1: np.ndarray, limits: JointLimits, period_s: float, *,
              min_duration: float | None = None, what: str = "move") -> Timed:
     """A rest-to-rest joint move q0 -> q1 (each (6,) [rad]), time-optimal under the limits
     (ruckig, all joints arriving together), or at least ``min_duration`` [s] long."""
@@ -313,7 +313,7 @@ def time_joint_line(q0: np.ndarray, q1: np.ndarray, speed: float, acceleration: 
         zero = np.zeros((1, DOF))
         return Timed(q0[None].copy(), zero, zero.copy(), np.array([0, 0]), np.array([0.0, 0.0]))
     big = np.full(DOF, 1e9)
-    lim = Limits(-big, big, np.full(DOF, float(speed)), np.full(DOF, float(acceleration)), np.full(DOF, float(jerk)))
+    lim = JointLimits(-big, big, np.full(DOF, float(speed)), np.full(DOF, float(acceleration)), np.full(DOF, float(jerk)))
     s = time_ptp(np.zeros(DOF), np.full(DOF, D), lim, period_s, what="joint line")   # every column the same
     u = d / D
     return Timed(q0 + s.q[:, :1] * u, s.qd[:, :1] * u, s.qdd[:, :1] * u, s.knot, s.knot_t)
