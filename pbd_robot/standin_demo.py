@@ -142,7 +142,7 @@ def fidelity(executed_base: np.ndarray, drawn_base: np.ndarray, holes_base: np.n
 
 
 def _render_board(rig, T_cam_board, seed: int, index: int):
-    from .sim.stereo_rig import render_chessboard
+    from .sim.chessboard import render_chessboard
     return render_chessboard(rig, T_cam_board, np.random.default_rng([seed, 1000 + index]), supersample=4)
 
 
@@ -195,11 +195,13 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     from .dryrun import DryRunSettings, dry_run, save_report
     from .export import save_trajectory
     from .handeye import calibrate_robot_held, generate_calibration_poses, save_handeye
+    from .provenance import SYNTHETIC_SOURCE, demo_metadata, demo_records, handeye_record, stereo_record
     from .kinematics import load_robot
     from .robot.sim import SimRobot
-    from .sim.arm import Cell
+    from .sim.arm import Cell, ToolShape
     from .sim.operator import SyntheticCell, hole_task
-    from .sim.stereo_rig import default_rig, random_board_poses
+    from .sim.stereo_rig import default_rig
+    from .sim.chessboard import random_board_poses
     from .teach import ReachCheck, TeachSettings, teach
     from .tool import load_tool
     from .tracker import Tracker
@@ -305,7 +307,9 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     n_frames = len(source.times)
     with source:
         taught = teach(source, tracker, demo_path, TeachSettings(mode="continuous", trigger="dwell"),
-                       metadata={"operator": "scripted (pbd_robot.sim.operator.hole_task)", "robot": st.robot},
+                       metadata={"operator": "scripted (pbd_robot.sim.operator.hole_task)", "robot": st.robot,
+                                 **demo_metadata(SYNTHETIC_SOURCE, [stereo_record(files["stereo"]),
+                                                                    handeye_record(files["handeye"], he.method)])},
                        reach=ReachCheck(tcp_model, he.T_base_cam), on_message=say, on_pose=on_pose,
                        estimate_offset=not st.filming.still,
                        on_status=(lambda s: progress("teach", s.index + 1, n_frames)) if progress else None,
@@ -329,7 +333,10 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     from .resources import packaged_file
     process_map = load_process_map(packaged_file("calib", "cell.yaml"))
     result = plan(PlanRequest(demo=demo, robot=tcp_model, T_base_cam=he.T_base_cam, mode="continuous", speed=st.speed,
-                              q_seed=q_seed, path=PathSettings(max_step_rad=math.radians(5.0)), process=process_map))
+                              q_seed=q_seed, path=PathSettings(max_step_rad=math.radians(5.0)),
+                              tcp_source=f"T_flange_tool of {files['handeye'].name} ({he.method})",
+                              calibrations=tuple(demo_records(demo.metadata)[:1])
+                              + (handeye_record(files["handeye"], he.method),), process=process_map))
     traj = result.trajectory
     files["trajectory"] = save_trajectory(traj, out / "trajectory.json")
     figures["plan"] = {"duration_s": result.duration_s, "knots": len(traj.knots),
@@ -342,7 +349,10 @@ def _run(out: Path, st: DemoSettings, pool, progress, say, wall0) -> DemoResult:
     lap("plan")
 
     # 5. dry run in the cell (table + the body)
-    dcell = Cell(boxes=(body_box(cell.body),), name="synthetic cell (table, half-cylinder)")
+    # the tool: the teaching tool's pointer, 10 mm thick; its last 40 mm go into the holes
+    # (the body is checked as its bounding box)
+    dcell = Cell(boxes=(body_box(cell.body),), tool=ToolShape(radius_m=0.01, tip_m=0.04),
+                 name="synthetic cell (table, half-cylinder)")
     rehearsal = dry_run(traj, DryRunSettings(cell=dcell), tcp_model)
     files["dryrun"] = save_report(rehearsal, out / "trajectory.dryrun.json")
     figures["dryrun"] = {"passed": rehearsal.passed, "summary": rehearsal.summary()}

@@ -72,7 +72,7 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
                    rate_hz: float = 60.0, noise_m: float = 0.15e-3, noise_rad: float = math.radians(0.1),
                    sway_m: float = 0.15e-3, idle_s: float = 1.0, n_waypoints: int = 4, dwell_s: float = 1.0,
                    n_outliers: int = 0, n_poor: int = 0, size_m: float = 0.12,
-                   curviness: float = 1.0) -> SyntheticDemo:
+                   curviness: float = 1.0, centre_m=WORK_CENTRE_M) -> SyntheticDemo:
     """A noisy demonstration with its ground truth.
 
     form "continuous": idle, one smooth closed-form curve (random sinusoids, amplitude
@@ -89,14 +89,14 @@ def synthetic_demo(rng: np.random.Generator, form: str = "continuous", *, n_samp
         f = rng.uniform(0.6, 1.3, 3) * curviness
         ph = rng.uniform(0, 2 * np.pi, 3)
         amp = size_m * np.array([1.0, 1.2, 0.4]) * rng.uniform(0.7, 1.0, 3)
-        P = WORK_CENTRE_M + amp * (np.sin(2 * np.pi * f * s[:, None] + ph) - np.sin(ph))
+        P = np.asarray(centre_m, dtype=float) + amp * (np.sin(2 * np.pi * f * s[:, None] + ph) - np.sin(ph))
         yaw = math.radians(25) * np.sin(2 * np.pi * 0.7 * s + rng.uniform(0, 6))
         tx = math.radians(12) * np.sin(2 * np.pi * 0.5 * s + rng.uniform(0, 6))
         ty = math.radians(12) * np.sin(2 * np.pi * 0.9 * s + rng.uniform(0, 6))
         R = _tool_down(yaw, tx, ty)
         W = np.zeros((0, 4, 4))
     elif form == "waypoints":
-        Pw = WORK_CENTRE_M + rng.uniform(-1, 1, (n_waypoints, 3)) * np.array([0.12, 0.15, 0.06])
+        Pw = np.asarray(centre_m, dtype=float) + rng.uniform(-1, 1, (n_waypoints, 3)) * np.array([0.12, 0.15, 0.06])
         Rw = _tool_down(rng.uniform(-0.6, 0.6, n_waypoints), rng.uniform(-0.3, 0.3, n_waypoints),
                         rng.uniform(-0.3, 0.3, n_waypoints))
         W = np.stack([make_T(r, p) for r, p in zip(Rw, Pw)])
