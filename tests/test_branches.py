@@ -12,7 +12,7 @@ from pbd_robot.errors import PlanError
 from pbd_robot.kinematics import load_robot
 from pbd_robot.sim.arm import Box, Cell, ToolShape, load_cell
 from pbd_robot.tcp import parse_tcp
-from pbd_robot.trajectory import Limits, PlanRequest, Trajectory, plan
+from pbd_robot.trajectory import JointLimits, PlanRequest, Trajectory, plan
 
 KINEMATIC = dict(tracking=False)
 
@@ -60,7 +60,7 @@ def _still(model, q, T_flange_tcp, n=50):
     T = np.stack([model.fk(x) for x in Q]) @ T_flange_tcp
     return Trajectory(robot=model.name, period_s=model.period_s, t=np.arange(n) * model.period_s, q=Q,
                       qd=np.zeros_like(Q), qdd=np.zeros_like(Q), T_base_tcp=T,
-                      limits=Limits.from_robot(model.limits), speed=1.0, mode="waypoints", demo_hash="still",
+                      limits=JointLimits.from_robot(model.limits), speed=1.0, mode="waypoints", demo_hash="still",
                       knots=np.array([0, n - 1]), segments=("joint",))
 
 

@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from ..geometry import min_jerk
 from ..robot.base import sleep_until
 from ..robot.servo import SERVOJ_GAIN as GAIN
 from ..robot.servo import SERVOJ_LOOKAHEAD_S as LOOKAHEAD_S   # the servoJ settings replay uses
@@ -41,11 +42,11 @@ STALL_S = 0.5
 
 
 def wave_trajectory(q0: np.ndarray, duration_s: float, dt: float) -> np.ndarray:
-    """Joint samples (N, 6) [rad] every dt [s]: from q0 to q0 + offset along a smoothstep,
-    with a slow sine on top that fades in and out (zero velocity at both ends)."""
+    """Joint samples (N, 6) [rad] every dt [s]: from q0 to q0 + offset along a smoothstep
+    (minimum-jerk), with a slow sine on top that fades in and out (zero velocity at both ends)."""
     t = np.arange(int(round(duration_s / dt)) + 1) * dt
     u = t / duration_s
-    smooth = u * u * u * (10 - 15 * u + 6 * u * u)
+    smooth = min_jerk(u)
     offset = np.array([0.3, -0.2, 0.3, -0.3, 0.4, 0.5])
     amp = np.array([0.2, 0.15, 0.2, 0.25, 0.25, 0.3])
     phase = np.linspace(0.0, math.pi, 6)
