@@ -1,8 +1,10 @@
 """Rigid transforms and rotation conversions. A pose is a (4, 4) float64 matrix;
 ``T_a_b`` is frame b in frame a (``p_a = T_a_b @ p_b``). Every conversion to or from a
 bare vector (quaternion ``qx, qy, qz, qw``, UR rotation vector) happens here, and so does
-rotation arithmetic (the log and exp maps of SO(3), through scipy's ``Rotation``). Also the
-two shapes of path every stage uses: the closest point on a polyline and the minimum-jerk
+rotation arithmetic: conversions through scipy's ``Rotation``, and the batched quaternion
+product, log and exp (scalar last, as scipy) for the hot loops over (N, W) arrays, where
+one ``Rotation`` composition per element is about ten times slower (trajectory smoothing).
+Also two shapes every stage uses: the closest point on a polyline and the minimum-jerk
 time law."""
 
 from __future__ import annotations
@@ -50,37 +52,42 @@ def matrix_from_rotvec(r: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(r, dtype=float)).as_matrix()
 
 
-def _writable(a: np.ndarray) -> np.ndarray:
-    """``a`` itself, or a copy where it is a read-only (broadcast) view: scipy's Rotation needs that."""
-    return np.require(a, requirements=["C", "W"])
+# --- batched quaternion arithmetic (x, y, z, w: scalar last, as scipy) ---------------------
+
+def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions (..., 4), scalar last (x, y, z, w)."""
+    x1, y1, z1, w1 = np.moveaxis(p, -1, 0)
+    x2, y2, z2, w2 = np.moveaxis(q, -1, 0)
+    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
 
 
-def rotvec_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors [rad] of ``R_a^T R_b`` for rotations (..., 3, 3) (broadcast):
-    the turn from a to b in a's own frame, the log map of SO(3) at ``R_a`` (angle in [0, pi])."""
-    R_a, R_b = np.broadcast_arrays(np.asarray(R_a, dtype=np.float64), np.asarray(R_b, dtype=np.float64))
-    shape = R_a.shape[:-2]
-    r = (Rotation.from_matrix(_writable(R_a.reshape(-1, 3, 3))).inv()
-         * Rotation.from_matrix(_writable(R_b.reshape(-1, 3, 3)))).as_rotvec()
-    return r.reshape(*shape, 3)
+def quat_mul_matrix(p: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices L(p) of quaternions p (..., 4), scalar last: quat_mul(p, q) = L(p) q."""
+    x, y, z, w = np.moveaxis(p, -1, 0)
+    return np.stack([np.stack([w, -z, y, x], -1), np.stack([z, w, -x, y], -1),
+                     np.stack([-y, x, w, z], -1), np.stack([-x, -y, -z, w], -1)], -2)
 
 
-def local_rotation_means(R: np.ndarray, idx: np.ndarray, w: np.ndarray, iterations: int = 2) -> np.ndarray:
-    """(N, 3, 3) for each n the weighted mean of the rotations ``R[idx[n]]`` (R (M, 3, 3),
-    idx (N, W) indices, w (N, W) weights summing to 1; negative ones allowed, as a local
-    polynomial fit has): ``ref @ exp(sum_k w[n, k] log(ref^T R[idx[n, k]]))``, a weighted
-    fit in the tangent space of SO(3) at a reference ``ref`` that starts at ``R[n]`` (N == M)
-    and is the previous estimate in each of ``iterations`` rounds. Quaternion components
-    are never averaged."""
-    rots = Rotation.from_matrix(_writable(np.asarray(R, dtype=np.float64)))
-    idx = np.asarray(idx)
-    n, width = idx.shape
-    around = rots[idx.reshape(-1)]
-    ref = rots
-    for _ in range(iterations):
-        rel = (ref[np.repeat(np.arange(n), width)].inv() * around).as_rotvec().reshape(n, width, 3)
-        ref = ref * Rotation.from_rotvec(np.einsum("nk,nkd->nd", w, rel))
-    return ref.as_matrix()
+def quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) (the shorter way round)."""
+    w, v = q[..., 3], q[..., :3]
+    s = np.sqrt(np.einsum("...i,...i->...", v, v))
+    f = 2.0 * np.arctan2(s, np.abs(w))                  # the angle of +-q with w >= 0 ...
+    np.divide(f, s, out=f, where=s > 1e-12)             # ... per unit of |v|
+    f[s <= 1e-12] = 2.0
+    f *= np.where(w < 0, -1.0, 1.0)                     # -q when w < 0: the shorter way round
+    return v * f[..., None]
+
+
+def quat_exp(r: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) of rotation vectors (..., 3) [rad]."""
+    angle = np.linalg.norm(r, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    k = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
+    return np.concatenate([r * k, np.cos(half)], axis=-1)
 
 
 def rotation_angle(R: np.ndarray) -> float:

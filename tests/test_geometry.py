@@ -1,10 +1,7 @@
-import math
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pbd_robot.geometry import (closest_on_polyline, local_rotation_means, min_jerk, random_rotation, rotation_angle,
-                               rotvec_between)
+from pbd_robot.geometry import closest_on_polyline, min_jerk, quat_exp, quat_log, quat_mul, quat_mul_matrix
 
 
 def test_closest_on_polyline_exact_on_a_square_and_both_search_paths_agree():
@@ -26,32 +23,22 @@ def test_closest_on_polyline_exact_on_a_square_and_both_search_paths_agree():
     assert np.all(fast[0] <= np.linalg.norm(Y[:, None] - H[None], axis=2).min(axis=1) + 1e-15)
 
 
-def test_rotvec_between_is_the_turn_from_a_to_b_in_as_frame():
+def test_quaternion_arithmetic_agrees_with_scipy():
+    """quat_mul / quat_mul_matrix / quat_log / quat_exp against scipy's Rotation on random
+    rotations, angles up to pi, and with the sign of q flipped (the same rotation)."""
     rng = np.random.default_rng(3)
-    R_a = np.stack([random_rotation(rng) for _ in range(20)])
-    r = rng.normal(size=(20, 3))
-    r *= (rng.uniform(0.0, np.pi - 1e-3, 20) / np.linalg.norm(r, axis=1))[:, None]      # angles below pi
-    R_b = R_a @ Rotation.from_rotvec(r).as_matrix()
-    np.testing.assert_allclose(rotvec_between(R_a, R_b), r, atol=1e-9)
-    assert rotvec_between(R_a[:, None], R_b[None]).shape == (20, 20, 3)               # broadcasting
-
-
-def test_local_rotation_means_recover_the_true_rotation_from_noisy_samples():
-    """Weights of a plain mean over 41 samples, 1 deg noise per axis about a true rotation
-    near pi (where quaternion signs flip): the mean is within 4 sigma / sqrt(41) of it."""
-    rng = np.random.default_rng(4)
-    R_true = Rotation.from_rotvec([0.0, 0.0, math.pi - 0.01]).as_matrix()
-    sigma = math.radians(1.0)
-    R = R_true @ Rotation.from_rotvec(rng.normal(scale=sigma, size=(41, 3))).as_matrix()
-    idx = np.broadcast_to(np.arange(41), (41, 41))
-    w = np.full((41, 41), 1.0 / 41)
-    means = local_rotation_means(R, idx, w)
-    errors = [rotation_angle(R_true.T @ m) for m in means]
-    assert max(errors) < 4 * sigma * math.sqrt(3) / math.sqrt(41), max(errors)
-    # a constant is reproduced exactly whatever the weights (they sum to 1, one negative)
-    w2 = np.tile([1.5, -0.5] + [0.0] * 39, (41, 1))
-    same = local_rotation_means(np.repeat(R_true[None], 41, axis=0), idx, w2)
-    np.testing.assert_allclose(same, np.repeat(R_true[None], 41, axis=0), atol=1e-12)
+    a, b = Rotation.random(200, random_state=rng), Rotation.random(200, random_state=rng)
+    p, q = a.as_quat(), b.as_quat()
+    np.testing.assert_allclose(np.abs(np.sum(quat_mul(p, q) * (a * b).as_quat(), axis=1)), 1.0, atol=1e-12)
+    np.testing.assert_allclose(quat_mul(p, q), np.einsum("nij,nj->ni", quat_mul_matrix(p), q), atol=1e-14)
+    np.testing.assert_allclose(quat_log(q), b.as_rotvec(), atol=1e-9)
+    np.testing.assert_allclose(quat_log(-q), b.as_rotvec(), atol=1e-9)            # the shorter way round
+    r = rng.normal(size=(200, 3))
+    r *= (rng.uniform(0.0, np.pi, 200) / np.linalg.norm(r, axis=1))[:, None]
+    np.testing.assert_allclose(Rotation.from_quat(quat_exp(r)).as_matrix(), Rotation.from_rotvec(r).as_matrix(),
+                               atol=1e-12)
+    np.testing.assert_allclose(quat_log(quat_exp(r)), r, atol=1e-9)
+    assert np.all(quat_log(np.array([[0.0, 0.0, 0.0, 1.0]])) == 0.0)
 
 
 def test_min_jerk_time_law():

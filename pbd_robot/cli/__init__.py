@@ -19,7 +19,7 @@ from ..errors import InputError, PbdError
 
 # Modules that add commands, in help order.
 COMMAND_MODULES = ("tracking", "stereo", "handeye", "kinematics", "sim", "planning", "edit", "simcontroller", "replay", "teach",
-                   "standin_demo")
+                   "standin_demo", "serve")
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from . import input_path
 
 
@@ -69,50 +67,21 @@ def tcp_options(p) -> None:
     p.add_argument("--tcp-file", type=input_path, help="the robot's TCP from a file (pbd-robot.tcp: xyz_m, rotvec_rad)")
 
 
-def plan_robot(name: str, inputs):
-    """The robot description ``name`` with the TCP of ``inputs`` (PlanInputs); prints the TCP."""
-    from ..kinematics import load_robot
-    from ..tcp import describe
-    print(f"robot TCP: {describe(inputs.T_flange_tcp)} (from {inputs.tcp_source})")
-    for note in inputs.notes:
-        print(note)
-    return load_robot(name).with_tcp(inputs.T_flange_tcp)
-
-
 def _plan(args) -> int:
     from ..demonstration import read_demo
-    from ..errors import InputError
     from ..export import save_trajectory
-    from ..geometry import make_T, matrix_from_rotvec
-    from ..provenance import plan_inputs
-    from ..process import load_process_map
-    from ..dryrun import load_cell_or_default
-    from ..resources import default_file
-    from ..trajectory import PathSettings, PlanRequest, WaypointSettings, plan
+    from ..planning import PlanOptions, plan_demonstration
 
     read = read_demo(args.demo)
     if read.dropped:
         print(f"warning: {read.summary(args.demo)}")
-    inputs = plan_inputs(read.demo.metadata, str(args.demo), args.handeye, args.tcp, args.tcp_file)
-    T_tool_tcp = None
-    if args.tool_tcp_mm or args.tool_tcp_rotvec_deg:
-        p = np.array(args.tool_tcp_mm or (0.0, 0.0, 0.0)) * 1e-3
-        rv = np.radians(args.tool_tcp_rotvec_deg or (0.0, 0.0, 0.0))
-        T_tool_tcp = make_T(matrix_from_rotvec(rv), p)
-    if not (0 < args.speed <= 1):
-        raise InputError(f"--speed must be in (0, 1], got {args.speed}")
-    if not args.hold_s >= 0:
-        raise InputError(f"--hold-s must not be negative, got {args.hold_s}")
-    req = PlanRequest(demo=read.demo, robot=plan_robot(args.robot, inputs), T_base_cam=inputs.T_base_cam,
-                      T_tool_tcp=T_tool_tcp, tcp_source=inputs.tcp_source, calibrations=inputs.calibrations,
-                      mode=args.mode, segment=args.segments, speed=args.speed,
-                      tcp_speed_max_m_s=args.tcp_speed_mm_s * 1e-3, keep_timing=args.keep_timing,
-                      q_seed=None if args.q_start_rad is None else np.array(args.q_start_rad),
-                      waypoint=WaypointSettings(dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3),
-                      path=PathSettings(stop_at_dwells=not args.no_stops, hold_s=args.hold_s),
-                      process=load_process_map(args.cell or default_file("calib", "cell.yaml")),
-                      cell=load_cell_or_default(args.cell))
-    result = plan(req)
+    options = PlanOptions(robot=args.robot, mode=args.mode, segments=args.segments, speed=args.speed,
+                          tcp_speed_mm_s=args.tcp_speed_mm_s, keep_timing=args.keep_timing,
+                          tool_tcp_mm=args.tool_tcp_mm, tool_tcp_rotvec_deg=args.tool_tcp_rotvec_deg,
+                          q_start_rad=args.q_start_rad, dwell_s=args.dwell_s,
+                          dwell_tolerance_mm=args.dwell_tolerance_mm, hold_s=args.hold_s, no_stops=args.no_stops,
+                          tcp=args.tcp, tcp_file=args.tcp_file)
+    result = plan_demonstration(read.demo, options, args.handeye, args.cell, where=str(args.demo), on_message=print)
     what = "the waypoints" if args.mode == "waypoints" else "the path's knots"
     print(f"reachability of {what}: " + result.reachability.summary())
     print(result.summary())

@@ -9,10 +9,11 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..demonstration import Demonstration
 from ..errors import InputError
-from ..geometry import is_rigid, local_rotation_means, rotvec_between
+from ..geometry import is_rigid, quat_exp, quat_log, quat_mul, quat_mul_matrix
 
 
 @dataclass(frozen=True)
@@ -66,14 +67,15 @@ def _neighbour_index(n: int, half: int) -> np.ndarray:
     return idx[keep].reshape(n, w - 1)
 
 
-def _jump_offsets(times: np.ndarray, P: np.ndarray, R: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
     """Per sample, how far it is off what its neighbours predict: position (N,) [m] and
     rotation (N,) [rad]. The prediction for sample i from the pair (i-k, i+k), k = 1..3, is
     the interpolation at t_i (position linear, rotation in the tangent space at i); the
     median over the pairs ignores one bad neighbour and is not fooled by fast motion.
     Samples with fewer than two pairs (the ends) use the median offset to their ``half``
-    neighbours on each side instead. P (N, 3) positions [m], R (N, 3, 3) rotations."""
+    neighbours on each side instead."""
     n = len(times)
+    conj = Q * np.array([-1.0, -1.0, -1.0, 1.0])
     idx = np.arange(n)
     dps, drs = [], []
     for k in (1, 2, 3):
@@ -81,7 +83,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, R: np.ndarray, half: int) ->
         ok = (idx - k >= 0) & (idx + k < n)
         tau = ((times - times[lo]) / np.maximum(times[hi] - times[lo], 1e-12))[:, None]
         dp = P[lo] + tau * (P[hi] - P[lo]) - P
-        r_lo, r_hi = rotvec_between(R, R[lo]), rotvec_between(R, R[hi])
+        r_lo, r_hi = quat_log(quat_mul(conj, Q[lo])), quat_log(quat_mul(conj, Q[hi]))
         dr = (1 - tau) * r_lo + tau * r_hi
         dps.append(np.where(ok[:, None], dp, np.nan))
         drs.append(np.where(ok[:, None], dr, np.nan))
@@ -94,7 +96,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, R: np.ndarray, half: int) ->
     if len(ends) and n >= 3:
         nb = _neighbour_index(n, half)[ends]
         e_pos[ends] = np.linalg.norm(np.median(P[nb] - P[ends, None, :], axis=1), axis=1)
-        rel = rotvec_between(R[ends][:, None], R[nb])
+        rel = quat_log(quat_mul(conj[ends][:, None, :], Q[nb]))
         e_rot[ends] = np.linalg.norm(np.median(rel, axis=1), axis=1)
     return e_pos, e_rot
 
@@ -109,11 +111,12 @@ def reject_outliers(demo: Demonstration, T_base_tcp: np.ndarray, settings: Filte
             & (demo.reproj_px <= settings.max_reproj_px))
     poor = int((~good).sum())
     kept = good.copy()
+    quats = Rotation.from_matrix(T_base_tcp[:, :3, :3]).as_quat()
     for _ in range(10):
         idx_kept = np.flatnonzero(kept)
         if len(idx_kept) < 3:
             break
-        e_pos, e_rot = _jump_offsets(demo.times[idx_kept], T_base_tcp[idx_kept, :3, 3], T_base_tcp[idx_kept, :3, :3],
+        e_pos, e_rot = _jump_offsets(demo.times[idx_kept], T_base_tcp[idx_kept, :3, 3], quats[idx_kept],
                                      settings.jump_half_window)
         jump = (e_pos > settings.jump_m) | (e_rot > settings.jump_rad)
         if not jump.any():
@@ -175,19 +178,24 @@ def local_poly_weights(times: np.ndarray, window_s: float, order: int, max_point
     idx = (start + half)[:, None] + offsets
     d = times[idx] - times[:, None]
     scale = np.maximum(np.abs(d).max(axis=1, keepdims=True), 1e-12)
-    V = (d / scale)[..., None] ** np.arange(order + 1)                 # (N, W, P)
+    u = d / scale
+    V = np.empty(d.shape + (order + 1,))                               # (N, W, P): powers of u
+    V[..., 0] = 1.0
+    for p in range(1, order + 1):
+        V[..., p] = V[..., p - 1] * u
     k = np.exp(-0.5 * (d / (window_s / 6.0)) ** 2) * stride            # (N, W) Gaussian weights
     # near the ends the window is one-sided: a straight line there (a cubic extrapolated to
     # the edge would amplify the noise several times)
     near = max(half // 3, 1)            # within one kernel sigma of an end
     edge = (np.arange(n) < near) | (np.arange(n) > n - 1 - near)
     V[edge, :, 2:] = 0.0
-    A = np.einsum("nwp,nw,nwq->npq", V, k, V)
+    Vk = V * k[..., None]
+    A = np.matmul(Vk.transpose(0, 2, 1), V)                            # sum_w k V^T V per sample
     A[edge, 2:, 2:] += np.eye(order - 1) if order >= 2 else 0.0
     e0 = np.zeros(order + 1)
     e0[0] = 1.0
     x = np.linalg.solve(A, np.broadcast_to(e0, (n, order + 1))[..., None])[..., 0]
-    w = np.einsum("nwp,np->nw", V, x) * k
+    w = np.matmul(Vk, x[..., None])[..., 0]
     return idx, w
 
 
@@ -203,5 +211,13 @@ def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: 
     out[:, :3, 3] = np.einsum("nk,nkd->nd", w, T[idx, :3, 3])
     if rot_window_s is not None and rot_window_s != window_s:
         idx, w = local_poly_weights(times, rot_window_s, order)
-    out[:, :3, :3] = local_rotation_means(T[:, :3, :3], idx, w, iterations)
+    Q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+    ref = Q
+    for _ in range(iterations):
+        inv = ref * np.array([-1.0, -1.0, -1.0, 1.0])
+        # (N, W, 3) in the tangent space at ref: log(ref^-1 Q_k), the product as one matrix per row
+        rel = quat_log(np.matmul(Q[idx], np.swapaxes(quat_mul_matrix(inv), -1, -2)))
+        ref = quat_mul(ref, quat_exp(np.einsum("nk,nkd->nd", w, rel)))
+        ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    out[:, :3, :3] = Rotation.from_quat(ref).as_matrix()
     return out
