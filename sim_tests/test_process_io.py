@@ -1,6 +1,7 @@
 """Process outputs through the real ur_rtde client (RTDEIOInterface) and the controller
 stand-in, read back from the stand-in's own output bits: each output switches at its
-planned time minus its lead; a protective stop mid-bead puts it in its safe state."""
+planned time minus its lead (the stand-in applies an output package at its next control
+tick, as a UR controller does); a protective stop mid-bead puts it in its safe state."""
 
 from __future__ import annotations
 
@@ -46,6 +47,17 @@ def _switch_times(changes, output):
     return out
 
 
+def _scheduled(out, output):
+    """The scheduled tick time of every change of one output (as _switch_times lists them)."""
+    times, prev = [], 0
+    for (t, bits, _, _), s in zip(out["changes"], out["scheduled"]):
+        b = (bits >> BIT[output]) & 1
+        if b != prev:
+            times.append(s)
+        prev = b
+    return times
+
+
 def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin, model, bead_traj):
     from pbd_robot.robot import connect_robot, stream
     from pbd_robot.robot.ur import URSettings
@@ -53,26 +65,30 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
         rep = stream(r, bead_traj, approval=approved(bead_traj, model), stall_timeout_s=STALL_S,
                      rehearse=rehearse(model))
     assert rep.completed, rep.summary()
-    changes = json.loads(ur_standin.control("outputs"))["changes"]
-    errors = []
+    out = json.loads(ur_standin.control("outputs"))
+    errors, tick_errors = [], []
     for e in bead_traj.events:
-        seen = [t for t, v in _switch_times(changes, e.output) if v == e.value]
+        seen = [(t, s) for (t, v), s in zip(_switch_times(out["changes"], e.output), _scheduled(out, e.output))
+                if v == e.value]
         # the arm reaches the place servoJ's lookahead after the stream sent it (output_lag_s)
         planned = rep.stream_start_s + e.t + rep.output_lag_s - e.lead_s
-        t_ctrl = min(seen, key=lambda t: abs(t - planned))
+        t_ctrl, t_tick = min(seen, key=lambda ts: abs(ts[0] - planned))
         errors.append(t_ctrl - planned)
+        tick_errors.append(t_tick - planned)
     # the end of the stream put both outputs off
-    assert json.loads(ur_standin.control("outputs"))["bits"] == 0
+    assert out["bits"] == 0
     lat = rep.lateness()
-    print(f"controller-side switching error vs planned time - lead [ms]: {np.round(np.array(errors) * 1e3, 3).tolist()}; "
+    print(f"controller-side switching error vs planned time - lead [ms]: {np.round(np.array(errors) * 1e3, 3).tolist()} "
+          f"(the stand-in's tick on its schedule: {np.round(np.array(tick_errors) * 1e3, 3).tolist()}); "
           f"stream lateness p99 {lat['p99_s'] * 1e3:.2f} ms, max {lat['max_s'] * 1e3:.1f} ms")
-    # rounding to a period (<= 1 ms) + the write; a machine pause of either process adds to it,
-    # so the bound here is 2 ms plus how late the stream's period was (the report measures it)
     assert rep.output_lag_s == pytest.approx(0.05)
-    late = {int(k): float(x) for k, x in zip(rep.sample, rep.lateness_s)}
-    lag = round(rep.output_lag_s / bead_traj.period_s)
-    for e, err in zip(bead_traj.events, errors):
-        assert -1.0e-3 - 1e-4 <= err <= 2e-3 + late.get(e.sample + lag, 0.0) + 0.05, (e, err)
+    # The controller applies an output at a control tick: the client aims at the one nearest
+    # the planned time (within half a period, 1 ms, plus the tick estimate's error, a few
+    # tenths). Judged on the tick's place on the stand-in's schedule, and on when the tick
+    # really ran (the stand-in is no real-time process: a late tick is added as measured).
+    for e, err, tick_err in zip(bead_traj.events, errors, tick_errors):
+        assert abs(tick_err) <= 2e-3, (e, tick_err)
+        assert abs(err) <= 2e-3 + max(err - tick_err, 0.0), (e, err)
 
 
 def test_protective_stop_mid_bead_turns_the_dispenser_off(ur_standin, model, bead_traj):

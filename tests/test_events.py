@@ -320,3 +320,51 @@ def test_ros_sidecar_uses_ur_msgs_setio_numbers_for_every_output():
         assert fn == {"digital_out": "set_standard_digital_out", "tool_digital_out": "set_tool_digital_out",
                       "analog_out": "set_standard_analog_out"}[o.kind] and int(args) == o.index
     assert pins == {1: set(range(8)) | {16, 17}, 3: {0, 1}}
+
+
+class _TickingController:
+    """A controller's RTDE timestamps as this computer sees them: ticks every ``period_s`` at
+    ``phase_s`` + k period (this clock), each package readable ``delay_s`` after its tick,
+    stamped on the controller's own clock (``offset_s`` behind); every read takes 10 us."""
+
+    def __init__(self, period_s=0.002, phase_s=0.00073, delay_s=1.5e-4, offset_s=123.4567):
+        self.P, self.phase, self.delay, self.offset = period_s, phase_s, delay_s, offset_s
+        self.t = 50.0
+
+    def clock(self):
+        return self.t
+
+    def sleep(self, s):
+        self.t += max(float(s), 0.0)
+
+    def getTimestamp(self):
+        self.t += 1e-5
+        k = np.floor((self.t - self.delay - self.phase) / self.P)
+        return self.phase + k * self.P - self.offset
+
+    def tick_after(self, t):
+        """This clock's time of the first tick at or after t (when a command arriving at t applies)."""
+        return self.phase + np.ceil((t - self.phase) / self.P) * self.P
+
+
+def test_output_commands_land_in_the_controller_tick_nearest_their_time(robot):
+    """URRobot reads the controller's tick phase from its package timestamps and sends each
+    output command just after the tick before the one nearest the planned time: with the
+    package delay as configured, every command (0.4 ms in transit) takes effect within half
+    a period of its time, against the ticks' truth; without any reading, half a period early."""
+    from pbd_robot.robot.ur import URRobot, URSettings
+    fake = _TickingController()
+    ur = URRobot("10.0.0.9", robot, connect=lambda host: (fake, fake), clock=fake.clock, sleep=fake.sleep,
+                 io_connect=lambda host: object(), settings=URSettings(tick_report_delay_s=fake.delay))
+    assert ur.output_send_time(60.0) == pytest.approx(60.0 - 0.5 * fake.P)
+    ur.prepare_outputs()                              # watches the first package edges
+    rng = np.random.default_rng(5)
+    errors = []
+    for t_s in fake.t + 0.01 + rng.uniform(0.0, 0.5, 200):
+        send = ur.output_send_time(t_s)
+        applied = fake.tick_after(send + 4e-4)
+        assert applied - fake.P <= send               # sent after the tick before its own
+        errors.append(applied - t_s)
+    errors = np.array(errors)
+    assert np.abs(errors).max() <= 0.5 * fake.P + 2e-5
+    assert errors.min() < -0.4 * fake.P and errors.max() > 0.4 * fake.P     # the whole tick, not one side

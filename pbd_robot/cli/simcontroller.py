@@ -32,6 +32,16 @@ def register(commands, groups) -> None:
     b.add_argument("--output", help="JSON file (default bench_results/controller.json)")
     b.set_defaults(run=_bench)
 
+    io = groups["bench"].add_parser("process-io", help="process outputs switched during a stream through ur_rtde's "
+                                                       "RTDEIOInterface and the stand-in, timed by its own output bits")
+    io.add_argument("--duration-s", type=float, default=20.0, help="stream length (default 20 s)")
+    io.add_argument("--every-s", type=float, default=0.1, help="an output switch this often (default 0.1 s)")
+    io.add_argument("--robot", default="ur5e", help="robot description (default ur5e)")
+    io.add_argument("--host", default="127.0.0.1", help="loopback address for the stand-in (default 127.0.0.1)")
+    io.add_argument("--seed", type=int, default=0, help="the joint moves and the switch times")
+    io.add_argument("--output", help="JSON file (default bench_results/process_io.json)")
+    io.set_defaults(run=_bench_process_io)
+
     f = groups["bench"].add_parser("faults", help="protective stops injected mid-stream through ur_rtde and the stand-in: "
                                                   "how often the replay names the cause right")
     f.add_argument("--runs", type=int, default=20, help="streams, each stopped once (default 20)")
@@ -50,6 +60,12 @@ def _serve(args) -> int:
     from ..tcp import parse_tcp
     tcp = None if args.tcp is None else parse_tcp(args.tcp)
     return serve(robot=args.robot, host=args.host, unlock_delay_s=args.unlock_delay_s, T_flange_tcp=tcp)
+
+
+def _bench_process_io(args) -> int:
+    from ..bench.process_io import run
+    return run(duration_s=args.duration_s, every_s=args.every_s, robot=args.robot, host=args.host,
+               output=args.output, seed=args.seed)
 
 
 def _bench(args) -> int:

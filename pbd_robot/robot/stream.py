@@ -31,7 +31,12 @@ output is set in the period that sends its ``sample`` (with a speed override: th
 whose target is within half a period's travel of the event's place less its lead, the lead
 counted in real time at the current progress rate); on a backend whose servo lags its
 target (``servo_lag_s``; URRobot: servoJ's lookahead), that much later, so that the output
-takes effect when the arm itself, not the stream, reaches the place. The stream always ends with every
+takes effect when the arm itself, not the stream, reaches the place. A backend that says
+when an output command takes effect (``output_send_time``; URRobot: the controller applies
+it at its next control tick, whose phase it reads from the controller's timestamps) gets
+it at that time within the period, after the period's target, so that the tick it lands
+in is the one nearest the planned time (no rounding to the stream's period; at full
+speed). The stream always ends with every
 process output in its safe state (``safe_outputs``; default off): on a fault, in the period
 the fault is seen, before the arm is stopped (each output is one short write; a valve must
 not keep dispensing while the arm decelerates); the report says when and where.
@@ -320,15 +325,16 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         return robot_said
 
     def send(q, due=None) -> tuple[float, float]:
-        """Period n: wait for its start, set the outputs due (``due(now)``), send q;
-        (sent time, lateness) [s]."""
+        """Period n: wait for its start, set the outputs due (``due(now, period end)``, from the
+        stream's start), send q, then the outputs timed within this period; (sent time,
+        lateness) [s]."""
         nonlocal n
         start = t0 + n * period
         robot.wait_until(start)
         now = robot.time_s()
-        if due is not None:
-            due(now - t0)
+        timed = due(now - t0, start + period - t0) if due is not None else ()
         robot.servo(q)
+        outputs.set_timed(timed, t0)
         n += 1
         return now, now - start
 
@@ -354,10 +360,12 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
                     cause = "during the approach to the first sample: " + cause
         progress = _Progress(traj, period, speed_scale)
         t0 = robot.time_s()
+        outputs.t0 = t0
         t_prev = t0
         while not cause and not progress.done:
             k, q_target, p_plan = progress.next()
-            now, lateness = send(q_target, lambda sent_s: outputs.due(progress.sent_s, progress.sent_r, sent_s))
+            now, lateness = send(q_target, lambda sent_s, end_s: outputs.due(progress.sent_s, progress.sent_r, sent_s,
+                                                                             end_s))
             first = last < 0
             last = k
             cause = fault_now()
@@ -376,7 +384,8 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
             # (held time counted in periods: each lasts one)
             n_held = 0
             while True:
-                now, _ = send(traj.q[-1])
+                # the arm reaches the last samples' places (and their outputs) while it catches up
+                now, _ = send(traj.q[-1], lambda sent_s, end_s: outputs.due(M - 1 + n_held + 1, 1.0, sent_s, end_s))
                 n_held += 1
                 cause = fault_now() or stalled(now - t_prev)
                 t_prev = now
@@ -459,6 +468,8 @@ class _ProcessOutputs:
         self.lag_s = float(getattr(robot, "servo_lag_s", 0.0))
         self.lag_samples = int(round(self.lag_s / self.period))
         self.pending = sorted(traj.events, key=lambda e: (e.sample, e.t))
+        self.send_time = getattr(robot, "output_send_time", None)    # (t_s) -> when to send, robot clock
+        self.t0 = 0.0                                                # the stream's start (robot clock)
         used = {e.output for e in traj.events}
         safe = {} if safe_outputs is None else {Output.parse(k).name: v for k, v in dict(safe_outputs).items()}
         self.safe_values = {o: safe.get(o, Output.parse(o).off) for o in sorted(used | set(safe))}
@@ -470,19 +481,45 @@ class _ProcessOutputs:
         if self.safe_values and hasattr(robot, "prepare_outputs"):
             robot.prepare_outputs()
 
-    def due(self, s_samples: float, rate: float, sent_s: float) -> None:
-        """Set the outputs of the events due in the period whose target is at progress
-        ``s_samples`` (fractional sample) moving ``rate`` samples per period."""
+    def due(self, s_samples: float, rate: float, sent_s: float, end_s: float = math.inf) -> list:
+        """The outputs of the events due in the period whose target is at progress
+        ``s_samples`` (fractional sample) moving ``rate`` samples per period, sent ``sent_s``
+        after the stream's start and ending at ``end_s`` [s].
+
+        A robot that says when a command takes effect (``output_send_time``: URRobot, whose
+        controller applies an output at its next control tick) gets each output at the time
+        that makes it take effect at the tick nearest its planned time (the stream's start +
+        ``t`` + the servo's lag - the lead): those due in this period are returned,
+        (send time from the stream's start [s], event), for :meth:`set_timed` after the
+        period's target. Otherwise (and under a speed override) the outputs are set now,
+        in the period of their sample."""
+        timed = []
         while self.pending:
             e = self.pending[0]
+            if self.send_time is not None and rate >= 1.0 - 1e-12:
+                send_s = self.send_time(self.t0 + e.t + self.lag_s - e.lead_s) - self.t0
+                if send_s >= end_s:
+                    break
+                self.pending.pop(0)
+                timed.append((send_s, int(round(s_samples)), e))
+                continue
             if rate >= 1.0 - 1e-12:
                 if e.sample + self.lag_samples > round(s_samples):
-                    return
+                    break
             elif (e.t + rate * (self.lag_s - e.lead_s)) / self.period > s_samples + 0.5 * rate:
-                return
+                break
             self.pending.pop(0)
             self.robot.set_output(e.output, e.value)
             self.log.append(OutputSwitch(int(round(s_samples)), sent_s, e.output, e.value, e.name))
+        return timed
+
+    def set_timed(self, timed, t0: float) -> None:
+        """Set each output returned by :meth:`due` at its send time (robot clock: ``t0`` +)."""
+        wait = getattr(self.robot, "wait_for_output", self.robot.wait_until)
+        for send_s, sample, e in timed:
+            wait(t0 + send_s)
+            self.robot.set_output(e.output, e.value)
+            self.log.append(OutputSwitch(sample, self.robot.time_s() - t0, e.output, e.value, e.name))
 
     def safe(self, why: str, sample: int, sent_s: float | None, xyz) -> None:
         """Every process output to its safe state (never raises: a failure is reported)."""

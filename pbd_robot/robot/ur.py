@@ -42,6 +42,7 @@ Positions are read from the receive interface: ``getActualQ`` [rad] and
 
 from __future__ import annotations
 
+import collections
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -56,6 +57,11 @@ from .servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 # watchdog period while the arm is at rest between motions [s]: the documented way to
 # remove a watchdog is to stop the program, so at rest it is only made very long
 IDLE_WATCHDOG_S = 3600.0
+TICK_WINDOW = 250            # controller packages the tick phase is estimated from (0.5 s at 500 Hz)
+TICK_SEND_AFTER_S = 2e-4     # an output command is sent this long after the tick before its own [s]
+EDGES_AT_START = 20          # package edges watched for when the IO interface connects
+EDGE_WINDOW = 20             # the last this many edges bound the phase (the clocks drift apart slowly)
+POLL_LIMIT = 100_000         # reads of the timestamp at most while watching for a package
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,11 @@ class URSettings:
         stopJ joint [rad/s^2])
     settle_tolerance_rad : the last sample is held until every joint is this close to it [rad]
     settle_timeout_s : ... but at most this long after the lookahead time [s]
+    tick_report_delay_s : how long after a control tick its RTDE package becomes readable on
+        this computer [s] (the controller's cycle work and the link; not measurable from
+        here): outputs are timed to the tick this much before the package edge; a delay
+        that differs by d shifts every switch by d (the stand-in's is ~0.1 ms on loopback;
+        a UR controller's on a direct link a few tenths)
     """
     lookahead_time_s: float = SERVOJ_LOOKAHEAD_S
     gain: float = SERVOJ_GAIN
@@ -77,6 +88,7 @@ class URSettings:
     stop_deceleration: float = 2.0
     settle_tolerance_rad: float = 1e-4
     settle_timeout_s: float = 1.0
+    tick_report_delay_s: float = 2e-4
 
     def __post_init__(self):
         if not (0.03 <= self.lookahead_time_s <= 0.2):
@@ -89,6 +101,8 @@ class URSettings:
             raise InputError(f"stop_deceleration must be positive, got {self.stop_deceleration}")
         if not (self.settle_tolerance_rad > 0):
             raise InputError(f"settle_tolerance_rad must be positive, got {self.settle_tolerance_rad}")
+        if not (0.0 <= self.tick_report_delay_s < 0.01):
+            raise InputError(f"tick_report_delay_s must be within 0..0.01 s, got {self.tick_report_delay_s}")
         if not (self.settle_timeout_s >= 0):
             raise InputError(f"settle_timeout_s must be >= 0, got {self.settle_timeout_s}")
 
@@ -143,6 +157,9 @@ class URRobot(RobotBase):
                              max_s=settings.lookahead_time_s + settings.settle_timeout_s,
                              tolerance_rad=settings.settle_tolerance_rad)
         self._servoing = False
+        self._ticks = collections.deque(maxlen=TICK_WINDOW)   # (this clock - controller timestamp) [s]
+        self._edges = collections.deque(maxlen=TICK_WINDOW)   # the same, read the moment a package showed
+        self._last_tick_ts: float | None = None
         self._armed = False
         self._fault = ""
         self._lost = False
@@ -213,6 +230,7 @@ class URRobot(RobotBase):
         recv = self._receive()
         try:
             for _ in range(3):            # one package: the timestamp did not change meanwhile
+                t_here = self._clock()
                 t = recv.getTimestamp()
                 q, qd = recv.getActualQ(), recv.getActualQd()
                 if recv.getTimestamp() == t:
@@ -220,7 +238,65 @@ class URRobot(RobotBase):
         except Exception as e:
             self._lose(f"connection lost ({e})")
             raise RobotFault(f"{self.address}: cannot read the joints: {e}") from None
+        self._note_tick(t_here, float(t))
         return Measurement(float(t), np.asarray(q, dtype=float), np.asarray(qd, dtype=float))
+
+    # -- the controller's control ticks, on this computer's clock
+    def _note_tick(self, t_here: float, timestamp_s: float) -> None:
+        """A controller package read at ``t_here`` (this clock) carried ``timestamp_s`` (the
+        controller's clock: the start of the tick that sent it)."""
+        self._ticks.append(t_here - timestamp_s)
+        self._last_tick_ts = timestamp_s
+
+    def _poll_tick(self, until_s: float) -> bool:
+        """Read the controller's timestamp until a new package shows (noted: the moment it
+        became readable here is its tick's edge) or this clock reaches ``until_s``."""
+        recv = self._recv
+        try:
+            ts0 = recv.getTimestamp()
+            for _ in range(POLL_LIMIT):         # a bound for a clock that stands still (a test's fake)
+                t_here = self._clock()
+                ts = recv.getTimestamp()
+                if ts != ts0:
+                    self._edges.append(t_here - float(ts))
+                    self._note_tick(t_here, float(ts))
+                    return True
+                if t_here >= until_s:
+                    return False
+        except Exception:
+            pass
+        return False
+
+    def output_send_time(self, t_s: float) -> float:
+        """When (this clock [s]) to send an output command so that the controller applies
+        it in its control tick nearest ``t_s``.
+
+        The controller reads RTDE inputs once per control cycle, so a command takes effect
+        at the first tick after it arrives. The ticks' phase: each package carries its
+        tick's controller time; the moment a new package becomes readable here, less that
+        time, is the clocks' offset plus the package's delay (edges found by
+        :meth:`_poll_tick`; every read of :meth:`measure` bounds it too). The tick is
+        taken ``URSettings.tick_report_delay_s`` before its package is readable, and the
+        command is sent TICK_SEND_AFTER_S after the package of the tick before the chosen
+        one, leaving the rest of the period for it to arrive. Without any reading yet: half
+        a period early (the average wait for the next tick)."""
+        P = float(self.model.period_s)          # the controller's control period
+        if not self._ticks or self._last_tick_ts is None:
+            return t_s - 0.5 * P
+        seen = min(self._ticks)
+        if self._edges:
+            seen = min(seen, min(list(self._edges)[-EDGE_WINDOW:]))
+        readable = self._last_tick_ts + seen           # when the last tick's package became readable here
+        tick = readable - self.settings.tick_report_delay_s
+        k = round((t_s - tick) / P)
+        return readable + (k - 1) * P + TICK_SEND_AFTER_S
+
+    def wait_for_output(self, t_s: float) -> None:
+        """Wait until ``t_s`` (this clock) to send an output command, watching for the
+        controller's next package meanwhile (a fresh tick edge for :meth:`output_send_time`)."""
+        if not self._closed and self._recv is not None and t_s - self._clock() > 0:
+            self._poll_tick(t_s)
+        self.wait_until(t_s)
 
     def tcp_pose(self) -> np.ndarray:
         """T_base_tcp (4, 4) of the measured joints with the *plan's* TCP (the model's
@@ -350,6 +426,8 @@ class URRobot(RobotBase):
                 self._io = self._io_connect(self.host)
             except Exception as e:
                 raise RobotFault(f"cannot connect the IO interface of {self.address}: {e}") from None
+            for _ in range(EDGES_AT_START):     # the ticks' phase before the stream reads it every period
+                self._poll_tick(self._clock() + 3 * float(self.model.period_s))
 
     def set_output(self, output: str, value) -> None:
         """Set a process output (``digital_out[0]``, ``tool_digital_out[1]``, ``analog_out[0]``:

@@ -15,11 +15,15 @@ Served on one loopback address (never another: :func:`check_loopback`):
   ``protective_stop`` (inject a protective stop), ``state`` (one JSON line),
   ``outputs`` (one JSON line: ``bits`` = ``actual_digital_output_bits``, ``analog`` = the two
   standard analog outputs, ``changes`` = ``[t_s, bits, analog0, analog1]`` for every change,
-  ``t_s`` on this machine's monotonic clock when the RTDE input was applied), ``shutdown``. ``SIGUSR1`` to the process also injects a protective stop.
+  ``t_s`` on this machine's monotonic clock when the RTDE input was applied, ``scheduled`` =
+  that tick's time on the control loop's absolute schedule, ``arrived`` = when the package
+  that set it arrived), ``shutdown``. ``SIGUSR1`` to the process also injects a protective stop.
 
 Outputs: the RTDE inputs ``standard_digital_output_mask`` / ``standard_digital_output`` (and
 the configurable and tool pairs, and ``standard_analog_output_mask`` / ``_0`` / ``_1``), which
-``RTDEIOInterface`` writes, set the outputs; ``actual_digital_output_bits`` (bits 0-7
+``RTDEIOInterface`` writes, set the outputs, latched on arrival and applied at the start of
+the next control tick (a UR controller's real-time loop reads its RTDE inputs once per
+cycle); ``actual_digital_output_bits`` (bits 0-7
 standard, 8-15 configurable, 16-17 tool) and ``standard_analog_output0/1`` report them.
 
 Watchdog: ``setWatchdog(f)`` makes the stand-in stop the program (arm decelerated to rest)

@@ -75,10 +75,17 @@ class URController(ControllerServers):
         self._threads: list[threading.Thread] = []
         # outputs: actual_digital_output_bits (0-7 standard, 8-15 configurable, 16-17 tool),
         # the two standard analog outputs (fraction of their range), and every change with
-        # the time it was applied (time.monotonic() of this machine)
+        # the time it was applied (time.monotonic() of this machine). As on a UR controller,
+        # whose real-time loop reads the RTDE inputs once per control cycle, an output
+        # package is latched when it arrives and applied at the start of the next tick
+        # (``output_change_ticks``: that tick's place on the loop's absolute schedule)
         self.digital_output_bits = 0
         self.analog_outputs = [0.0, 0.0]
+        self._commanded_bits, self._commanded_analog = 0, [0.0, 0.0]
         self.output_changes: list[tuple[float, int, float, float]] = []   # (t_s, bits, analog0, analog1)
+        self.output_change_ticks: list[float] = []                          # scheduled tick time [s]
+        self.output_change_arrivals: list[float] = []                       # when its package arrived [s]
+        self._commanded_at = 0.0
 
     def log(self, text: str) -> None:
         self._log(text)
@@ -226,7 +233,9 @@ class URController(ControllerServers):
         if cmd == "outputs":
             with self.lock:
                 return json.dumps({"bits": self.digital_output_bits, "analog": self.analog_outputs,
-                                   "changes": [list(c) for c in self.output_changes]})
+                                   "changes": [list(c) for c in self.output_changes],
+                                   "scheduled": list(self.output_change_ticks),
+                                   "arrived": list(self.output_change_arrivals)})
         if cmd == "shutdown":
             self._stop.set()
             return "ok shutting down"
@@ -296,23 +305,33 @@ class URController(ControllerServers):
     def _apply_outputs(self, values: dict) -> None:
         """Outputs set through RTDE inputs (what ``RTDEIOInterface`` writes): the bits under a
         mask take the value's bits; analog outputs under ``standard_analog_output_mask``.
-        Every change is recorded with its time (called with the lock held)."""
-        bits = self.digital_output_bits
+        Latched here (called with the lock held); the next tick applies them."""
+        bits = self._commanded_bits
         for mask_name, value_name, shift in self._DIGITAL_INPUTS:
             if mask_name in values:
                 width = 2 if shift == 16 else 8
                 mask = int(values[mask_name]) & ((1 << width) - 1)
                 value = int(values.get(value_name, 0))
                 bits = (bits & ~(mask << shift)) | ((value & mask) << shift)
-        analog = list(self.analog_outputs)
+        analog = list(self._commanded_analog)
         if "standard_analog_output_mask" in values:
             mask = int(values["standard_analog_output_mask"])
             for i in (0, 1):
                 if mask & (1 << i) and f"standard_analog_output_{i}" in values:
                     analog[i] = min(max(float(values[f"standard_analog_output_{i}"]), 0.0), 1.0)
+        if bits != self._commanded_bits or analog != self._commanded_analog:
+            self._commanded_at = time.monotonic()
+        self._commanded_bits, self._commanded_analog = bits, analog
+
+    def _tick_outputs(self, now: float, scheduled: float) -> None:
+        """The tick's start: the outputs latched since the last tick take effect (lock held);
+        every change is recorded at ``now``, with its place ``scheduled`` on the schedule."""
+        bits, analog = self._commanded_bits, self._commanded_analog
         if bits != self.digital_output_bits or analog != self.analog_outputs:
-            self.digital_output_bits, self.analog_outputs = bits, analog
-            self.output_changes.append((time.monotonic(), bits, analog[0], analog[1]))
+            self.digital_output_bits, self.analog_outputs = bits, list(analog)
+            self.output_changes.append((now, bits, analog[0], analog[1]))
+            self.output_change_ticks.append(scheduled)
+            self.output_change_arrivals.append(self._commanded_at)
 
     # -- control loop --------------------------------------------------------------------
     def _loop(self) -> None:
@@ -333,6 +352,7 @@ class URController(ControllerServers):
             if lateness > 20 * dt:        # fell far behind (machine stalled): resynchronise
                 next_t = now
             with self.lock:
+                self._tick_outputs(now, next_t)
                 script = self.script
                 if script is not None and self.runtime_state == RUNTIME_PLAYING:
                     if self.watchdog_register is not None and now - self.watchdog_last > self.watchdog_timeout_s:

@@ -1,0 +1,150 @@
+"""``pbd-robot bench process-io``: process outputs switched during a servoJ stream through the
+real ``ur_rtde`` client (``RTDEIOInterface``) and the controller stand-in (its own
+process), timed by the stand-in's own output bits.
+
+A trajectory of random joint moves carries an output switch every ``--every-s`` (digital
+out 0 and tool digital out 1 in turn, at times off the period grid, leads 0-40 ms). It is
+streamed as ``replay`` does. For every switch: its planned time (the stream's start + the
+event's time + servoJ's lag - the lead), when the client sent the command, when the
+package arrived at the stand-in, the stand-in's tick that applied it (on its absolute
+schedule, and when that tick really ran). Figures: the error of the applied time against
+the planned one (p50 / p99 / max of its size, and how many are within 2 ms), split into
+the tick's place on the schedule (what the client controls: the tick it chose) and the
+stand-in's own lateness at that tick (this machine, not the client: no real-time
+process); the command's transit and wait for the tick; and, in the same run, a loop on
+the same schedule that only waits for its periods (what this machine allows) and the
+machine's pauses.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import replace
+
+import numpy as np
+
+from . import format_table, write_results
+from .controller import clock_only_lateness, machine_pauses, stream_urrobot
+
+OUTPUTS = (("digital_out[0]", 0), ("tool_digital_out[1]", 17))     # output, bit in actual_digital_output_bits
+
+
+def switching_trajectory(model, duration_s: float, every_s: float, seed: int = 0):
+    """Random joint moves of ``duration_s`` [s] with an output switch every ``every_s`` [s]
+    (both outputs in turn, each toggled; times off the period grid, leads 0-40 ms)."""
+    from ..testing import waypoint_trajectory
+    from ..trajectory.events import TrajectoryEvent, command_sample
+    tr = waypoint_trajectory(model, duration_s, seed=seed)
+    rng = np.random.default_rng(seed)
+    P = tr.T_base_tcp[:, :3, 3]
+    state = {o: False for o, _ in OUTPUTS}
+    events = []
+    t = 0.3
+    k = 0
+    while t < tr.duration_s - 0.3:
+        out = OUTPUTS[k % len(OUTPUTS)][0]
+        state[out] = not state[out]
+        lead = float(rng.uniform(0.0, 0.04))
+        i = int(round(t / tr.period_s))
+        events.append(TrajectoryEvent(f"switch {k}", t, command_sample(t, lead, tr.period_s, len(tr)), out,
+                                      state[out], lead, 0.0, tuple(float(x) for x in P[i])))
+        k += 1
+        t += every_s + float(rng.uniform(-0.3, 0.3)) * tr.period_s
+    return replace(tr, events=tuple(events), trajectory_hash="")
+
+
+def _applied(out: dict, bit: int) -> list[tuple[float, float, float, bool]]:
+    """(applied, scheduled tick, package arrival, value) of every change of one output bit."""
+    res, prev = [], 0
+    for (t, bits, _, _), s, a in zip(out["changes"], out["scheduled"], out["arrived"]):
+        b = (bits >> bit) & 1
+        if b != prev:
+            res.append((t, s, a, bool(b)))
+        prev = b
+    return res
+
+
+def _dist(x) -> dict:
+    x = np.asarray(x, dtype=float)
+    a = np.abs(x)
+    return {"n": int(len(x)), "p50_abs_s": float(np.percentile(a, 50)), "p99_abs_s": float(np.percentile(a, 99)),
+            "max_abs_s": float(a.max()), "min_s": float(x.min()), "max_s": float(x.max())}
+
+
+def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", host: str = "127.0.0.1", output=None,
+        seed: int = 0) -> int:
+    from ..errors import InputError
+    from ..kinematics import load_robot
+    from ..sim.ur_controller import ControllerProcess
+    if not (duration_s > 1.0 and every_s >= 0.02):
+        raise InputError(f"--duration-s must be > 1 and --every-s >= 0.02, got {duration_s}, {every_s}")
+    model = load_robot(robot)
+    traj = switching_trajectory(model, duration_s, every_s, seed)
+    load_before = os.getloadavg()[0]
+    with ControllerProcess(robot=robot, host=host) as ctl:
+        rep = stream_urrobot(ctl.host, traj, model)
+        out = json.loads(ctl.control("outputs"))
+    if not rep.completed:
+        raise InputError(f"the stream through the stand-in did not complete: {rep.cause}")
+    dt = traj.period_s
+    sent = {o.why: o.sent_s for o in rep.outputs}
+    applied = {o: _applied(out, bit) for o, bit in OUTPUTS}
+    err, tick_err, stand_in_late, transit, wait = [], [], [], [], []
+    missing = 0
+    for e in traj.events:
+        planned = rep.stream_start_s + e.t + rep.output_lag_s - e.lead_s
+        seen = [c for c in applied[e.output] if c[3] == e.value]
+        if not seen or e.name not in sent:
+            missing += 1
+            continue
+        t_app, t_tick, t_arr, _ = min(seen, key=lambda c: abs(c[0] - planned))
+        err.append(t_app - planned)
+        tick_err.append(t_tick - planned)
+        stand_in_late.append(t_app - t_tick)
+        transit.append(t_arr - (rep.stream_start_s + sent[e.name]))
+        wait.append(t_app - t_arr)
+    n_clock = int(min(rep.planned_s, 10.0) / dt) + 1
+    clock = clock_only_lateness(n_clock, dt)
+    pauses = machine_pauses(min(rep.planned_s, 10.0), dt)
+    lat = rep.lateness()
+    E, TE = _dist(err), _dist(tick_err)
+    within = float(np.mean(np.abs(err) <= 2e-3)) if err else 0.0
+    within_tick = float(np.mean(np.abs(tick_err) <= 2e-3)) if tick_err else 0.0
+    us = lambda d: f"{d['p50_abs_s'] * 1e3:.2f} / {d['p99_abs_s'] * 1e3:.2f} / {d['max_abs_s'] * 1e3:.2f} ms"
+    rows = [
+        ["switches (missing)", f"{len(err)} ({missing})", "0 missing"],
+        ["applied - planned: |error| p50 / p99 / max", us(E), "<= 2 ms"],
+        ["applied - planned: signed range", f"{E['min_s'] * 1e3:+.2f} .. {E['max_s'] * 1e3:+.2f} ms", ""],
+        ["within 2 ms", f"{within * 100:.1f} %", "100 %"],
+        ["the tick's place on its schedule - planned: |error| p50 / p99 / max", us(TE), "<= 2 ms"],
+        ["  within 2 ms", f"{within_tick * 100:.1f} %", "100 %"],
+        ["stand-in tick lateness at the switches p50 / p99 / max",
+         f"{np.percentile(stand_in_late, 50) * 1e3:.2f} / {np.percentile(stand_in_late, 99) * 1e3:.2f} / "
+         f"{np.max(stand_in_late) * 1e3:.2f} ms", ""],
+        ["command transit (sent -> arrived) p50 / max",
+         f"{np.percentile(transit, 50) * 1e3:.2f} / {np.max(transit) * 1e3:.2f} ms", ""],
+        ["wait for the tick (arrived -> applied) p50 / max",
+         f"{np.percentile(wait, 50) * 1e3:.2f} / {np.max(wait) * 1e3:.2f} ms", f"< {dt * 1e3:g} ms"],
+        ["stream lateness per period p50 / p99 / max",
+         f"{lat['p50_s'] * 1e3:.2f} / {lat['p99_s'] * 1e3:.2f} / {lat['max_s'] * 1e3:.2f} ms", ""],
+        ["clock-only loop, same schedule: lateness p50 / p99 / max",
+         f"{np.percentile(clock, 50) * 1e3:.2f} / {np.percentile(clock, 99) * 1e3:.2f} / {clock.max() * 1e3:.2f} ms", ""],
+        ["machine pauses (a loop only reading the clock)",
+         f"{pauses['gaps_over_half_period']} over {dt * 500:.0f} ms in {pauses['duration_s']:g} s, "
+         f"longest {pauses['max_gap_s'] * 1e3:.1f} ms", ""],
+    ]
+    load = os.getloadavg()[0]
+    print(format_table(f"process outputs through ur_rtde's RTDEIOInterface and the controller stand-in: "
+                       f"{len(traj.events)} switches in {rep.planned_s:.1f} s; load {load_before:.2f} -> {load:.2f}",
+                       ["figure", "value", "goal"], rows))
+    doc = {"robot": robot, "switches": len(traj.events), "missing": missing, "every_s": every_s,
+           "applied_minus_planned": E, "within_2ms": within, "tick_minus_planned": TE, "tick_within_2ms": within_tick,
+           "stand_in_tick_lateness_s": _dist(stand_in_late), "transit_s": _dist(transit), "wait_s": _dist(wait),
+           "stream_lateness": lat, "clock_only": {"p50_s": float(np.percentile(clock, 50)),
+                                                  "p99_s": float(np.percentile(clock, 99)), "max_s": float(clock.max())},
+           "machine_pauses": pauses, "load_1min": [load_before, load],
+           "errors_s": [float(x) for x in err], "tick_errors_s": [float(x) for x in tick_err]}
+    path = write_results("process_io", doc, output)
+    print(f"wrote {path}")
+    return 0
