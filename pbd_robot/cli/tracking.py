@@ -54,6 +54,16 @@ def register(commands, groups) -> None:
                    help="rolling shutter: each row exposed this much after the one above [us]; stored as line_delay_s")
     p.set_defaults(run=_calibrate_time_offset)
 
+    p = groups["bench"].add_parser("switch", help="the tool's switch sphere read while teaching the hole task, "
+                                                  "against the synthetic operator's thumb")
+    p.add_argument("--lighting", nargs="+", default=["office"], metavar="NAME",
+                   help="lighting conditions (names of the synthetic rig's, or all; default office)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the webcams (default 30)")
+    p.add_argument("--holes", type=int, default=3, help="holes of the task (3..6; default 3: the first row)")
+    p.add_argument("--seed", type=int, default=0, help="tremor and sensor noise")
+    p.add_argument("--output", help="JSON file (default bench_results/switch.json)")
+    p.set_defaults(run=_bench_switch)
+
     p = groups["bench"].add_parser("tracking", help="tracker accuracy, robustness and speed on the synthetic rig")
     p.add_argument("--quick", action="store_true", help="fewer frames (a few minutes)")
     p.add_argument("--poses", type=int, help="number of random poses (default 300)")
@@ -84,6 +94,11 @@ def _bench_tracking(args) -> int:
             raise InputError(f"--only {args.only!r}: unknown section {unknown[0]!r}; sections are "
                              f"{', '.join(tracking.SECTIONS)}")
     return tracking.main(args.quick, args.seed, args.out, args.poses, only, args.lighting_frames, args.live_seconds)
+
+
+def _bench_switch(args) -> int:
+    from ..bench.switch import run
+    return run(lighting=args.lighting, fps=args.fps, holes=args.holes, seed=args.seed, output=args.output)
 
 
 def _tool_show(args) -> int:

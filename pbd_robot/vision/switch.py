@@ -89,8 +89,9 @@ class SwitchDetector:
 
     def read(self, left: np.ndarray, right: np.ndarray, T_cam_tool: np.ndarray, details=None) -> SwitchReading:
         """The reading at pose ``T_cam_tool`` (4, 4) [m] of the tool in grey images ``left``,
-        ``right``. ``details`` : the tracker's ``last_details`` for this pair (its marker fits
-        and noise are used instead of fitting the markers again; optional)."""
+        ``right``. ``details`` : the tracker's ``last_details`` for this pair (its measured
+        marker outlines place the markers and the switch in each image; optional: else
+        where the pose puts them)."""
         fits = getattr(details, "fits", None) or {}
         scores = [self._score(c, image, T_cam_tool, fits) for c, image in enumerate((left, right))]
         cfg = self.config
