@@ -349,6 +349,12 @@ class PreviewWriter:
             del self._tips[: len(self._tips) - self.max_path]
 
     def write(self, pair: FramePair, pose: ToolPose, details, status_line: str) -> Path:
+        _write_png_atomic(self.path, self.render(pair, pose, details, status_line))
+        self.writes += 1
+        return self.path
+
+    def render(self, pair: FramePair, pose: ToolPose, details, status_line: str) -> np.ndarray:
+        """The preview image (BGR, uint8): both frames, outlines, markers with their ids, path, status."""
         s = self.scale
         views = []
         T_cams = [np.eye(4), self.rig.T_cam2_cam]
@@ -362,8 +368,11 @@ class PreviewWriter:
                                (0, 200, 0) if pose.valid else (0, 140, 255), 1, cv2.LINE_AA)
             if pose.valid:
                 P = transform_points(T_cams[c] @ pose.T_cam_tool, self.tool.P_tool)
-                for u, v in cam.project(P):
-                    cv2.drawMarker(im, (int(round(u * s)), int(round(v * s))), (255, 120, 0), cv2.MARKER_CROSS, 8, 1)
+                for (u, v), mid in zip(cam.project(P), self.tool.ids):
+                    at = (int(round(u * s)), int(round(v * s)))
+                    cv2.drawMarker(im, at, (255, 120, 0), cv2.MARKER_CROSS, 8, 1)
+                    cv2.putText(im, str(mid), (at[0] + 6, at[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 200, 0), 1,
+                                cv2.LINE_AA)
             if c == 0 and len(self._tips) >= 2:
                 uv = cam.project(np.array(self._tips)) * s
                 cv2.polylines(im, [np.round(uv).astype(np.int32).reshape(-1, 1, 2)], False, (0, 230, 230), 1,
@@ -374,9 +383,7 @@ class PreviewWriter:
         bar = np.zeros((28, canvas.shape[1], 3), np.uint8)
         cv2.putText(bar, status_line[:200], (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     (255, 255, 255) if pose.valid else (60, 60, 255), 1, cv2.LINE_AA)
-        _write_png_atomic(self.path, np.vstack([canvas, bar]))
-        self.writes += 1
-        return self.path
+        return np.vstack([canvas, bar])
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -387,12 +394,16 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
           on_status: Callable[[FrameStatus], None] | None = None,
           on_message: Callable[[str], None] | None = None,
           on_pose: Callable[[FramePair, ToolPose], None] | None = None,
+          named_events: Callable[[], list[str]] | None = None,
           timing: CameraTiming | None = None, estimate_offset: bool = False,
           scripted_events: tuple[tuple[float, str], ...] = (), switch=None) -> TeachResult:
     """Record a demonstration from ``source`` into ``out_path`` (see the module docstring).
 
     The source must be opened by the caller (``with source: teach(source, ...)``).
     ``on_pose(pair, pose)`` sees every tracked pair (ground-truth checks in tests).
+    ``named_events()`` is polled at every tracked sample; each name it returns (e.g.
+    ``process_on``) is recorded as an event at that sample's time (while the tool is not
+    tracked they wait for the next tracked sample).
     Poses are estimated at the left frames' times (:class:`~pbd_robot.vision.timing.TimedTracker`)
     with ``timing`` (default: the calibration's); ``estimate_offset`` estimates the clock
     offset from the moving tool once enough of it was seen, and uses it from then on.
@@ -508,6 +519,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                                 rec.event(pair.t_s, settings.trigger_events[fired_count % len(settings.trigger_events)])
                                 fired_count += 1
                                 events += 1
+                        for name in (named_events() if named_events is not None else ()):
+                            rec.event(pair.t_s, name)
+                            events += 1
                         while script_events and script_events[0][0] <= pair.t_s:
                             rec.event(*script_events.pop(0))
                             events += 1

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..robot.servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
 from . import input_path
-from .planning import plan_robot, tcp_options
+from .planning import tcp_options
 
 
 def register(commands, groups) -> None:
@@ -101,11 +101,9 @@ def _replay(args) -> int:
     from ..dryrun import dry_run, report_path, save_report
     from ..errors import DryRunFailed, InputError, RobotFault
     from ..export import load_trajectory, save_trajectory
-    from ..kinematics import load_robot
-    from ..robot import connect_robot, parse_address, resume_from, save_execution, slow_down
-    from ..provenance import refuse_synthetic_for_robot
+    from ..replay import prepare_replay
+    from ..robot import parse_address, save_execution
     from ..robot.ur import URSettings
-    from ..tcp import check_active_tcp
 
     kind, _ = parse_address(args.address)
     if args.speed is not None and not (0 < args.speed <= 1):
@@ -135,58 +133,31 @@ def _replay(args) -> int:
         traj_path = src
         traj = load_trajectory(src)
         speed = 1.0 if args.speed is None else args.speed
-    refuse_synthetic_for_robot(traj, args.address, str(traj_path))
-    if kind != "sim" and traj.provenance is None:
-        print(f"warning: {traj_path} records no TCP or calibrations (planned by an older version?): the TCP is "
-              f"taken from its poses, and where its calibrations come from is unknown")
-    plain = load_robot(traj.robot)
-    model = plain.with_tcp(_tcp(plain, traj))
     state_path = traj_path.with_name(traj_path.stem + ".replay.json")
 
-    # what will be streamed, and the original time of each of its samples
-    streamed, source_t = traj, np.asarray(traj.t)
-    if args.resume:
-        stopped = _read_state(state_path, traj)
-        res = resume_from(model, traj, stopped)
-        streamed, source_t = res.trajectory, res.source_t_s
-        print(f"resuming from sample {stopped} (t = {traj.t[stopped]:.3f} s) with a {res.ramp_s:.2f} s ramp-up")
-    if speed < 1.0:
-        slow = slow_down(model, streamed, speed)
-        sigma = np.minimum(np.asarray(slow.t) * speed, streamed.duration_s)
-        source_t = np.interp(sigma, np.asarray(streamed.t), source_t)
-        streamed = slow
-        print(f"slowed down x{speed:g}: {streamed.duration_s:.2f} s")
-
-    report = dry_run(streamed, settings, model)
-    save_report(report, report_path(traj_path))
-    print(report.summary())
-    if not report.passed:
-        raise DryRunFailed(f"dry run failed ({report.first}); the arm was not moved")
+    # what will be streamed (resumed, slowed down), rehearsed
+    stopped = _read_state(state_path, traj) if args.resume else None
+    prep = prepare_replay(traj, settings, address=args.address, where=str(traj_path), speed=speed,
+                          resume_sample=stopped)
+    for note in prep.notes:
+        print(note)
+    save_report(prep.report, report_path(traj_path))
+    print(prep.report.summary())
+    if not prep.report.passed:
+        raise DryRunFailed(f"dry run failed ({prep.report.first}); the arm was not moved")
     if kind != "sim" and not args.yes and not sys.stdin.isatty():
         raise DryRunFailed(f"refusing to move {args.address} without confirmation: no terminal to ask on "
                            f"(pass --yes to confirm in advance)")
 
-    options = {"faults": faults} if kind == "sim" else {"settings": ur_settings}
-    if kind == "sim":
-        options["cell"] = settings.cell
-        options["q0"] = _sim_start(traj, streamed, args.resume, state_path)
-    robot_model = model.with_tcp(_tcp(plain, streamed))
-    safe = _safe_outputs(args)
-    with connect_robot(args.address, robot_model, streamed.period_s, **options) as robot:
-        if kind != "sim":
-            warning = check_active_tcp(robot.active_tcp(), robot_model.T_flange_tcp, args.address,
-                                       args.tcp_mismatch_ok)
-            if warning:
-                print(warning)
-        result = _stream_with_progress(robot, streamed, report, stall_s, safe,
-                                       rehearse=lambda a: dry_run(a, settings, model),
-                                       confirm=_confirmation(args, kind, streamed))
+    options = {"faults": faults, "cell": settings.cell,
+               "q0": _sim_start(traj, prep.streamed, args.resume, state_path)} if kind == "sim" \
+        else {"ur_settings": ur_settings}
+    result, stopped_at = _stream_with_progress(prep, args.address, stall_s, _safe_outputs(args),
+                                               rehearse=lambda a: dry_run(a, settings, prep.model),
+                                               confirm=_confirmation(args, kind, prep.streamed),
+                                               tcp_mismatch_ok=args.tcp_mismatch_ok, on_message=print, **options)
     csv_path = traj_path.with_name(traj_path.stem + ".executed.csv")
-    save_execution(result, streamed, csv_path)
-    stopped_at = None
-    if not result.completed:
-        stopped_at = int(np.clip(np.searchsorted(np.asarray(traj.t), source_t[result.stopped_sample] - 1e-9),
-                                 0, len(traj) - 1))
+    save_execution(result, prep.streamed, csv_path)
     _write_state(state_path, traj, result, stopped_at, args.address)
     print(result.summary())
     print(f"wrote {csv_path} (planned and executed joints and TCP per period)")
@@ -196,27 +167,15 @@ def _replay(args) -> int:
     return 0
 
 
-def _tcp(model, traj):
-    from ..dryrun import tcp_offset_of
-    return tcp_offset_of(model, traj)
-
-
 def _plan_demo(path: Path, args):
     from ..demonstration import read_demo
-    from ..errors import InputError
-    from ..process import load_process_map
-    from ..provenance import plan_inputs
-    from ..resources import default_file
-    from ..trajectory import PlanRequest, plan
+    from ..planning import PlanOptions, plan_demonstration
     read = read_demo(path)
     if read.dropped:
         print(f"warning: {read.summary(path)}")
-    inputs = plan_inputs(read.demo.metadata, str(path), args.handeye, args.tcp, args.tcp_file)
-    req = PlanRequest(demo=read.demo, robot=plan_robot(args.plan_robot, inputs), T_base_cam=inputs.T_base_cam,
-                      speed=0.5 if args.speed is None else args.speed, tcp_source=inputs.tcp_source,
-                      calibrations=inputs.calibrations, cell=_settings(args).cell,
-                      process=load_process_map(args.cell or default_file("calib", "cell.yaml")))
-    result = plan(req)
+    options = PlanOptions(robot=args.plan_robot, speed=0.5 if args.speed is None else args.speed, tcp=args.tcp,
+                          tcp_file=args.tcp_file)
+    result = plan_demonstration(read.demo, options, args.handeye, args.cell, where=str(path), on_message=print)
     print(result.summary())
     return result.trajectory
 
@@ -246,10 +205,12 @@ def _safe_outputs(args) -> dict:
     return {o.name: v for o, v in pm.safe.items()}
 
 
-def _stream_with_progress(robot, traj, approval, stall_s=None, safe_outputs=None, rehearse=None, confirm=None):
+def _stream_with_progress(prep, address, stall_s, safe_outputs=None, rehearse=None, confirm=None, **options):
+    """run_replay with a progress bar on a terminal; (ExecutionReport, stopped sample of the plan)."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn
-    from ..robot import stream
+    from ..replay import run_replay
+    traj = prep.streamed
     console = Console(stderr=True)
     worst = [0.0]
     bar = Progress(TextColumn("[bold]replay[/bold]"), BarColumn(), TextColumn("{task.fields[info]}"),
@@ -268,10 +229,11 @@ def _stream_with_progress(robot, traj, approval, stall_s=None, safe_outputs=None
             bar.update(task, completed=k + 1, info=f"t {t:6.2f}/{traj.duration_s:.2f} s  sample {k + 1}/{len(traj)}  "
                                                    f"worst tracking {worst[0] * 1e3:.3f} mm")
     try:
-        return stream(robot, traj, approval=approval, on_period=on_period, stall_timeout_s=stall_s,
-                      safe_outputs=safe_outputs, rehearse=rehearse, confirm=confirmed)
+        out = run_replay(prep, address, stall_timeout_s=stall_s, on_period=on_period, safe_outputs=safe_outputs,
+                         rehearse=rehearse, confirm=confirmed, **options)
     finally:
         bar.stop()
+    return out.execution, out.stopped_at
 
 
 def _sim_start(traj, streamed, resume: bool, state_path: Path):
