@@ -99,6 +99,8 @@ class HandEyeResult:
         left out [m], [rad]; ``loo_worst`` names that sample
     warnings : things the operator should look at (pose diversity, geometry, noise)
     date : ISO 8601 time of the calibration
+    source_kind : where the samples' tool poses came from (the samples file's header):
+        ``synthetic`` (the synthetic rig) or ``cameras``; "" when not recorded
     """
     method: str
     T_base_cam: np.ndarray
@@ -111,6 +113,7 @@ class HandEyeResult:
     loo_worst: str
     warnings: tuple[str, ...]
     date: str
+    source_kind: str = ""
 
     @property
     def used(self) -> tuple[SampleResidual, ...]:

@@ -116,6 +116,8 @@ def handeye_to_dict(result: HandEyeResult) -> dict:
         "dropped": len(result.dropped),
         "dropped_samples": [{"index": r.index, "label": r.label, "reason": r.reason} for r in result.dropped],
     }
+    if result.source_kind:
+        doc["samples"]["source_kind"] = result.source_kind
     doc["rms"] = {"position_mm": result.rms_position_m * 1e3, "rotation_deg": opt(result.rms_rotation_rad, deg)}
     doc["leave_one_out_spread"] = {"position_mm": result.loo_spread_m * 1e3,
                                    "rotation_deg": result.loo_spread_rad * deg, "worst": result.loo_worst}
@@ -193,4 +195,5 @@ def load_handeye(path: str | os.PathLike) -> HandEyeResult:
         as_float(field(loo, "position_mm", path, "leave_one_out_spread: "), path, "leave_one_out_spread.position_mm") * 1e-3,
         math.radians(as_float(field(loo, "rotation_deg", path, "leave_one_out_spread: "), path,
                               "leave_one_out_spread.rotation_deg")),
-        str(loo.get("worst", "")), tuple(str(w) for w in warnings), str(doc.get("date", "")))
+        str(loo.get("worst", "")), tuple(str(w) for w in warnings), str(doc.get("date", "")),
+        str(samples.get("source_kind") or ""))

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from ..demonstration import Demonstration
 from ..errors import InputError
-from ..geometry import is_rigid
+from ..geometry import is_rigid, quat_exp, quat_log, quat_mul, quat_mul_matrix
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) ->
         ok = (idx - k >= 0) & (idx + k < n)
         tau = ((times - times[lo]) / np.maximum(times[hi] - times[lo], 1e-12))[:, None]
         dp = P[lo] + tau * (P[hi] - P[lo]) - P
-        r_lo, r_hi = _qlog(_qmul(conj, Q[lo])), _qlog(_qmul(conj, Q[hi]))
+        r_lo, r_hi = quat_log(quat_mul(conj, Q[lo])), quat_log(quat_mul(conj, Q[hi]))
         dr = (1 - tau) * r_lo + tau * r_hi
         dps.append(np.where(ok[:, None], dp, np.nan))
         drs.append(np.where(ok[:, None], dr, np.nan))
@@ -96,7 +96,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) ->
     if len(ends) and n >= 3:
         nb = _neighbour_index(n, half)[ends]
         e_pos[ends] = np.linalg.norm(np.median(P[nb] - P[ends, None, :], axis=1), axis=1)
-        rel = _qlog(_qmul(conj[ends][:, None, :], Q[nb]))
+        rel = quat_log(quat_mul(conj[ends][:, None, :], Q[nb]))
         e_rot[ends] = np.linalg.norm(np.median(rel, axis=1), axis=1)
     return e_pos, e_rot
 
@@ -178,47 +178,25 @@ def local_poly_weights(times: np.ndarray, window_s: float, order: int, max_point
     idx = (start + half)[:, None] + offsets
     d = times[idx] - times[:, None]
     scale = np.maximum(np.abs(d).max(axis=1, keepdims=True), 1e-12)
-    V = (d / scale)[..., None] ** np.arange(order + 1)                 # (N, W, P)
+    u = d / scale
+    V = np.empty(d.shape + (order + 1,))                               # (N, W, P): powers of u
+    V[..., 0] = 1.0
+    for p in range(1, order + 1):
+        V[..., p] = V[..., p - 1] * u
     k = np.exp(-0.5 * (d / (window_s / 6.0)) ** 2) * stride            # (N, W) Gaussian weights
     # near the ends the window is one-sided: a straight line there (a cubic extrapolated to
     # the edge would amplify the noise several times)
     near = max(half // 3, 1)            # within one kernel sigma of an end
     edge = (np.arange(n) < near) | (np.arange(n) > n - 1 - near)
     V[edge, :, 2:] = 0.0
-    A = np.einsum("nwp,nw,nwq->npq", V, k, V)
+    Vk = V * k[..., None]
+    A = np.matmul(Vk.transpose(0, 2, 1), V)                            # sum_w k V^T V per sample
     A[edge, 2:, 2:] += np.eye(order - 1) if order >= 2 else 0.0
     e0 = np.zeros(order + 1)
     e0[0] = 1.0
     x = np.linalg.solve(A, np.broadcast_to(e0, (n, order + 1))[..., None])[..., 0]
-    w = np.einsum("nwp,np->nw", V, x) * k
+    w = np.matmul(Vk, x[..., None])[..., 0]
     return idx, w
-
-
-def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions (..., 4), scalar last (x, y, z, w)."""
-    x1, y1, z1, w1 = np.moveaxis(p, -1, 0)
-    x2, y2, z2, w2 = np.moveaxis(q, -1, 0)
-    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
-
-
-def _qlog(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) (the shorter way round)."""
-    q = np.where(q[..., 3:4] < 0, -q, q)
-    v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., 3:4])
-    return v * np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
-
-
-def _qexp(r: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) of rotation vectors (..., 3) [rad]."""
-    angle = np.linalg.norm(r, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    k = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
-    return np.concatenate([r * k, np.cos(half)], axis=-1)
 
 
 def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: int = 3,
@@ -237,8 +215,9 @@ def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: 
     ref = Q
     for _ in range(iterations):
         inv = ref * np.array([-1.0, -1.0, -1.0, 1.0])
-        rel = _qlog(_qmul(inv[:, None, :], Q[idx]))                      # (N, W, 3) in the tangent space at ref
-        ref = _qmul(ref, _qexp(np.einsum("nk,nkd->nd", w, rel)))
+        # (N, W, 3) in the tangent space at ref: log(ref^-1 Q_k), the product as one matrix per row
+        rel = quat_log(np.matmul(Q[idx], np.swapaxes(quat_mul_matrix(inv), -1, -2)))
+        ref = quat_mul(ref, quat_exp(np.einsum("nk,nkd->nd", w, rel)))
         ref /= np.linalg.norm(ref, axis=1, keepdims=True)
     out[:, :3, :3] = Rotation.from_quat(ref).as_matrix()
     return out
