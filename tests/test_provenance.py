@@ -136,7 +136,8 @@ def _samples_file(path, T_base_cam, source_kind, source_name):
     seen through T_base_cam with the tool 0.15 m out on the flange."""
     import json
 
-    from pbd_robot.handeye import SAMPLES_FORMAT, generate_calibration_poses
+    from pbd_robot.handeye import generate_calibration_poses
+    from pbd_robot.handeye_files import SAMPLES_FORMAT
     from pbd_robot.handeye_record import header_for
     X = make_T(matrix_from_rotvec(np.array([0.1, -0.2, 0.3])), [0.01, 0.02, 0.15])
     A = generate_calibration_poses(np.array([0.45, 0.1, 0.25]), 14, T_flange_tool=X, seed=3)
@@ -154,7 +155,7 @@ def test_a_calibration_from_samples_of_the_synthetic_rig_serves_only_the_synthet
     """calibrate handeye --samples of a file recorded with --source sim: method robot-held-tool, but
     the file keeps that its samples are synthetic (samples.source_kind), the trajectory's record
     too, and a replay of it on a UR is refused naming the file; samples from cameras are not."""
-    from pbd_robot.handeye import load_handeye
+    from pbd_robot.handeye_files import load_handeye
     from pbd_robot.provenance import SYNTHETIC_SOURCE, samples_source_kind
     demo, T_base_cam = demo_and_cam
     sim = _samples_file(tmp_path / "sim.jsonl", T_base_cam, SYNTHETIC_SOURCE, "synthetic rig (live)")

@@ -423,7 +423,7 @@ class Station:
         return name
 
     def _teach(self, job: Job, program, settings, fps: float, seed: int, holes: int | None, marks: _Marks) -> dict:
-        from ..handeye import load_handeye
+        from ..handeye_files import load_handeye
         from ..kinematics import load_robot
         from ..sim.operator import hole_task
         from ..teach import PreviewWriter, teach
@@ -732,7 +732,7 @@ class Station:
         """Planned path, joints and speeds (decimated) and the taught path, in the base frame."""
         from ..demonstration import read_demo
         from ..export import load_trajectory
-        from ..handeye import load_handeye
+        from ..handeye_files import load_handeye
         row = self.trajectory_row(tid)
         traj = load_trajectory(self.store.root / row["path"])
         step = max(1, len(traj) // 1500)
@@ -849,7 +849,7 @@ def _read_tool(p):
 
 
 def _read_handeye(p):
-    from ..handeye import load_handeye
+    from ..handeye_files import load_handeye
     return load_handeye(p)
 
 
