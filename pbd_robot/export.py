@@ -38,7 +38,7 @@ import numpy as np
 from .errors import DryRunFailed, InputError
 from .files import as_array, as_float, atomic_write_text, check_format, field, load_document, read_text
 from .robot.servo import SERVOJ_GAIN, SERVOJ_LOOKAHEAD_S
-from .robot.stream import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S
+from .robot.approach import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S
 from .trajectory.events import TrajectoryEvent
 from .trajectory.model import DOF, MODES, JointLimits, Trajectory
 

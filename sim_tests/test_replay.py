@@ -151,7 +151,7 @@ def test_no_confirmation_never_reaches_ur(tmp_path, short_traj, ur_spy, capsys, 
 
 def test_stream_refuses_real_arm_without_matching_passing_dry_run(model, short_traj, tmp_path):
     from pbd_robot.dryrun import DryRunSettings, dry_run
-    from pbd_robot.robot.stream import slow_down
+    from pbd_robot.robot.retime import slow_down
 
     class RealArm(SimRobot):
         moves_hardware = True

@@ -12,7 +12,7 @@ from pbd_robot.export import export_trajectory, load_trajectory, save_trajectory
 from pbd_robot.kinematics import load_robot
 from pbd_robot.process import Output, load_process_map, process_map_from
 from pbd_robot.resources import packaged_file
-from pbd_robot.robot.stream import resume_from, slow_down
+from pbd_robot.robot.retime import resume_from, slow_down
 from pbd_robot.testing import synthetic_demo, with_events
 from pbd_robot.trajectory import PlanRequest, plan
 from pbd_robot.trajectory.events import at_time

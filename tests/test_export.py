@@ -89,7 +89,7 @@ def test_urscript_is_what_was_rehearsed(planned, mode):
     """Every sample a servoj at the period (waypoint trajectories too: a movej between the
     waypoints would not follow the rehearsed joint moves), the last held for the lookahead
     time; the approach movej at replay's approach speed."""
-    from pbd_robot.robot.stream import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S
+    from pbd_robot.robot.approach import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S
     tr = planned[mode]
     lines = [l.strip() for l in trajectory_urscript(tr).splitlines()]
     assert lines[0] == "def pbd_program():" and lines[-2] == "end" and lines[-1] == "pbd_program()"
@@ -115,7 +115,7 @@ def test_gated_exports_refuse_an_unchecked_trajectory(tmp_path, planned, robot):
     from pbd_robot.dryrun import DryRunSettings, dry_run
     from pbd_robot.errors import DryRunFailed
     from pbd_robot.testing import waypoint_trajectory
-    from pbd_robot.robot.stream import slow_down
+    from pbd_robot.robot.retime import slow_down
     tr = waypoint_trajectory(robot, 0.3, seed=1)
     ok = dry_run(tr, DryRunSettings(tracking=False), robot)
     assert ok.passed

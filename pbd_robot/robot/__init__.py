@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from ..errors import InputError
 from .base import Robot, RobotBase, RobotState
-from .stream import ExecutionReport, Resumption, execution_csv, resume_from, save_execution, slow_down, stream
+from .execution import ExecutionReport, execution_csv, save_execution
+from .retime import Resumption, resume_from, slow_down
+from .stream import stream
 
 
 def parse_address(address: str) -> tuple[str, str]:

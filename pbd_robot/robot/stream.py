@@ -1,6 +1,7 @@
 """Streaming a trajectory to a Robot, one sample per control period, with the checks
-that keep the arm safe; plus the two trajectory transformations replay needs (uniform
-slow-down, resumption after a stop).
+that keep the arm safe. Beside it: the approach move (:mod:`.approach`), the report of
+what happened (:mod:`.execution`) and the two trajectory transformations replay needs,
+uniform slow-down and resumption after a stop (:mod:`.retime`).
 
 :func:`stream` (shared by every backend):
 
@@ -52,220 +53,21 @@ trajectory's joint acceleration limits allow where it is.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
-from dataclasses import dataclass
 from typing import Callable, Mapping
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline
 
 from ..errors import DryRunFailed, InputError, PlanError
-from ..files import atomic_write_text
-from ..geometry import closest_on_polyline, min_jerk, rotvec_from_matrix
-from ..trajectory.events import retime_events
+from ..geometry import closest_on_polyline
 from ..trajectory.model import Trajectory, check_limits
-from ..trajectory.timing import time_joint_line
-from .base import MOVE_JERK_PER_ACCELERATION, Robot, RobotState
+from .approach import APPROACH_ACCELERATION_RAD_S2, APPROACH_SPEED_RAD_S, APPROACH_TOLERANCE_RAD, Approach, approach_move
+from .base import Robot, RobotState
+from .execution import ExecutionReport, OutputSwitch
 
-APPROACH_SPEED_RAD_S = 0.3        # leading joint speed of the soft approach
-APPROACH_ACCELERATION_RAD_S2 = 0.6
-APPROACH_TOLERANCE_RAD = 2e-3     # closer than this to the first sample: no approach move
 OVERRIDE_RATE_PER_S = 2.0         # the speed override's progress rate changes at most this fast [1/s]
 OVERRIDE_RATE_ACCEL_PER_S2 = 8.0  # ... and its change itself at most this fast [1/s^2]
 OVERRIDE_MIN = 0.05               # the smallest override a speed_scale() answer is raised to
-
-
-@dataclass(frozen=True, eq=False)
-class Approach:
-    """The move from where the arm is to a trajectory's first sample, as it is rehearsed and
-    as ``move_joint`` runs it: the straight joint line, from rest to rest.
-
-    q_from : (6,) the arm's joints [rad]; trajectory : the move as a Trajectory (its own
-    hash, the trajectory's limits; what ``rehearse`` dry-runs)
-    largest_rad, joint : the largest joint motion [rad] and its joint (0..5)
-    speed_rad_s, acceleration_rad_s2 : the leading joint's speed and acceleration (the
-        speed lowered where the TCP would exceed the trajectory's TCP speed limit)
-    """
-    q_from: np.ndarray
-    trajectory: Trajectory
-    largest_rad: float
-    joint: int
-    speed_rad_s: float
-    acceleration_rad_s2: float
-
-    @property
-    def duration_s(self) -> float:
-        return self.trajectory.duration_s
-
-    def summary(self) -> str:
-        return (f"approach to the first sample: largest joint motion {self.largest_rad:.3f} rad "
-                f"({math.degrees(self.largest_rad):.1f} deg, joint {self.joint + 1}) in {self.duration_s:.1f} s, "
-                f"leading joint at most {self.speed_rad_s:.2f} rad/s")
-
-
-def approach_move(model, q_from, traj: Trajectory, speed: float = APPROACH_SPEED_RAD_S,
-                  acceleration: float = APPROACH_ACCELERATION_RAD_S2) -> Approach | None:
-    """The approach from joints ``q_from`` (6,) [rad] to ``traj.q[0]`` with ``model`` (the
-    RobotModel with the trajectory's TCP), or None when the arm is within
-    APPROACH_TOLERANCE_RAD of it. The leading joint moves at most ``speed`` [rad/s] and
-    ``acceleration`` [rad/s^2] (jerk MOVE_JERK_PER_ACCELERATION times that), slower where
-    the TCP would exceed the trajectory's TCP speed limit."""
-    q_from = np.asarray(q_from, dtype=float).reshape(6)
-    d = traj.q[0] - q_from
-    largest = float(np.abs(d).max())
-    if largest <= APPROACH_TOLERANCE_RAD:
-        return None
-    vmax = traj.limits.tcp_speed_max
-    if math.isfinite(vmax):
-        # TCP path length per radian of the leading joint, worst along the line
-        line = q_from + np.linspace(0.0, 1.0, 65)[:, None] * d
-        P = np.stack([model.fk_tcp(q)[:3, 3] for q in line])
-        per_rad = float(np.linalg.norm(np.diff(P, axis=0), axis=1).max()) / (largest / 64)
-        if per_rad > 0:
-            speed = min(speed, 0.9 * vmax / per_rad)
-    move = time_joint_line(q_from, traj.q[0], speed, acceleration, MOVE_JERK_PER_ACCELERATION * acceleration,
-                           traj.period_s)
-    n = len(move.q)
-    T = np.stack([model.fk_tcp(q) for q in move.q])
-    t = Trajectory(robot=traj.robot, period_s=traj.period_s, t=np.arange(n) * traj.period_s, q=move.q, qd=move.qd,
-                   qdd=move.qdd, T_base_tcp=T, limits=traj.limits, speed=traj.speed, mode="waypoints",
-                   demo_hash=f"approach to {traj.trajectory_hash} from {np.round(q_from, 6).tolist()}",
-                   knots=np.array([0, n - 1]), segments=("joint",))
-    return Approach(q_from, t, largest, int(np.argmax(np.abs(d))), float(speed), float(acceleration))
-
-
-@dataclass(frozen=True, eq=False)
-class ExecutionReport:
-    """What happened while streaming.
-
-    sample : (K,) trajectory sample index sent in each executed period
-    t_s : (K,) its planned time [s]
-    sent_s : (K,) when its target was sent, on the robot's clock from the stream's first
-        target [s] (on schedule: t_s - t_s[0])
-    lateness_s : (K,) how late it was sent against the stream's absolute schedule [s]
-    measured_s : (K,) when the measurement of that period was taken, on the controller's
-        clock [s] (UR: the RTDE ``timestamp``)
-    q : (K, 6) measured joints in that period [rad]; qd : (K, 6) measured joint speeds [rad/s]
-    T_base_tcp : (K, 4, 4) measured TCP [m]
-    deviation_m : (K,) distance of the measured TCP from the planned TCP of that sample [m]
-        (a servo that lags its targets shows here as its lag times the speed)
-    path_deviation_m : (K,) distance of the measured TCP from the planned TCP path (the
-        polyline through the planned samples up to the last one sent), whenever it got
-        there: how well the path itself is followed [m]
-    period_s : the control period [s]
-    stopped_sample, stopped_t_s : the last sample sent and its planned time when the
-        stream did not complete (None if it did)
-    cause : why it stopped ('' if completed); state : the robot state at the end
-    fault_seen_s, stop_issued_s : on the robot's clock [s], when the fault was seen and
-        when ``stop`` was called (None if completed)
-    settle_s : how long the last sample was held after the stream [s] (0: no hold)
-    settled : False if the hold ended at its time limit, not within its tolerance
-    final_error_rad : largest joint distance of the arm from the last sample after the
-        final stop [rad] (None if the stream did not complete)
-    stream_start_s : the robot clock when the first target was sent [s] (the schedule's t0)
-    output_lag_s : how much later than planned the outputs were commanded: the servo's lag [s]
-    outputs : every process output set, in order (:class:`OutputSwitch`), the safe state last
-    safe_state_s : robot clock when the outputs were put in their safe state [s] (None: the
-        trajectory has no process outputs); safe_state_error : why that failed ('' if it did not)
-    safe_state_xyz_m : (3,) the measured TCP then, base frame [m] (None if never measured)
-    """
-    trajectory_hash: str
-    address: str
-    completed: bool
-    n_samples: int
-    sample: np.ndarray
-    t_s: np.ndarray
-    sent_s: np.ndarray
-    lateness_s: np.ndarray
-    measured_s: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    T_base_tcp: np.ndarray
-    deviation_m: np.ndarray
-    path_deviation_m: np.ndarray
-    period_s: float
-    stopped_sample: int | None
-    stopped_t_s: float | None
-    cause: str
-    state: str
-    fault_seen_s: float | None = None
-    stop_issued_s: float | None = None
-    approach_rad: float = 0.0
-    settle_s: float = 0.0
-    settled: bool = True
-    final_error_rad: float | None = None
-    stream_start_s: float | None = None
-    output_lag_s: float = 0.0
-    outputs: tuple = ()
-    safe_state_s: float | None = None
-    safe_state_error: str = ""
-    safe_state_xyz_m: tuple | None = None
-
-    @property
-    def max_deviation_m(self) -> float:
-        return float(self.deviation_m.max(initial=0.0))
-
-    @property
-    def max_path_deviation_m(self) -> float:
-        return float(self.path_deviation_m.max(initial=0.0))
-
-    @property
-    def streamed_s(self) -> float:
-        """From the first target sent to the last [s]."""
-        return float(self.sent_s[-1] - self.sent_s[0]) if len(self.sent_s) else 0.0
-
-    @property
-    def planned_s(self) -> float:
-        """The planned time between the first and the last sample sent [s]."""
-        return float(self.t_s[-1] - self.t_s[0]) if len(self.t_s) else 0.0
-
-    def lateness(self) -> dict:
-        """Lateness per period [s]: p50, p99, max, and how many periods were late by more
-        than half a period."""
-        x = np.asarray(self.lateness_s, dtype=float)
-        if not len(x):
-            return {"p50_s": 0.0, "p99_s": 0.0, "max_s": 0.0, "late_periods": 0, "periods": 0}
-        return {"p50_s": float(np.percentile(x, 50)), "p99_s": float(np.percentile(x, 99)), "max_s": float(x.max()),
-                "late_periods": int(np.sum(x > 0.5 * self.period_s)), "periods": int(len(x))}
-
-    def summary(self) -> str:
-        head = (f"replay on {self.address}: {len(self.sample)} of {self.n_samples} samples, "
-                f"worst TCP deviation from the planned path {self.max_path_deviation_m * 1e3:.3f} mm "
-                f"(from the sample planned for that moment {self.max_deviation_m * 1e3:.3f} mm)")
-        if self.planned_s > 0:
-            lat = self.lateness()
-            head += (f"; streamed in {self.streamed_s:.3f} s of {self.planned_s:.3f} s planned "
-                     f"(x{self.streamed_s / self.planned_s:.4f}), lateness per period p50 {lat['p50_s'] * 1e3:.3f} / "
-                     f"p99 {lat['p99_s'] * 1e3:.3f} / max {lat['max_s'] * 1e3:.1f} ms, "
-                     f"{lat['late_periods']} of {lat['periods']} periods late by over half a period")
-        if self.completed:
-            tail = " - completed"
-            if self.final_error_rad is not None:
-                tail += f"; final joint error {self.final_error_rad * 1e3:.3f} mrad"
-            if self.settle_s > 0:
-                tail += f" after holding the last sample {self.settle_s:.2f} s"
-                if not self.settled:
-                    tail += " (did not settle within its time limit)"
-            return head + tail + self._outputs_text()
-        return (head + f"; STOPPED at sample {self.stopped_sample} (t = {self.stopped_t_s:.3f} s): {self.cause}"
-                f" (robot state: {self.state})" + self._outputs_text())
-
-    def _outputs_text(self) -> str:
-        if self.safe_state_s is None:
-            return ""
-        switched = sum(1 for o in self.outputs if not o.why.startswith("safe state"))
-        safe = ", ".join(f"{o.output} {_value_text(o.value)}" for o in self.outputs if o.why.startswith("safe state"))
-        where = ("" if self.safe_state_xyz_m is None else
-                 " with the TCP at (" + ", ".join(f"{x * 1e3:.1f}" for x in self.safe_state_xyz_m) + ") mm")
-        if self.safe_state_error:
-            return (f"; {switched} process output switch(es); SAFE STATE NOT CONFIRMED: {self.safe_state_error}: "
-                    "check the process outputs on the controller")
-        after = ""
-        if self.fault_seen_s is not None:
-            after = f" {(self.safe_state_s - self.fault_seen_s) * 1e3:.2f} ms after the fault was seen,"
-        return f"; {switched} process output switch(es); outputs in their safe state ({safe}){after}{where}"
 
 
 def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: float | None = None,
@@ -439,22 +241,6 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         settle_s=settle_s, settled=settled, final_error_rad=final_err, stream_start_s=t0, output_lag_s=outputs.lag_s,
         outputs=tuple(outputs.log), safe_state_s=outputs.safe_s, safe_state_error=outputs.safe_error,
         safe_state_xyz_m=outputs.safe_xyz)
-
-
-@dataclass(frozen=True)
-class OutputSwitch:
-    """A process output set during a stream: in the period that sent ``sample``, ``sent_s``
-    after the stream's first target [s] (robot clock), ``output`` to ``value``; ``why``: the
-    event's name, or ``safe state: CAUSE``."""
-    sample: int
-    sent_s: float | None
-    output: str
-    value: float | bool
-    why: str
-
-
-def _value_text(v) -> str:
-    return ("on" if v else "off") if isinstance(v, bool) else f"{float(v):g}"
 
 
 class _ProcessOutputs:
@@ -684,149 +470,3 @@ def _check_streamable(robot, traj: Trajectory, approval) -> None:
                                f"{traj.trajectory_hash[:12]} failed")
 
 
-# --- executed samples as CSV ---------------------------------------------------------------
-
-def execution_csv(report: ExecutionReport, traj: Trajectory) -> str:
-    """CSV text, one row per executed period: the sample, its planned time ``t_s`` [s],
-    when its target was sent ``sent_s`` (robot clock from the first target) and how late
-    ``lateness_s`` [s], when the measurement of that period was taken ``measured_s`` (the
-    controller's clock) [s]; planned and measured joints [rad] and joint speeds [rad/s];
-    planned and measured TCP (x y z [m], rx ry rz UR rotation vector [rad]) and the TCP
-    deviations [m] (from the sample's planned TCP, and from the planned path)."""
-    out = io.StringIO()
-    w = csv.writer(out, lineterminator="\n")
-    w.writerow(["sample", "t_s", "sent_s", "lateness_s", "measured_s"]
-               + [f"q{j}_plan_rad" for j in range(1, 7)] + [f"q{j}_rad" for j in range(1, 7)]
-               + [f"qd{j}_plan_rad_s" for j in range(1, 7)] + [f"qd{j}_rad_s" for j in range(1, 7)]
-               + [f"{c}_plan" for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")]
-               + [c for c in ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad")] + ["deviation_m", "path_deviation_m"])
-    for i, k in enumerate(report.sample):
-        Tp, Tm = traj.T_base_tcp[k], report.T_base_tcp[i]
-        row = [int(k), f"{traj.t[k]:.6f}", f"{report.sent_s[i]:.6f}", f"{report.lateness_s[i]:.6f}",
-               f"{report.measured_s[i]:.6f}"]
-        row += [f"{x:.9f}" for x in traj.q[k]] + [f"{x:.9f}" for x in report.q[i]]
-        row += [f"{x:.9f}" for x in traj.qd[k]] + [f"{x:.9f}" for x in report.qd[i]]
-        row += [f"{x:.9f}" for x in np.r_[Tp[:3, 3], rotvec_from_matrix(Tp[:3, :3])]]
-        row += [f"{x:.9f}" for x in np.r_[Tm[:3, 3], rotvec_from_matrix(Tm[:3, :3])]]
-        row += [f"{report.deviation_m[i]:.9f}", f"{report.path_deviation_m[i]:.9f}"]
-        w.writerow(row)
-    return out.getvalue()
-
-
-def save_execution(report: ExecutionReport, traj: Trajectory, path) -> None:
-    """Write :func:`execution_csv` atomically to ``path``."""
-    atomic_write_text(path, execution_csv(report, traj))
-
-
-# --- trajectory transformations for replay ---------------------------------------------------
-
-def _resample(robot_model, traj: Trajectory, sigma: np.ndarray, sigma_d: np.ndarray, sigma_dd: np.ndarray,
-              speed: float, tag: str) -> Trajectory:
-    """The trajectory's path at source times sigma (M,) [s] with d sigma / dt and d2 sigma / dt2:
-    cubic Hermite through the samples (positions and velocities)."""
-    spl = CubicHermiteSpline(traj.t, traj.q, traj.qd, axis=0)
-    q = spl(sigma)
-    qd = spl(sigma, 1) * sigma_d[:, None]
-    qdd = spl(sigma, 2) * (sigma_d ** 2)[:, None] + spl(sigma, 1) * sigma_dd[:, None]
-    q[-1] = traj.q[-1] if sigma[-1] >= traj.t[-1] else q[-1]
-    T = np.stack([robot_model.fk_tcp(x) for x in q])
-    n = len(q)
-    kt = np.interp(np.asarray(traj.t)[traj.knots], sigma, np.arange(n))
-    knots = np.unique(np.clip(np.round(kt).astype(int), 0, n - 1))
-    if len(knots) < 2:
-        knots = np.array([0, n - 1])
-    segs = tuple(traj.segments[:len(knots) - 1]) if len(traj.segments) >= len(knots) - 1 else ("path",) * (len(knots) - 1)
-    return Trajectory(robot=traj.robot, period_s=traj.period_s, t=np.arange(n) * traj.period_s, q=q, qd=qd, qdd=qdd,
-                      T_base_tcp=T, limits=traj.limits, speed=speed, mode=traj.mode,
-                      demo_hash=f"{traj.demo_hash}|{tag}", knots=knots, segments=segs,
-                      events=retime_events(traj.events, sigma, T[:, :3, 3], traj.period_s),
-                      provenance=traj.provenance)
-
-
-def slow_down(robot_model, traj: Trajectory, factor: float) -> Trajectory:
-    """The same path ``factor`` (0 < factor <= 1) times as fast: t' = t / factor, sampled at
-    the same period. Velocities scale by factor, accelerations by factor^2, so the
-    trajectory's limits hold with margin. The result has its own hash (dry-run it)."""
-    if not (0.0 < factor <= 1.0):
-        raise InputError(f"speed factor must be in (0, 1], got {factor}")
-    if factor == 1.0:
-        return traj
-    dur = traj.duration_s / factor
-    n = int(math.ceil(dur / traj.period_s - 1e-9)) + 1
-    sigma = np.minimum(np.arange(n) * traj.period_s * factor, traj.duration_s)
-    one = np.full(n, factor)
-    return _resample(robot_model, traj, sigma, one, np.zeros(n), traj.speed * factor, f"slowed x{factor:g}")
-
-
-@dataclass(frozen=True, eq=False)
-class Resumption:
-    """The rest of a trajectory from ``from_sample`` on, starting at rest.
-
-    trajectory : the resumed trajectory (its own hash, to be dry-run)
-    source_t_s : (M,) time in the original trajectory of each sample [s]
-    speed : the fraction of the original timing the rest runs at
-    ramp_s : how long the ramp-up from standstill takes [s]
-    """
-    trajectory: Trajectory
-    source_t_s: np.ndarray
-    from_sample: int
-    ramp_s: float
-    speed: float
-
-
-def resume_from(robot_model, traj: Trajectory, from_sample: int, speed: float = 0.7,
-                ramp_s: float | None = None) -> Resumption:
-    """The path of ``traj`` from sample ``from_sample`` to its end, starting at rest.
-
-    The samples stay on the rehearsed path; only the progress along it is re-timed: its
-    rate ramps from standstill to ``speed`` (0 < speed < 1) times the original over
-    ``ramp_s`` (quintic smooth step) and stays there. Running the rest slower leaves room
-    (1 - speed^2 of each acceleration limit) for the ramp's own acceleration, so the
-    trajectory's limits hold even where the original was time-optimal. ``ramp_s``
-    default: the shortest of 0.2 s * 2^k that passes ``check_limits``."""
-    if not (0 <= from_sample < len(traj)):
-        raise InputError(f"cannot resume from sample {from_sample}: the trajectory has {len(traj)} samples")
-    if not (0.0 < speed < 1.0):
-        raise InputError(f"resume speed must be in (0, 1), got {speed}")
-    t0 = float(traj.t[from_sample])
-    rest = traj.duration_s - t0
-    dt = traj.period_s
-    tries = [ramp_s] if ramp_s is not None else [0.2 * 2 ** k for k in range(7)]
-    last_err = ""
-    for T_r in tries:
-        n_ramp = max(int(math.ceil(T_r / dt)), 1)
-        T_r = n_ramp * dt
-        # progress rate f * smoothstep(tau / T_r); distance covered in the ramp: f T_r / 2
-        total = T_r + max(rest - speed * T_r / 2, 0.0) / speed
-        n = int(math.ceil(total / dt - 1e-9)) + 1
-        tau = np.arange(n) * dt
-        x = np.clip(tau / T_r, 0.0, 1.0)
-        in_ramp = tau < T_r
-        s_d = speed * min_jerk(x)
-        s_dd = np.where(in_ramp, speed * 30 * x ** 2 * (1 - x) ** 2 / T_r, 0.0)
-        s = np.where(in_ramp, speed * T_r * x ** 4 * (2.5 - 3 * x + x ** 2), speed * (T_r / 2 + (tau - T_r)))
-        sigma = np.minimum(t0 + s, traj.duration_s)
-        done = sigma >= traj.duration_s
-        s_d, s_dd = np.where(done, 0.0, s_d), np.where(done, 0.0, s_dd)
-        out = _resample(robot_model, traj, sigma, s_d, s_dd, traj.speed * speed, f"resumed from sample {from_sample}")
-        out = _restore_outputs(out, traj, t0)
-        bad = check_limits(out)
-        if not bad:
-            return Resumption(out, sigma, from_sample, T_r, speed)
-        last_err = str(bad[0])
-    raise PlanError(f"cannot ramp up from standstill at sample {from_sample} within the limits ({last_err})")
-
-
-def _restore_outputs(resumed: Trajectory, traj: Trajectory, t0: float) -> Trajectory:
-    """A resumed trajectory starts with the process outputs as the original had set them by
-    its source time t0 [s] (a stop put them in their safe state): an event at sample 0 for
-    each output that was switched on (true or above 0)."""
-    from dataclasses import replace
-    from ..trajectory.events import TrajectoryEvent, output_states
-    p0 = tuple(float(x) for x in resumed.T_base_tcp[0, :3, 3])
-    last = {e.output: e for e in traj.events if e.t < t0}
-    restore = [TrajectoryEvent(f"{last[o].name} (restored)", 0.0, 0, o, v, 0.0, 0.0, p0)
-               for o, v in sorted(output_states(traj.events, t0).items()) if v]
-    if not restore:
-        return resumed
-    return replace(resumed, events=tuple(restore) + tuple(resumed.events), trajectory_hash="")

@@ -571,7 +571,7 @@ class Station:
         """What the operator must confirm before a replay on a real arm."""
         from ..export import load_trajectory
         from ..robot import parse_address
-        from ..robot.stream import APPROACH_SPEED_RAD_S
+        from ..robot.approach import APPROACH_SPEED_RAD_S
         parse_address(robot)
         row = self.trajectory_row(trajectory_id)
         traj = load_trajectory(self.store.root / row["path"])
