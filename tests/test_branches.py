@@ -54,6 +54,48 @@ def test_no_configuration_clear_is_refused_naming_where(robot):
     assert str(e.value).count("fixture") >= 2      # each configuration says where it fails
 
 
+def test_a_configuration_followed_in_chunks_is_the_path_ik_of_all_knots(robot):
+    """choose_branch follows each configuration a few knots at a time and leaves it at its first
+    problem: the chosen one's joints and report are what one path IK of every knot gives, and a
+    rejected one is rejected at the knot where the whole path's check finds its first problem."""
+    from pbd_robot.trajectory.branches import CHUNK_KNOTS, _candidates, _follow, choose_branch
+    from pbd_robot.sim.arm import PyBulletArm
+    from pbd_robot.trajectory import decimate, smooth_path, tcp_poses
+    sd = _near_table_demo(1)
+    T = smooth_path(sd.demo.times, tcp_poses(sd.demo, sd.T_base_cam))
+    T_knots = T[decimate(T, 0.3e-3, math.radians(0.5), 0.05, math.radians(10))]
+    assert len(T_knots) > 2 * CHUNK_KNOTS
+    cell = Cell()
+    choice = choose_branch(robot, T_knots, robot.ik(T_knots[0]), cell)
+    whole = robot.ik_path(T_knots, choice.q_start)
+    np.testing.assert_array_equal(choice.q_knots, whole.q)
+    assert choice.report.flags == whole.report.flags and choice.report.details == whole.report.details
+    for name in ("joint_margin", "manipulability", "sigma_min", "wrist", "elbow", "shoulder_m", "max_joint_step"):
+        np.testing.assert_array_equal(getattr(choice.report, name), getattr(whole.report, name))
+    # every configuration: rejected exactly when the whole path's IK or its collision check
+    # (each knot and half-way, found the slow way) finds a problem, at one of those knots
+    arm, rejected = PyBulletArm(robot, cell=cell), 0
+    try:
+        for q0 in _candidates(robot, T_knots[0], robot.ik(T_knots[0])):
+            _, _, why = _follow(robot, T_knots, q0, arm, str, "path", 0.3)
+            full = robot.ik_path(T_knots, q0)
+            first_flag = int(full.report.failing[0]) if len(full.report.failing) else len(T_knots)
+            hit = len(T_knots)
+            for k in range(2 * len(T_knots) - 1):
+                q = full.q[k // 2] if k % 2 == 0 else 0.5 * (full.q[k // 2] + full.q[k // 2 + 1])
+                arm.set_joints(q)
+                if arm.closest(0.05)[0] < 0:
+                    hit = k // 2
+                    break
+            assert (why == "") == (min(first_flag, hit) == len(T_knots))
+            if why:      # within a chunk an IK problem is named before a collision, as over the whole path
+                assert int(why.split(":")[0].split(" ")[0]) in (first_flag, hit)
+                rejected += 1
+        assert rejected >= 3
+    finally:
+        arm.close()
+
+
 def _still(model, q, T_flange_tcp, n=50):
     """A trajectory resting at joints q (n samples)."""
     Q = np.repeat(np.asarray(q, dtype=float)[None], n, 0)

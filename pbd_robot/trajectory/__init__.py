@@ -35,7 +35,8 @@ Stages (each a plain function of plain values; :func:`plan` runs them in order):
    sample by finite differences; a violation is a :class:`PlanError`.
 
 The package: :mod:`.model` (limits, the trajectory value, the limit check),
-:mod:`.filtering` (stages 1-4), :mod:`.waypoints` (stage 5), :mod:`.timing` (stage 6),
+:mod:`.filtering` (stages 1-4), :mod:`.waypoints` (stage 5), :mod:`.branches` (the arm's
+configuration) and :mod:`.timing` (stage 6), :mod:`.deviation` (the path check of stage 7),
 :mod:`.planner` (:func:`plan`, stage 7). Its public names are importable from here.
 """
 

@@ -4,9 +4,10 @@ A UR arm reaches most poses in up to eight configurations (shoulder, elbow, wris
 :func:`~pbd_robot.ur_ik.ur_ik_branches`); path IK keeps the one it starts in. The
 nearest to a seed is not always a good one: the upper arm may lie in the table, or the
 path may cross a singularity in it. :func:`choose_branch` follows the path's knots in
-every configuration of its first pose, keeps those that reach every knot without a flip
-or a singularity and with every link (and the tool) clear of the cell at every knot and
-half-way between knots, and takes the clearest (clearance counted up to
+every configuration of its first pose (a few knots at a time, leaving a configuration at
+its first problem), keeps those that reach every knot without a flip or a singularity and
+with every link (and the tool) clear of the cell at every knot and half-way between
+knots, and takes the clearest (clearance counted up to
 ``CLEAR_ENOUGH_M``; then the nearest to the preferred seed). When none can, the
 PlanError names, for each configuration, where it fails.
 """
@@ -70,6 +71,56 @@ def _candidates(robot, T_first: np.ndarray, q_pref: np.ndarray) -> list[np.ndarr
     return out[:1] + rest
 
 
+CHUNK_KNOTS = 8      # a configuration is followed this many knots at a time, and left at its first problem
+
+
+def _follow(robot, T_knots, q0, arm, where, what, max_joint_step):
+    """Follow the knots from q0, CHUNK_KNOTS at a time: path IK, then (with ``arm``) every
+    link clear of the cell at each knot and half-way to the next. Returns (PathIK of all
+    knots or None, clearance [m] (nan: not checked), why it fails or ""), stopping at the
+    first chunk with a problem (the rest would not change the verdict). PlanError when a
+    knot is out of reach (in one configuration: in every one), naming every such knot."""
+    from ..reachability import PathIK, ReachabilityReport
+    parts, clearance, prev = [], (math.inf if arm is not None else math.nan), None
+    for a in range(0, len(T_knots), CHUNK_KNOTS):
+        b = min(a + CHUNK_KNOTS, len(T_knots))
+        ik = robot.ik_path(T_knots[a:b], q0 if prev is None else prev, max_joint_step=max_joint_step)
+        if not ik.report.reachable.all():
+            full = robot.ik_path(T_knots, q0, max_joint_step=max_joint_step)   # name every one
+            unreachable = np.flatnonzero(~full.report.reachable)
+            parts_ = [f"{where(int(i))}: {full.report.details[i]}" for i in unreachable[:8]]
+            more = f"; ... and {len(unreachable) - 8} more" if len(unreachable) > 8 else ""
+            raise PlanError(f"{what}: part of it cannot be reached, refusing to plan: " + "; ".join(parts_) + more)
+        if not ik.report.ok:
+            i = int(ik.report.failing[0])
+            detail = ik.report.details[i]
+            if a and i == 0:          # the chunk's start is the previous knot, not the path's start
+                detail = detail.replace("from the start", "from the previous sample")
+            return None, clearance, f"{where(a + i)}: {detail}"
+        if arm is not None:
+            # each knot and half-way to the next: knot, mid, knot, ..., from the last knot of
+            # the chunk before (checked there) when there is one
+            Q = ik.q if prev is None else np.vstack([prev[None], ik.q])
+            points = np.empty((2 * len(Q) - 1, Q.shape[1]))
+            points[0::2], points[1::2] = Q, 0.5 * (Q[1:] + Q[:-1])
+            first = a if prev is None else a - 1          # the knot of Q[0]
+            for k in range(0 if prev is None else 1, len(points)):
+                arm.set_joints(points[k])
+                slack, who = arm.closest(CLEAR_ENOUGH_M)
+                clearance = min(clearance, slack)
+                if slack < 0:
+                    return None, clearance, f"{where(first + k // 2)}{'' if k % 2 == 0 else ' (and the next knot)'}: {who}"
+        parts.append(ik)
+        prev = ik.q[-1]
+    reps = [p.report for p in parts]
+    report = ReachabilityReport(
+        reachable=np.concatenate([r.reachable for r in reps]), flags=sum((r.flags for r in reps), ()),
+        details=sum((r.details for r in reps), ()),
+        **{k: np.concatenate([getattr(r, k) for r in reps]) for k in
+           ("joint_margin", "manipulability", "sigma_min", "wrist", "elbow", "shoulder_m", "max_joint_step")})
+    return PathIK(np.concatenate([p.q for p in parts]), report), clearance, ""
+
+
 def choose_branch(robot, T_knots: np.ndarray, q_pref: np.ndarray, cell=None,
                   where: Callable[[int], str] = str, what: str = "the path",
                   max_joint_step: float = 0.3) -> BranchChoice:
@@ -89,31 +140,7 @@ def choose_branch(robot, T_knots: np.ndarray, q_pref: np.ndarray, cell=None,
         good, rejected = [], []
         for n, q0 in enumerate(cands):
             label = f"{n + 1} ({_label(q0)})"
-            ik = robot.ik_path(T_knots, q0, max_joint_step=max_joint_step)
-            unreachable = np.flatnonzero(~ik.report.reachable)
-            if len(unreachable):      # out of reach in one configuration: in every one
-                parts = [f"{where(int(i))}: {ik.report.details[i]}" for i in unreachable[:8]]
-                more = f"; ... and {len(unreachable) - 8} more" if len(unreachable) > 8 else ""
-                raise PlanError(f"{what}: part of it cannot be reached, refusing to plan: " + "; ".join(parts) + more)
-            if not ik.report.ok:
-                i = int(ik.report.failing[0])
-                rejected.append((label, f"{where(i)}: {ik.report.details[i]}"))
-                continue
-            clearance, why = math.nan, ""
-            if arm is not None:
-                Q = ik.q
-                mid = 0.5 * (Q[1:] + Q[:-1])
-                points = np.empty((2 * len(Q) - 1, Q.shape[1]))
-                points[0::2], points[1::2] = Q, mid
-                clearance = math.inf
-                for k, q in enumerate(points):
-                    arm.set_joints(q)
-                    slack, who = arm.closest(CLEAR_ENOUGH_M)
-                    clearance = min(clearance, slack)
-                    if slack < 0:
-                        at = k // 2
-                        why = f"{where(at)}{'' if k % 2 == 0 else ' (and the next knot)'}: {who}"
-                        break
+            ik, clearance, why = _follow(robot, T_knots, q0, arm, where, what, max_joint_step)
             if why:
                 rejected.append((label, why))
                 continue
