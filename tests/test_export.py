@@ -11,7 +11,8 @@ from pbd_robot.errors import InputError
 from pbd_robot.export import (UR_JOINT_NAMES, export_trajectory, load_trajectory, read_csv, save_trajectory,
                               trajectory_ros_yaml, trajectory_urscript)
 from pbd_robot.geometry import transform_points
-from pbd_robot.handeye import calibrate_touch_points, save_handeye
+from pbd_robot.handeye import calibrate_touch_points
+from pbd_robot.handeye_files import save_handeye
 from pbd_robot.kinematics import load_robot
 from pbd_robot.testing import synthetic_demo
 from pbd_robot.trajectory import PlanRequest, plan
@@ -113,7 +114,7 @@ def test_gated_exports_refuse_an_unchecked_trajectory(tmp_path, planned, robot):
     and nothing written; --unchecked writes it with a warning on top."""
     from pbd_robot.dryrun import DryRunSettings, dry_run
     from pbd_robot.errors import DryRunFailed
-    from pbd_robot.bench.dryrun import waypoint_trajectory
+    from pbd_robot.testing import waypoint_trajectory
     from pbd_robot.robot.stream import slow_down
     tr = waypoint_trajectory(robot, 0.3, seed=1)
     ok = dry_run(tr, DryRunSettings(tracking=False), robot)

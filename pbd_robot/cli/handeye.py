@@ -12,8 +12,8 @@ import numpy as np
 from ..tables import format_table
 from ..errors import InputError
 from ..geometry import rotvec_from_matrix
-from ..handeye import (ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points, load_pose_pairs,
-                       load_touch_points, save_handeye)
+from ..handeye import ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points
+from ..handeye_files import load_pose_pairs, load_touch_points, save_handeye
 from ..provenance import samples_source_kind
 from . import input_path
 
@@ -234,12 +234,12 @@ def _record_robot(args, kind, host, flange, touch, jogged, stack):
 
 
 def _record_source(args, source_kind, robot, flange, extra, tool):
-    from ..vision import sources as S
+    from ..vision.camera_source import CameraSettings, CameraSource
     if source_kind == "cameras":
         rest = args.source[1:]
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
-        return S.CameraSource(rest[0].split(","), S.CameraSettings(
+        return CameraSource(rest[0].split(","), CameraSettings(
             width=args.width, height=args.height, exposure=args.exposure,
             auto_exposure=False if args.exposure is not None else None))
     if len(args.source) != 1:
@@ -258,7 +258,7 @@ _SIM_TOUCH_TCP = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0.15], [0
 
 def _tour_settings(args):
     from ..geometry import make_T
-    from ..handeye_record import TourSettings
+    from ..handeye_tour import TourSettings
     _positive(args, "tilt_deg", "spin_deg", "spread_mm", "tool_offset_mm", "speed_rad_s", "acceleration_rad_s2")
     return TourSettings(poses=args.poses, tilt_rad=math.radians(args.tilt_deg), spin_rad=math.radians(args.spin_deg),
                         spread_m=args.spread_mm * 1e-3, T_flange_tool=make_T(np.eye(3), [0, 0, args.tool_offset_mm * 1e-3]),
@@ -280,7 +280,8 @@ def _center(args):
 def _record_tour(args, kind, robot, flange, camera, header):
     from ..dryrun import load_cell_or_default
     from ..errors import DryRunFailed
-    from ..handeye_record import plan_tour, record_tour
+    from ..handeye_record import record_tour
+    from ..handeye_tour import plan_tour
     settings = _tour_settings(args)
     start = camera.measure()
     if not start.valid:
@@ -309,7 +310,8 @@ def _ask(text: str) -> bool:
 
 
 def _record_jogged(args, robot, camera, header, extra):
-    from ..handeye_record import plan_tour, record_jogged
+    from ..handeye_record import record_jogged
+    from ..handeye_tour import plan_tour
     if "model" in extra:     # the simulated arm: the stand-in operator jogs it through generated poses
         from ..sim.calibration_view import SimulatedJogger
         tour = plan_tour(extra["model"], np.asarray(robot.joint_positions()), _tour_settings(args))
