@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import replace
 
 import numpy as np
 
 from ..tables import format_table
 from ..errors import InputError
 from ..geometry import rotvec_from_matrix
-from ..handeye import (ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points, load_pose_pairs,
-                       load_touch_points, save_handeye)
+from ..handeye import ExpectedNoise, HandEyeResult, calibrate_robot_held, calibrate_touch_points
+from ..handeye_files import load_pose_pairs, load_touch_points, save_handeye
+from ..provenance import samples_source_kind
 from . import input_path
 
 DEFAULT_OUT = "calib/handeye.yaml"
@@ -68,6 +70,7 @@ def _calibrate_handeye(args) -> int:
     noise = ExpectedNoise(args.noise_mm * 1e-3, math.radians(args.noise_deg))
     A, B, labels = load_pose_pairs(args.samples)
     result = calibrate_robot_held(A, B, labels=labels, noise=noise, drop_outliers=not args.keep_outliers)
+    result = replace(result, source_kind=samples_source_kind(args.samples))
     _report(result)
     print(f"wrote {save_handeye(result, args.out or DEFAULT_OUT)}")
     return 0
@@ -82,6 +85,7 @@ def _calibrate_touch(args) -> int:
     P_base, P_cam, labels = load_touch_points(args.points)
     result = calibrate_touch_points(P_base, P_cam, labels=labels, noise_m=args.noise_mm * 1e-3,
                                     drop_outliers=not args.keep_outliers)
+    result = replace(result, source_kind=samples_source_kind(args.points))
     _report(result)
     print(f"wrote {save_handeye(result, args.out or DEFAULT_OUT)}")
     return 0
@@ -139,6 +143,7 @@ def _record(args, touch: bool) -> int:
     from contextlib import ExitStack
 
     from ..handeye_record import RecordSettings, ToolCamera, header_for
+    from ..provenance import SYNTHETIC_SOURCE
     from ..kinematics import load_robot
     from ..resources import default_file
     from ..robot import parse_address
@@ -180,7 +185,8 @@ def _record(args, touch: bool) -> int:
         source = stack.enter_context(_record_source(args, source_kind, robot, flange, extra, tool))
         camera = ToolCamera(source, Tracker(rig, tool), settings)
         mode = "touch" if touch else ("jogged" if args.jogged else "generated")
-        header = header_for(args.address, model.name, mode, source.name, stereo_path, tool_path)
+        header = header_for(args.address, model.name, mode, source.name, stereo_path, tool_path,
+                            SYNTHETIC_SOURCE if source_kind == "sim" else source_kind)
         if touch:
             result = _record_touch(args, robot, camera, header, extra)
         elif args.jogged:
@@ -228,12 +234,12 @@ def _record_robot(args, kind, host, flange, touch, jogged, stack):
 
 
 def _record_source(args, source_kind, robot, flange, extra, tool):
-    from ..vision import sources as S
+    from ..vision.camera_source import CameraSettings, CameraSource
     if source_kind == "cameras":
         rest = args.source[1:]
         if len(rest) != 1 or len(rest[0].split(",")) != 2:
             raise InputError("--source cameras needs two devices as one value, e.g. 'cameras 0,1'")
-        return S.CameraSource(rest[0].split(","), S.CameraSettings(
+        return CameraSource(rest[0].split(","), CameraSettings(
             width=args.width, height=args.height, exposure=args.exposure,
             auto_exposure=False if args.exposure is not None else None))
     if len(args.source) != 1:
@@ -252,7 +258,7 @@ _SIM_TOUCH_TCP = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0.15], [0
 
 def _tour_settings(args):
     from ..geometry import make_T
-    from ..handeye_record import TourSettings
+    from ..handeye_tour import TourSettings
     _positive(args, "tilt_deg", "spin_deg", "spread_mm", "tool_offset_mm", "speed_rad_s", "acceleration_rad_s2")
     return TourSettings(poses=args.poses, tilt_rad=math.radians(args.tilt_deg), spin_rad=math.radians(args.spin_deg),
                         spread_m=args.spread_mm * 1e-3, T_flange_tool=make_T(np.eye(3), [0, 0, args.tool_offset_mm * 1e-3]),
@@ -274,7 +280,8 @@ def _center(args):
 def _record_tour(args, kind, robot, flange, camera, header):
     from ..dryrun import load_cell_or_default
     from ..errors import DryRunFailed
-    from ..handeye_record import plan_tour, record_tour
+    from ..handeye_record import record_tour
+    from ..handeye_tour import plan_tour
     settings = _tour_settings(args)
     start = camera.measure()
     if not start.valid:
@@ -303,7 +310,8 @@ def _ask(text: str) -> bool:
 
 
 def _record_jogged(args, robot, camera, header, extra):
-    from ..handeye_record import plan_tour, record_jogged
+    from ..handeye_record import record_jogged
+    from ..handeye_tour import plan_tour
     if "model" in extra:     # the simulated arm: the stand-in operator jogs it through generated poses
         from ..sim.calibration_view import SimulatedJogger
         tour = plan_tour(extra["model"], np.asarray(robot.joint_positions()), _tour_settings(args))
