@@ -11,7 +11,8 @@ schedule, and when that tick really ran). Figures: the error of the applied time
 the planned one (p50 / p99 / max of its size, and how many are within 2 ms), split into
 the tick's place on the schedule (what the client controls: the tick it chose) and the
 stand-in's own lateness at that tick (this machine, not the client: no real-time
-process); the command's transit and wait for the tick; and, in the same run, a loop on
+process); how many landed in the stand-in's tick nearest the planned time (the client's
+aim; the others were sent or carried late: a pause of this machine); the command's transit and wait for the tick; and, in the same run, a loop on
 the same schedule that only waits for its periods (what this machine allows) and the
 machine's pauses.
 """
@@ -90,7 +91,7 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
     dt = traj.period_s
     sent = {o.why: o.sent_s for o in rep.outputs}
     applied = {o: _applied(out, bit) for o, bit in OUTPUTS}
-    err, tick_err, stand_in_late, transit, wait = [], [], [], [], []
+    err, tick_err, stand_in_late, transit, wait, hit = [], [], [], [], [], []
     missing = 0
     for e in traj.events:
         planned = rep.stream_start_s + e.t + rep.output_lag_s - e.lead_s
@@ -104,11 +105,15 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
         stand_in_late.append(t_app - t_tick)
         transit.append(t_arr - (rep.stream_start_s + sent[e.name]))
         wait.append(t_app - t_arr)
+        aimed = t_tick + round((planned - t_tick) / dt) * dt             # the tick nearest, on its grid
+        hit.append(abs(t_tick - aimed) < 0.5 * dt)
     n_clock = int(min(rep.planned_s, 10.0) / dt) + 1
     clock = clock_only_lateness(n_clock, dt)
     pauses = machine_pauses(min(rep.planned_s, 10.0), dt)
     lat = rep.lateness()
     E, TE = _dist(err), _dist(tick_err)
+    hit = np.asarray(hit, dtype=bool)
+    H = _dist(np.asarray(err)[hit]) if hit.any() else None
     within = float(np.mean(np.abs(err) <= 2e-3)) if err else 0.0
     within_tick = float(np.mean(np.abs(tick_err) <= 2e-3)) if tick_err else 0.0
     us = lambda d: f"{d['p50_abs_s'] * 1e3:.2f} / {d['p99_abs_s'] * 1e3:.2f} / {d['max_abs_s'] * 1e3:.2f} ms"
@@ -119,6 +124,8 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
         ["within 2 ms", f"{within * 100:.1f} %", "100 %"],
         ["the tick's place on its schedule - planned: |error| p50 / p99 / max", us(TE), "<= 2 ms"],
         ["  within 2 ms", f"{within_tick * 100:.1f} %", "100 %"],
+        ["applied in the tick aimed at (the nearest the planned time)", f"{hit.sum()} of {len(hit)}", ""],
+        ["  those: |error| p50 / p99 / max", us(H) if H else "-", "<= 1 ms + tick lateness"],
         ["stand-in tick lateness at the switches p50 / p99 / max",
          f"{np.percentile(stand_in_late, 50) * 1e3:.2f} / {np.percentile(stand_in_late, 99) * 1e3:.2f} / "
          f"{np.max(stand_in_late) * 1e3:.2f} ms", ""],
@@ -139,7 +146,8 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
                        f"{len(traj.events)} switches in {rep.planned_s:.1f} s; load {load_before:.2f} -> {load:.2f}",
                        ["figure", "value", "goal"], rows))
     doc = {"robot": robot, "switches": len(traj.events), "missing": missing, "every_s": every_s,
-           "applied_minus_planned": E, "within_2ms": within, "tick_minus_planned": TE, "tick_within_2ms": within_tick,
+           "applied_minus_planned": E, "within_2ms": within, "aimed_tick": int(hit.sum()),
+           "aimed_tick_applied_minus_planned": H, "tick_minus_planned": TE, "tick_within_2ms": within_tick,
            "stand_in_tick_lateness_s": _dist(stand_in_late), "transit_s": _dist(transit), "wait_s": _dist(wait),
            "stream_lateness": lat, "clock_only": {"p50_s": float(np.percentile(clock, 50)),
                                                   "p99_s": float(np.percentile(clock, 99)), "max_s": float(clock.max())},

@@ -34,8 +34,8 @@ target (``servo_lag_s``; URRobot: servoJ's lookahead), that much later, so that 
 takes effect when the arm itself, not the stream, reaches the place. A backend that says
 when an output command takes effect (``output_send_time``; URRobot: the controller applies
 it at its next control tick, whose phase it reads from the controller's timestamps) gets
-it at that time within the period, after the period's target, so that the tick it lands
-in is the one nearest the planned time (no rounding to the stream's period; at full
+it at that time within the period, after the period's target, so that it lands in the
+controller's tick nearest the planned time (no rounding to the stream's period; at full
 speed). The stream always ends with every
 process output in its safe state (``safe_outputs``; default off): on a fault, in the period
 the fault is seen, before the arm is stopped (each output is one short write; a valve must

@@ -79,8 +79,9 @@ class URSettings:
     tick_report_delay_s : how long after a control tick its RTDE package becomes readable on
         this computer [s] (the controller's cycle work and the link; not measurable from
         here): outputs are timed to the tick this much before the package edge; a delay
-        that differs by d shifts every switch by d (the stand-in's is ~0.1 ms on loopback;
-        a UR controller's on a direct link a few tenths)
+        that differs by d shifts every switch by d (the stand-in's is 0.1-0.8 ms on this
+        loaded machine: its Python tick works before the package leaves; a UR controller's
+        on a direct link a few tenths)
     """
     lookahead_time_s: float = SERVOJ_LOOKAHEAD_S
     gain: float = SERVOJ_GAIN
@@ -88,7 +89,7 @@ class URSettings:
     stop_deceleration: float = 2.0
     settle_tolerance_rad: float = 1e-4
     settle_timeout_s: float = 1.0
-    tick_report_delay_s: float = 2e-4
+    tick_report_delay_s: float = 4e-4
 
     def __post_init__(self):
         if not (0.03 <= self.lookahead_time_s <= 0.2):
@@ -230,8 +231,8 @@ class URRobot(RobotBase):
         recv = self._receive()
         try:
             for _ in range(3):            # one package: the timestamp did not change meanwhile
-                t_here = self._clock()
                 t = recv.getTimestamp()
+                t_here = self._clock()    # after the read: never before the package was there
                 q, qd = recv.getActualQ(), recv.getActualQd()
                 if recv.getTimestamp() == t:
                     break
@@ -255,8 +256,8 @@ class URRobot(RobotBase):
         try:
             ts0 = recv.getTimestamp()
             for _ in range(POLL_LIMIT):         # a bound for a clock that stands still (a test's fake)
-                t_here = self._clock()
                 ts = recv.getTimestamp()
+                t_here = self._clock()          # after the read: never before the package was there
                 if ts != ts0:
                     self._edges.append(t_here - float(ts))
                     self._note_tick(t_here, float(ts))
@@ -269,17 +270,18 @@ class URRobot(RobotBase):
 
     def output_send_time(self, t_s: float) -> float:
         """When (this clock [s]) to send an output command so that the controller applies
-        it in its control tick nearest ``t_s``.
+        it in its control tick nearest ``t_s`` (within half a control period, plus the
+        error of ``URSettings.tick_report_delay_s``).
 
         The controller reads RTDE inputs once per control cycle, so a command takes effect
         at the first tick after it arrives. The ticks' phase: each package carries its
         tick's controller time; the moment a new package becomes readable here, less that
         time, is the clocks' offset plus the package's delay (edges found by
         :meth:`_poll_tick`; every read of :meth:`measure` bounds it too). The tick is
-        taken ``URSettings.tick_report_delay_s`` before its package is readable, and the
-        command is sent TICK_SEND_AFTER_S after the package of the tick before the chosen
-        one, leaving the rest of the period for it to arrive. Without any reading yet: half
-        a period early (the average wait for the next tick)."""
+        taken ``tick_report_delay_s`` before its package is readable, and the command is
+        sent TICK_SEND_AFTER_S after the package of the tick before the chosen one, leaving
+        the rest of the period for it to arrive (one carried later lands a tick late).
+        Without any reading yet: half a period early (the average wait for the next tick)."""
         P = float(self.model.period_s)          # the controller's control period
         if not self._ticks or self._last_tick_ts is None:
             return t_s - 0.5 * P
@@ -288,7 +290,7 @@ class URRobot(RobotBase):
             seen = min(seen, min(list(self._edges)[-EDGE_WINDOW:]))
         readable = self._last_tick_ts + seen           # when the last tick's package became readable here
         tick = readable - self.settings.tick_report_delay_s
-        k = round((t_s - tick) / P)
+        k = round((t_s - tick) / P)                    # the tick nearest t_s
         return readable + (k - 1) * P + TICK_SEND_AFTER_S
 
     def wait_for_output(self, t_s: float) -> None:
