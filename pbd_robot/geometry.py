@@ -1,6 +1,11 @@
 """Rigid transforms and rotation conversions. A pose is a (4, 4) float64 matrix;
 ``T_a_b`` is frame b in frame a (``p_a = T_a_b @ p_b``). Every conversion to or from a
-bare vector (quaternion ``qx, qy, qz, qw``, UR rotation vector) happens here."""
+bare vector (quaternion ``qx, qy, qz, qw``, UR rotation vector) happens here, and so does
+rotation arithmetic: conversions through scipy's ``Rotation``, and the batched quaternion
+product, log and exp (scalar last, as scipy) for the hot loops over (N, W) arrays, where
+one ``Rotation`` composition per element is about ten times slower (trajectory smoothing).
+Also two shapes every stage uses: the closest point on a polyline and the minimum-jerk
+time law."""
 
 from __future__ import annotations
 
@@ -45,6 +50,44 @@ def rotvec_from_matrix(R: np.ndarray) -> np.ndarray:
 
 def matrix_from_rotvec(r: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(r, dtype=float)).as_matrix()
+
+
+# --- batched quaternion arithmetic (x, y, z, w: scalar last, as scipy) ---------------------
+
+def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions (..., 4), scalar last (x, y, z, w)."""
+    x1, y1, z1, w1 = np.moveaxis(p, -1, 0)
+    x2, y2, z2, w2 = np.moveaxis(q, -1, 0)
+    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
+
+
+def quat_mul_matrix(p: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices L(p) of quaternions p (..., 4), scalar last: quat_mul(p, q) = L(p) q."""
+    x, y, z, w = np.moveaxis(p, -1, 0)
+    return np.stack([np.stack([w, -z, y, x], -1), np.stack([z, w, -x, y], -1),
+                     np.stack([-y, x, w, z], -1), np.stack([-x, -y, -z, w], -1)], -2)
+
+
+def quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) (the shorter way round)."""
+    w, v = q[..., 3], q[..., :3]
+    s = np.sqrt(np.einsum("...i,...i->...", v, v))
+    f = 2.0 * np.arctan2(s, np.abs(w))                  # the angle of +-q with w >= 0 ...
+    np.divide(f, s, out=f, where=s > 1e-12)             # ... per unit of |v|
+    f[s <= 1e-12] = 2.0
+    f *= np.where(w < 0, -1.0, 1.0)                     # -q when w < 0: the shorter way round
+    return v * f[..., None]
+
+
+def quat_exp(r: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) of rotation vectors (..., 3) [rad]."""
+    angle = np.linalg.norm(r, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    k = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
+    return np.concatenate([r * k, np.cos(half)], axis=-1)
 
 
 def rotation_angle(R: np.ndarray) -> float:
@@ -119,3 +162,10 @@ def closest_on_polyline(X: np.ndarray, V: np.ndarray, brute_max: int = 64
     j = dist.argmin(axis=1)
     rows = np.arange(n)
     return dist[rows, j], cand[rows, j], tau[rows, j]
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """The minimum-jerk time law ``10 s^3 - 15 s^4 + 6 s^5`` of a time fraction s (clipped to
+    [0, 1]): the fraction of the way covered, with zero velocity and acceleration at both ends."""
+    s = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
+    return np.clip(s ** 3 * (10 - 15 * s + 6 * s ** 2), 0.0, 1.0)   # the clip: rounding near s = 1
