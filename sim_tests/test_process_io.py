@@ -69,6 +69,7 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
     dt = bead_traj.period_s
     rows = []
     sent = {o.why: rep.stream_start_s + o.sent_s for o in rep.outputs}
+    sent_late = {o.why: o.sent_s - o.due_s for o in rep.outputs if o.due_s is not None}
     for e in bead_traj.events:
         # the arm reaches the place servoJ's lookahead after the stream sent it (output_lag_s)
         planned = rep.stream_start_s + e.t + rep.output_lag_s - e.lead_s
@@ -77,26 +78,24 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
         # the tick nearest the planned time, on the stand-in's schedule (which it shifts when
         # it falls far behind: the grid of the tick that applied it)
         aimed = t_tick + round((planned - t_tick) / dt) * dt
-        # how late the stream's period that sent it started (a pause of this machine)
-        k = int(np.searchsorted(rep.stream_start_s + np.asarray(rep.sent_s), sent[e.name], side="right")) - 1
         rows.append((e, t_app - planned, t_tick - planned, t_arr - aimed, t_tick - aimed, t_app - aimed,
-                     t_arr - sent[e.name], float(rep.lateness_s[max(k, 0)])))
+                     t_arr - sent[e.name], sent_late[e.name]))
     assert out["bits"] == 0                          # the end of the stream put both outputs off
     lat = rep.lateness()
     print("controller-side switching error vs planned time - lead [ms]: "
           f"{[round(r[1] * 1e3, 3) for r in rows]} (the stand-in's tick on its schedule: "
           f"{[round(r[2] * 1e3, 3) for r in rows]}; package arrival from the aimed tick: "
-          f"{[round(r[3] * 1e3, 3) for r in rows]}; transit {[round(r[6] * 1e3, 3) for r in rows]}; its period late by {[round(r[7] * 1e3, 3) for r in rows]}); stream lateness p99 {lat['p99_s'] * 1e3:.2f} ms, "
+          f"{[round(r[3] * 1e3, 3) for r in rows]}; transit {[round(r[6] * 1e3, 3) for r in rows]}; sent late by {[round(r[7] * 1e3, 3) for r in rows]}); stream lateness p99 {lat['p99_s'] * 1e3:.2f} ms, "
           f"max {lat['max_s'] * 1e3:.1f} ms")
     assert rep.output_lag_s == pytest.approx(0.05)
     # The controller applies an output at the first control tick after its package arrives
     # (the stand-in's model of it: checked), and the client aims at the tick nearest the
     # planned time: within half a period (1 ms) plus the error of its tick estimate (the
     # package delay it assumes against the stand-in's, a few tenths), so within 2 ms. A
-    # package this loaded machine sent late (its period started over 0.5 ms late) or carried
+    # package this loaded machine sent late (over 0.5 ms after its time: a pause) or carried
     # for more than a millisecond (sent -> arrived) may land later: measured, excused.
-    for e, err, tick_err, arrived, landed, ran, transit, period_late in rows:
+    for e, err, tick_err, arrived, landed, ran, transit, send_late in rows:
         assert landed - dt < arrived + 1e-4 and arrived <= ran + 1e-4, (e, arrived, landed, ran)
-        if transit <= 1e-3 and period_late <= 0.5e-3:
+        if transit <= 1e-3 and send_late <= 0.5e-3:
             assert abs(tick_err) <= 2e-3, (e, tick_err)
             assert abs(err) <= 2e-3 + max(err - tick_err, 0.0), (e, err)    # + a late tick of the stand-in's

@@ -151,12 +151,14 @@ class ExecutionReport:
 class OutputSwitch:
     """A process output set during a stream: in the period that sent ``sample``, ``sent_s``
     after the stream's first target [s] (robot clock), ``output`` to ``value``; ``why``: the
-    event's name, or ``safe state: CAUSE``."""
+    event's name, or ``safe state: CAUSE``; ``due_s``: when it was to be sent (timed to a
+    control tick, see ``output_send_time``; None: at its period) [s, from the first target]."""
     sample: int
     sent_s: float | None
     output: str
     value: float | bool
     why: str
+    due_s: float | None = None
 
 
 def _value_text(v) -> str:

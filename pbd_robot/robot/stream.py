@@ -305,7 +305,7 @@ class _ProcessOutputs:
         for send_s, sample, e in timed:
             wait(t0 + send_s)
             self.robot.set_output(e.output, e.value)
-            self.log.append(OutputSwitch(sample, self.robot.time_s() - t0, e.output, e.value, e.name))
+            self.log.append(OutputSwitch(sample, self.robot.time_s() - t0, e.output, e.value, e.name, send_s))
 
     def safe(self, why: str, sample: int, sent_s: float | None, xyz) -> None:
         """Every process output to its safe state (never raises: a failure is reported)."""
