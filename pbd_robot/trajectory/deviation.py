@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..geometry import closest_on_polyline
+from ..geometry import closest_on_polyline, quat_exp, quat_log, quat_mul
 
 POSE_METRIC_M_PER_RAD = 0.02   # matching poses, a radian of rotation counts as 20 mm (1 deg ~ 0.35 mm)
 BATCH_MAX_VERTICES = 64        # reference windows up to this long are compared all at once (brute force)
@@ -77,16 +77,20 @@ def segment_deviations(P: np.ndarray, R: Rotation, sample_knot: np.ndarray, knot
     L = int(n_vert[small].max())
     vert = np.minimum(lo[small, None] + np.arange(L)[None, :], hi[small, None])          # (W, L), padded
     d_pos = _closest_in_windows(P[rows], win, ref_P[vert], n_vert[small])[0]
-    # the pose metric, in the frame of each window's first reference pose
-    frame = ref_R[lo[small]].inv()
-    X = np.hstack([P[rows], POSE_METRIC_M_PER_RAD * (frame[win] * R[rows]).as_rotvec()])
-    rv = (frame[np.repeat(np.arange(len(small)), L)] * ref_R[vert.ravel()]).as_rotvec().reshape(len(small), L, 3)
+    # the pose metric, in the frame of each window's first reference pose (unit quaternions,
+    # scalar last, as arrays: the same products and logs as rotation_deviation's)
+    q, q_ref = R.as_quat()[rows], ref_R.as_quat()
+    conj = np.array([-1.0, -1.0, -1.0, 1.0])
+    frame = q_ref[lo[small]] * conj                                                     # (W, 4) inverses
+    X = np.hstack([P[rows], POSE_METRIC_M_PER_RAD * quat_log(quat_mul(frame[win], q))])
+    rv = quat_log(quat_mul(frame[:, None, :], q_ref[vert]))                             # (W, L, 3)
     V = np.concatenate([ref_P[vert], POSE_METRIC_M_PER_RAD * rv], axis=2)
     _, seg, tau = _closest_in_windows(X, win, V, n_vert[small])
     seg = lo[small][win] + seg
     nxt = np.minimum(seg + 1, len(ref_P) - 1)
-    R_ref = ref_R[seg] * Rotation.from_rotvec(tau[:, None] * (ref_R[seg].inv() * ref_R[nxt]).as_rotvec())
-    err = (R_ref.inv() * R[rows]).magnitude()
+    step = quat_log(quat_mul(q_ref[seg] * conj, q_ref[nxt]))
+    q_at = quat_mul(q_ref[seg], quat_exp(tau[:, None] * step))                         # slerp at tau
+    err = np.linalg.norm(quat_log(quat_mul(q_at * conj, q)), axis=1)
     dev[small] = np.maximum.reduceat(d_pos, np.concatenate([[0], np.cumsum(counts)[:-1]]))
     rot_dev[small] = np.maximum.reduceat(err, np.concatenate([[0], np.cumsum(counts)[:-1]]))
     return dev, rot_dev
