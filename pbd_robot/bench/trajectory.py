@@ -184,7 +184,7 @@ def main(args) -> int:
     # end to end: a continuous demonstration of about args.samples samples, without and with stops
     timing = {}
     for kind in ("no stops", "with stops"):
-        stage_rows, totals, cpu, yard, samples = [], [], [], [], []
+        stage_rows, totals, cpu, yard, yard_cpu, samples = [], [], [], [], [], []
         stage_sum: dict[str, list[float]] = {}
         for seed in range(args.seeds):
             rng = np.random.default_rng(100 + seed)
@@ -207,9 +207,10 @@ def main(args) -> int:
                 stage_sum.setdefault(k, []).append(v)
             # yardstick: IK of every raw demonstration pose (what a planner without decimation does)
             T_base = sd.T_base_cam @ sd.demo.T_cam_tool
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             robot.ik_path(T_base, robot.ik(T_base[0]))
             yard.append(time.perf_counter() - t0)
+            yard_cpu.append(time.process_time() - c0)
         if not totals:
             print(f"planning time, {kind}: no plan passed its dry run")
             continue
@@ -218,14 +219,18 @@ def main(args) -> int:
         stage_rows.append(["total (end to end)", f"{np.median(totals) * 1e3:.0f}"])
         stage_rows.append(["... its CPU time (this process)", f"{np.median(cpu) * 1e3:.0f}"])
         stage_rows.append([f"yardstick: ik_path of all raw poses", f"{np.median(yard) * 1e3:.0f}"])
+        stage_rows.append(["... its CPU time", f"{np.median(yard_cpu) * 1e3:.0f}"])
         print()
         print(format_table(f"planning a continuous demonstration, {kind} ({int(np.median(samples))} samples, "
                            f"median of {len(totals)})", ["stage", "ms"], stage_rows))
         print(f"end to end {np.median(totals):.3f} s (required <= 1 s for 2,000 samples); "
-              f"{np.median(totals) / np.median(yard):.2f} x the yardstick; load average {os.getloadavg()[0]:.1f} "
+              f"{np.median(totals) / np.median(yard):.2f} x the yardstick (CPU time {np.median(cpu):.3f} s, "
+              f"{np.median(cpu) / np.median(yard_cpu):.2f} x the yardstick's); load average {os.getloadavg()[0]:.1f} "
               f"on {os.cpu_count()} cores")
         timing[kind] = {"samples": samples, "plan_total_s": totals, "plan_cpu_s": cpu, "plan_stage_s": stage_sum,
-                        "yardstick_ik_path_s": yard, "plan_over_yardstick": float(np.median(totals) / np.median(yard)),
+                        "yardstick_ik_path_s": yard, "yardstick_cpu_s": yard_cpu,
+                        "plan_over_yardstick": float(np.median(totals) / np.median(yard)),
+                        "plan_cpu_over_yardstick_cpu": float(np.median(cpu) / np.median(yard_cpu)),
                         "load_average_1min": os.getloadavg()[0], "cores": os.cpu_count()}
     path = write_results("trajectory", {
         "robot": args.robot, "samples": args.samples, "seeds": args.seeds,
