@@ -423,7 +423,7 @@ class Station:
         return name
 
     def _teach(self, job: Job, program, settings, fps: float, seed: int, holes: int | None, marks: _Marks) -> dict:
-        from ..handeye import load_handeye
+        from ..handeye_files import load_handeye
         from ..kinematics import load_robot
         from ..sim.operator import hole_task
         from ..teach import PreviewWriter, teach
@@ -571,7 +571,7 @@ class Station:
         """What the operator must confirm before a replay on a real arm."""
         from ..export import load_trajectory
         from ..robot import parse_address
-        from ..robot.stream import APPROACH_SPEED_RAD_S
+        from ..robot.approach import APPROACH_SPEED_RAD_S
         parse_address(robot)
         row = self.trajectory_row(trajectory_id)
         traj = load_trajectory(self.store.root / row["path"])
@@ -732,7 +732,7 @@ class Station:
         """Planned path, joints and speeds (decimated) and the taught path, in the base frame."""
         from ..demonstration import read_demo
         from ..export import load_trajectory
-        from ..handeye import load_handeye
+        from ..handeye_files import load_handeye
         row = self.trajectory_row(tid)
         traj = load_trajectory(self.store.root / row["path"])
         step = max(1, len(traj) // 1500)
@@ -849,7 +849,7 @@ def _read_tool(p):
 
 
 def _read_handeye(p):
-    from ..handeye import load_handeye
+    from ..handeye_files import load_handeye
     return load_handeye(p)
 
 

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from ..demonstration import Demonstration
 from ..errors import InputError
-from ..geometry import is_rigid
+from ..geometry import is_rigid, quat_exp, quat_log, quat_mul, quat_mul_matrix
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) ->
         ok = (idx - k >= 0) & (idx + k < n)
         tau = ((times - times[lo]) / np.maximum(times[hi] - times[lo], 1e-12))[:, None]
         dp = P[lo] + tau * (P[hi] - P[lo]) - P
-        r_lo, r_hi = _qlog(_qmul(conj, Q[lo])), _qlog(_qmul(conj, Q[hi]))
+        r_lo, r_hi = quat_log(quat_mul(conj, Q[lo])), quat_log(quat_mul(conj, Q[hi]))
         dr = (1 - tau) * r_lo + tau * r_hi
         dps.append(np.where(ok[:, None], dp, np.nan))
         drs.append(np.where(ok[:, None], dr, np.nan))
@@ -96,7 +96,7 @@ def _jump_offsets(times: np.ndarray, P: np.ndarray, Q: np.ndarray, half: int) ->
     if len(ends) and n >= 3:
         nb = _neighbour_index(n, half)[ends]
         e_pos[ends] = np.linalg.norm(np.median(P[nb] - P[ends, None, :], axis=1), axis=1)
-        rel = _qlog(_qmul(conj[ends][:, None, :], Q[nb]))
+        rel = quat_log(quat_mul(conj[ends][:, None, :], Q[nb]))
         e_rot[ends] = np.linalg.norm(np.median(rel, axis=1), axis=1)
     return e_pos, e_rot
 
@@ -199,42 +199,6 @@ def local_poly_weights(times: np.ndarray, window_s: float, order: int, max_point
     return idx, w
 
 
-def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions (..., 4), scalar last (x, y, z, w)."""
-    x1, y1, z1, w1 = np.moveaxis(p, -1, 0)
-    x2, y2, z2, w2 = np.moveaxis(q, -1, 0)
-    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
-
-
-def _qmul_matrix(p: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) matrices L(p) of quaternions p (..., 4), scalar last: _qmul(p, q) = L(p) q."""
-    x, y, z, w = np.moveaxis(p, -1, 0)
-    return np.stack([np.stack([w, -z, y, x], -1), np.stack([z, w, -x, y], -1),
-                     np.stack([-y, x, w, z], -1), np.stack([-x, -y, -z, w], -1)], -2)
-
-
-def _qlog(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) [rad] of unit quaternions (..., 4) (the shorter way round)."""
-    w, v = q[..., 3], q[..., :3]
-    s = np.sqrt(np.einsum("...i,...i->...", v, v))
-    f = 2.0 * np.arctan2(s, np.abs(w))                  # the angle of +-q with w >= 0 ...
-    np.divide(f, s, out=f, where=s > 1e-12)             # ... per unit of |v|
-    f[s <= 1e-12] = 2.0
-    f *= np.where(w < 0, -1.0, 1.0)                     # -q when w < 0: the shorter way round
-    return v * f[..., None]
-
-
-def _qexp(r: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) of rotation vectors (..., 3) [rad]."""
-    angle = np.linalg.norm(r, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    k = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
-    return np.concatenate([r * k, np.cos(half)], axis=-1)
-
-
 def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: int = 3,
                 rot_window_s: float | None = None, iterations: int = 2) -> np.ndarray:
     """Smoothed poses (N, 4, 4): positions by a local polynomial in time (span window_s);
@@ -252,8 +216,8 @@ def smooth_path(times: np.ndarray, T: np.ndarray, window_s: float = 0.6, order: 
     for _ in range(iterations):
         inv = ref * np.array([-1.0, -1.0, -1.0, 1.0])
         # (N, W, 3) in the tangent space at ref: log(ref^-1 Q_k), the product as one matrix per row
-        rel = _qlog(np.matmul(Q[idx], np.swapaxes(_qmul_matrix(inv), -1, -2)))
-        ref = _qmul(ref, _qexp(np.einsum("nk,nkd->nd", w, rel)))
+        rel = quat_log(np.matmul(Q[idx], np.swapaxes(quat_mul_matrix(inv), -1, -2)))
+        ref = quat_mul(ref, quat_exp(np.einsum("nk,nkd->nd", w, rel)))
         ref /= np.linalg.norm(ref, axis=1, keepdims=True)
     out[:, :3, :3] = Rotation.from_quat(ref).as_matrix()
     return out
