@@ -279,14 +279,10 @@ class Tracker:
             return ToolPose(None, reason="no set of spheres matches the tool's geometry")
         ks = sorted(assignment)
         T0 = kabsch(tool_P[ks], P[[assignment[k] for k in ks]])
-        for coarse in ((True,) if thorough else (False, True)):   # the located outlines are near: narrow first
-            pose = self._track_from(images, noise, T0, local=False, coarse=coarse, matches=matches, candidates=circles)
-            if pose.valid:
-                break
+        pose = self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
         if pose.valid and not thorough:
             # the fast check's outlines are good to a pixel or so, and the wide fit from them
             # stops short of where a fit from the right place ends: measure once more from it
-            again = self._track_from(images, noise, pose.T_cam_tool, local=False, coarse=False, matches=matches,
-                                     candidates=circles)
+            again = self._track_from(images, noise, pose.T_cam_tool, local=False, matches=matches, candidates=circles)
             pose = again if again.valid else pose
         return pose
