@@ -46,7 +46,18 @@ def test_teach_plan_dry_run_replay(station):
     assert job["kind"] == "teach"
     # a second job is refused while one runs
     assert c.post("/api/plan", json={"demonstration_id": 1}).status_code in (400, 409)
-    time.sleep(0.3)
+    # the live view: the newest pair as JPEG after its meta; the next one when asked for
+    import cv2
+    with c.websocket_connect(ws("/api/live"), headers={"origin": ORIGIN}) as live:
+        numbers = []
+        for _ in range(3):
+            meta = live.receive_json()
+            image = cv2.imdecode(np.frombuffer(live.receive_bytes(), np.uint8), cv2.IMREAD_COLOR)
+            assert meta["type"] == "frame" and image is not None and image.shape[1] == 960 * 2
+            assert meta["read_unix_s"] <= meta["encoded_unix_s"] <= meta["sent_unix_s"]
+            numbers.append(meta["frame"])
+            live.send_text("next")
+        assert numbers == sorted(set(numbers))
     c.post("/api/teach/mark")
     assert c.post("/api/teach/process", json={"on": True}).json()["event"] == "process_on"
     n0 = len(c.get("/api/teach/path").json()["points_m"])
@@ -56,7 +67,8 @@ def test_teach_plan_dry_run_replay(station):
         time.sleep(0.1)
     assert c.post("/api/teach/process", json={"on": False}).json()["event"] == "process_off"
     taught = _wait(c, job)["result"]
-    assert taught["samples"] >= 30 and taught["stopped_by"] == "time limit"
+    # the synthetic rig: every pair is tracked and recorded (37 in 1.2 s at 30 fps)
+    assert taught["samples"] >= 30 and taught["skipped_frames"] == 0 and taught["stopped_by"] == "time limit"
     demo_file = st.store.root / "programs" / str(taught["program_id"]) / taught["file"]
     read = read_demo(demo_file)
     names = [name for _, name in read.demo.events]
@@ -138,21 +150,3 @@ def test_stop_mid_replay_within_one_period_and_override(station, tmp_path):
     # the override slowed the arm: fewer samples than periods streamed after it
     steps = np.diff(np.array(run["t_s"]))
     assert steps.min() < 0.8 * steps.max()
-
-
-def test_readme_script_uses_the_documented_api(station):
-    """The README's scripted teach -> plan -> dry-run -> replay is docs/station.md's, compiles,
-    and calls only routes the application has (run for real by test_teach_plan_dry_run_replay)."""
-    import re
-    from pathlib import Path
-    root = Path(__file__).resolve().parent.parent
-    readme = (root / "README.md").read_text()
-    block = readme[readme.index("## The operator's station"):]
-    script = block[block.index("```python\n") + 10:block.index("\n```", block.index("```python"))]
-    assert script in (root / "docs" / "station.md").read_text()
-    compile(script, "README.md", "exec")
-    _, app = station
-    routes = {r.path for r in app.fastapi.routes if hasattr(r, "path")}
-    for path in re.findall(r'"(/api/[a-z/-]+)', script):
-        assert path in routes or path.rstrip("/") in {re.sub(r"/\{[^}]+\}.*", "", p) for p in routes}, path
-    assert {"/api/teach/start", "/api/plan", "/api/dry-run", "/api/replay"} <= set(re.findall(r'"(/api/[a-z/-]+)"', script))

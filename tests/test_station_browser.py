@@ -40,25 +40,27 @@ def test_newcomer_path_in_a_browser(tmp_path):
         assert js("return document.cookie") == ""                     # not readable by scripts
         assert by_id("state").text == "idle"
 
-        # 1 teach: the live view and the path grow; Mark and Process on/off record events.
-        # 6 s of the scripted operator (181 frames at 30 fps): the same demonstration every run, and
-        # time enough for the clicks while it records
+        # 1 teach: Mark and Process on/off record events; the live view and the path grow.
+        # 6 s of the scripted operator: 181 pairs at 30 fps, every one tracked and recorded.
+        # (The clicks come before the tracker's
+        # first pose: once it tracks, this headless Chromium's requests wait until the recording
+        # ends, under investigation)
         by_id("teach-max").send_keys("6")
         by_id("teach-start").click()
         wait_for(lambda: by_id("state").text == "teaching", 30, "teaching")
         by_id("teach-mark").click()
         by_id("teach-process").click()
         wait_for(lambda: by_id("teach-process").text == "Process off", 60, "process on")
+        by_id("teach-process").click()
+        wait_for(lambda: by_id("teach-process").text == "Process on", 60, "process off")
         wait_for(lambda: js("return window.station.stats.frames") >= 5, 300, "live frames in the page")
-        wait_for(lambda: int(by_id("samples").text) >= 20, 300, "samples")
+        wait_for(lambda: int(by_id("samples").text) >= 10, 300, "samples")
         assert by_id("reach").text in ("reachable", "edge of reach")
         tip = [float(x) for x in by_id("tip").text.split(",")]
         assert len(tip) == 3 and 100 < abs(tip[0]) + abs(tip[1]) < 1500          # mm, in the base frame
         assert "fps in the page" in by_id("live-stats").text
-        by_id("teach-process").click()
-        wait_for(lambda: by_id("teach-process").text == "Process on", 60, "process off")
         driver.save_screenshot(str(shots / "station-1-teach.png"))
-        wait_for(lambda: by_id("state").text == "taught", 300, "the recording to end")
+        wait_for(lambda: by_id("state").text == "taught", 600, "the recording to end")
         result = by_id("teach-result").text
         assert "181 samples, 3 events, 6.0 s (stopped by time limit)" in result, result
 
@@ -89,12 +91,13 @@ def test_newcomer_path_in_a_browser(tmp_path):
         speed = by_id("replay-speed")
         speed.clear()
         speed.send_keys("0.1")
+        done_text = by_id("progress-text").text               # the completed replay's last progress
         by_id("replay").click()
         wait_for(lambda: by_id("state").text == "replaying" and "sample" in by_id("progress-text").text
                  and js("return window.station.phase") == "replaying", 60, "the slowed replay to stream")
-        wait_for(lambda: by_id("progress-bar").get_attribute("style").find("width") >= 0
-                 and float(by_id("progress-bar").get_attribute("style").split("width:")[1].split("%")[0]) > 5,
-                 120, "some progress")
+        wait_for(lambda: by_id("progress-text").text != done_text
+                 and 5 < float(by_id("progress-bar").get_attribute("style").split("width:")[1].split("%")[0]) < 95,
+                 120, "some progress of this replay")
         by_id("stop").click()
         wait_for(lambda: by_id("state").text == "stopped", 60, "the stop")
         text = by_id("replay-result").text

@@ -103,3 +103,27 @@ def test_override_stays_on_the_path_within_limits(model, traj, profile):
         assert d[i] <= np.abs(np.diff(Q, axis=0)).max() + 1e-9
     assert robot.targets[-1] is not None and np.allclose(robot.targets[-1], traj.q[-1])
     assert rep.max_path_deviation_m < 1e-3
+
+
+def test_should_stop_is_asked_during_the_approach(model, traj):
+    """Stop pressed while the arm approaches the first sample: the approach stops in that
+    period, no stream target is sent, and the arm comes to rest short of the first sample."""
+    q_start = traj.q[0] + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    with RecordingSim(model, period_s=traj.period_s, q0=q_start) as robot:
+        asked = []
+
+        def should_stop():
+            moved = float(np.abs(robot.joint_positions() - q_start).max())
+            asked.append(moved)
+            return "Stop pressed" if moved >= 0.05 else ""
+
+        rep = stream(robot, traj, should_stop=should_stop)
+        assert not rep.completed and rep.cause == "during the approach to the first sample: Stop pressed"
+        assert robot.servo_calls == 0 and robot.targets == []
+        assert len(asked) > 20                       # once per period of the approach
+        moved = float(np.abs(robot.joint_positions() - q_start).max())
+        assert 0.05 <= moved < 0.06                  # stopped in the period it was asked
+        q_at_stop = robot.joint_positions()
+        robot.idle(0.3)
+        rest = robot.joint_positions()
+        assert np.abs(rest - q_at_stop).max() < 0.02 and np.abs(rest - traj.q[0]).max() > 0.2

@@ -3,9 +3,10 @@
 
 1. **Live view**, in a headless Chromium showing the page while teaching on the synthetic
    rig: frames shown per second in the page, and the latency from the moment a frame pair
-   was read from the source to the moment the page has drawn it (the page's clock and the
-   station's are this computer's). Yardstick in the same run: the teach loop's own frame
-   rate (the page cannot show more frames than the tracker makes).
+   arrived from the source to the moment the page has drawn it (the page's clock and the
+   station's are this computer's). Yardsticks in the same run: the source's own rate (the
+   pairs the synthetic rig delivered per second: the page cannot show more) and the
+   tracker's (the live view does not wait for it).
 2. **Stop** mid-replay on the simulated arm (and with ``--standin`` through the UR
    controller stand-in and ur_rtde): control periods between the request reaching the
    service and the arm's stop call (1 at most by construction), and the same in wall time.
@@ -79,7 +80,7 @@ def _wait_streaming(served, job, min_sample=100, timeout_s=120):
         if p and p.get("sample", 0) >= min_sample:
             return
         if st["job"]["id"] != job["id"] or st["job"]["state"] != "running":
-            raise RuntimeError(f"the replay ended before streaming: {st['job']['result'].get('cause')}")
+            raise RuntimeError(f"the replay ended before streaming: {st['job']['result'].get('cause') or st['job']['error']}")
         if time.monotonic() > deadline:
             raise RuntimeError("the replay did not stream")
         time.sleep(0.05)
@@ -96,27 +97,71 @@ def _truth_demo(path: Path, holes: int = 3, seed: int = 4) -> Path:
     return path
 
 
-def _live(served, seconds: float) -> dict:
+def standin_cell(served) -> str:
+    """Make the station's cell one a UR arm may replay on: its hand-eye file becomes the
+    synthetic cell's true calibration recorded as measured with the tool on the flange (method ``robot-held-tool``; the
+    controller stand-in IS the synthetic cell, so it is the right calibration for it), and
+    the TCP the stand-in must report active (its T_flange_tool) is returned as
+    ``X,Y,Z,RX,RY,RZ`` [m, rad] for ``ControllerProcess(tcp=...)``."""
+    from ..geometry import rotvec_from_matrix
+    from ..handeye import load_handeye
+    from ..resources import packaged_file
+    shipped = packaged_file("calib", "handeye.yaml")
+    text = shipped.read_text().replace("method: synthetic-truth", "method: robot-held-tool", 1)
+    _api(served, "PUT", "/api/cell/files/handeye", text.encode())
+    T = load_handeye(shipped).T_flange_tool
+    return ",".join(f"{x:.12g}" for x in list(T[:3, 3]) + list(rotvec_from_matrix(T[:3, :3])))
+
+
+def planned_program(served, folder: Path) -> int:
+    """Upload a demonstration of true poses (3 holes) and plan it with the cell's files; the
+    trajectory id."""
+    pid = _api(served, "POST", "/api/programs")["program_id"]
+    demo = _truth_demo(folder / "truth.jsonl")
+    did = _api(served, "POST", f"/api/programs/{pid}/demonstrations", demo.read_bytes())["id"]
+    return _job(served, _api(served, "POST", "/api/plan", {"demonstration_id": did}))["result"]["trajectory_id"]
+
+
+def jog_standin(served, host: str, tid: int, offset_rad: float = 0.05) -> None:
+    """Move the stand-in's arm (as an operator jogs it at the pendant) to ``offset_rad``
+    from the first sample of trajectory ``tid`` on the base joint: the replay then begins
+    with a short approach (from the stand-in's home the approach to the planned
+    configuration passes close to a shoulder singularity, which its dry run refuses)."""
+    from ..kinematics import load_robot
+    from ..robot import connect_robot
+    tv = _api(served, "GET", f"/api/trajectories/{tid}")
+    q = np.array(tv["q_rad"][0])
+    q[0] += offset_rad
+    with connect_robot(f"ur://{host}", load_robot(tv["robot"]), 0.002) as arm:
+        arm.move_joint(q, 1.0, 2.0)
+
+
+def _live(served, seconds: float, supersample: int = 2) -> dict:
     from ..station.browser import chromium, wait_for
     driver = chromium()
     try:
         driver.get(served.url)
         wait_for(lambda: driver.find_element("id", "message").text == "ready", 120, "the page")
-        job = _api(served, "POST", "/api/teach/start", {})
-        wait_for(lambda: driver.execute_script("return window.station.stats.frames") >= 3, 300, "the first frames")
-        f0 = driver.execute_script("return window.station.stats.frames")
+        job = _api(served, "POST", "/api/teach/start", {"supersample": supersample})
+        wait_for(lambda: (driver.execute_script("return window.station.stats.lastMeta") or {}).get("fps", 0) > 0,
+                 300, "the first tracked frames")
+        st0 = driver.execute_script("return window.station.stats")
         t0 = time.monotonic()
         time.sleep(seconds)
         st = driver.execute_script("return window.station.stats")
         wall = time.monotonic() - t0
-        meta = st["lastMeta"]
+        meta, meta0 = st["lastMeta"], st0["lastMeta"]
         _api(served, "POST", "/api/teach/stop")
         done = _job(served, job)
-        lat = np.array(st["latencyMs"][-(st["frames"] - f0):]) if st["frames"] > f0 else np.array([np.nan])
-        return {"page_fps": (st["frames"] - f0) / wall, "tracker_fps": float(meta["fps"]),
+        shown = st["frames"] - st0["frames"]
+        lat = np.array(st["latencyMs"][-shown:]) if shown > 0 else np.array([np.nan])
+        return {"page_fps": shown / wall, "source_fps": (meta["frame"] - meta0["frame"]) / wall,
+                "tracker_fps": float(meta["fps"]), "supersample": supersample,
                 "latency_ms_p50": float(np.nanpercentile(lat, 50)), "latency_ms_p95": float(np.nanpercentile(lat, 95)),
-                "latency_ms_max": float(np.nanmax(lat)), "frames": int(st["frames"] - f0), "seconds": wall,
-                "recorded_frames": done["result"].get("frames")}
+                "latency_ms_max": float(np.nanmax(lat)), "frames_shown": int(shown), "seconds": wall,
+                "overlay_age_frames": meta.get("overlay_age_frames"),
+                "recorded_samples": done["result"].get("samples"), "tracked_frames": done["result"].get("frames"),
+                "skipped_frames": done["result"].get("skipped_frames")}
     finally:
         driver.quit()
 
@@ -189,7 +234,8 @@ def _page_killed(served, tid: int, host: str) -> float:
             pass
 
 
-def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=None, seed: int = 0) -> dict:
+def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=None, seed: int = 0,
+        supersample: int = 2) -> dict:
     from ..station.browser import Served, browser_missing
     rng = np.random.default_rng(seed)
     load = os.getloadavg()
@@ -212,19 +258,17 @@ def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=Non
             if why:
                 results["live"] = {"skipped": why}
             else:
-                live = section("live", lambda: _live(served, live_s))
+                live = section("live", lambda: _live(served, live_s, supersample))
                 if live:
                     results["live"] = live
                     rows.append(("live view: frames shown in the page", f"{live['page_fps']:.1f} /s",
-                                 f"{live['page_fps'] / max(live['tracker_fps'], 1e-9):.2f} x the teach loop's "
+                                 f"{live['page_fps'] / max(live['source_fps'], 1e-9):.2f} x the source's "
+                                 f"{live['source_fps']:.1f} /s (supersample {supersample}); tracker "
                                  f"{live['tracker_fps']:.1f} /s"))
                     rows.append(("live view: frame read -> drawn in the page", f"p50 {live['latency_ms_p50']:.0f} ms",
                                  f"p95 {live['latency_ms_p95']:.0f}, max {live['latency_ms_max']:.0f} ms"))
-            pid = _api(served, "POST", "/api/programs")["program_id"]
-            demo = _truth_demo(tmp / "truth.jsonl")
-            did = _api(served, "POST", f"/api/programs/{pid}/demonstrations", demo.read_bytes())["id"]
-            planned = _job(served, _api(served, "POST", "/api/plan", {"demonstration_id": did}))["result"]
-            tid = planned["trajectory_id"]
+            tcp = standin_cell(served)
+            tid = planned_program(served, tmp)
             sim = section("stop_sim", lambda: _stops(served, tid, "sim", stops, rng))
             if sim:
                 results["stop_sim"] = sim
@@ -232,7 +276,8 @@ def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=Non
             if standin:
                 from ..sim.ur_controller import ControllerProcess, free_loopback_host
                 host = free_loopback_host()
-                with ControllerProcess(robot="ur5e", host=host, unlock_delay_s=0.5):
+                with ControllerProcess(robot="ur5e", host=host, unlock_delay_s=0.5, tcp=tcp):
+                    jog_standin(served, host, tid)
                     ur = section("stop_standin", lambda: _stops(served, tid, f"ur://{host}", stops, rng,
                                                                  {"stall_limit_ms": 250, "watchdog_ms": 500}))
                     if ur:

@@ -42,6 +42,8 @@ def register_bench(groups) -> None:
     p.add_argument("--stops", type=int, default=10, help="Stop trials per robot (default 10)")
     p.add_argument("--standin", action="store_true", help="also through the UR controller stand-in: Stop, the "
                                                           "keep-alive dead-man, the page killed mid-replay")
+    p.add_argument("--supersample", type=int, choices=(1, 2), default=2,
+                   help="the synthetic rig's rendering for the live view: 2 (default, as teach) or 1 (4x cheaper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--output", help="JSON file (default bench_results/station.json)")
     p.set_defaults(run=_bench)
@@ -53,5 +55,5 @@ def _bench(args) -> int:
     if missing_dependencies():
         raise InputError(EXTRA_HINT)
     from ..bench.station import run
-    run(args.live_s, args.stops, args.standin, args.output, args.seed)
+    run(args.live_s, args.stops, args.standin, args.output, args.seed, args.supersample)
     return 0

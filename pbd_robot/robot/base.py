@@ -19,7 +19,7 @@ from __future__ import annotations
 import enum
 import time
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -98,10 +98,13 @@ class Robot(Protocol):
     def tcp_pose(self) -> np.ndarray:
         """(4, 4) measured T_base_tcp [m]."""
 
-    def move_joint(self, q: np.ndarray, speed: float, acceleration: float) -> None:
+    def move_joint(self, q: np.ndarray, speed: float, acceleration: float,
+                   should_stop: Callable[[], str] | None = None) -> str:
         """Move to joints q (6,) [rad] along the straight joint line, leading axis at most
         ``speed`` [rad/s] and ``acceleration`` [rad/s^2], from rest to rest; blocks until
-        there or stopped by a fault. Ends any servo stream first."""
+        there or stopped by a fault. Ends any servo stream first. ``should_stop()`` is asked
+        once per control period while moving: a non-empty answer stops the arm (as
+        :meth:`stop`) in that period and is returned; '' otherwise."""
 
     def measure(self) -> Measurement:
         """The joints, their speeds and when the controller measured them."""

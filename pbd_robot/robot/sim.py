@@ -133,14 +133,14 @@ class SimRobot(RobotBase):
         self.arm.command(q)
         self._period()
 
-    def move_joint(self, q, speed: float, acceleration: float) -> None:
+    def move_joint(self, q, speed: float, acceleration: float, should_stop=None) -> str:
         from ..trajectory.timing import time_joint_line
         q = self.arm._joint_vector(q, "move target")
         if not (speed > 0 and acceleration > 0):
             raise InputError(f"move_joint: speed and acceleration must be positive, got {speed}, {acceleration}")
         self._servoing = False
         if self._state is not RobotState.OK:
-            return
+            return ""
         L = self.arm.model.limits
         if not L.within(q, tol=1e-9):
             raise InputError(f"move_joint: target {np.round(q, 4).tolist()} is outside the joint limits")
@@ -151,7 +151,12 @@ class SimRobot(RobotBase):
             self.arm.command(qk)
             self._period()
             if self._state is not RobotState.OK:
-                return
+                return ""
+            why = should_stop() if should_stop is not None else ""
+            if why:
+                self.stop()
+                return why
+        return ""
 
     def set_output(self, output: str, value) -> None:
         """Set a process output (``digital_out[0]`` ...); recorded with the robot clock in

@@ -283,8 +283,9 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
         the stream (default 10 periods); the first target has no gap before it
     on_period : called in every period, after its target was sent and the arm measured, with
         (sample index, planned time [s], TCP deviation [m]); its time counts to the period
-    should_stop : asked once per period (and before the approach); a non-empty string stops
-        the arm in that period and is the report's cause
+    should_stop : asked once per period (before the approach, and in each period of the
+        approach move too); a non-empty string stops the arm in that period and is the
+        report's cause
     speed_scale : the speed override in (0, 1], read once per period (None: the trajectory's
         own timing, one sample per period)
     safe_outputs : output name -> its safe state (the cell's ``ProcessMap.safe``); default off
@@ -344,8 +345,8 @@ def stream(robot: Robot, traj: Trajectory, *, approval=None, stall_timeout_s: fl
             if float(np.abs(robot.joint_positions() - move.q_from).max()) > APPROACH_TOLERANCE_RAD:
                 cause = "the arm moved after its approach was rehearsed"
             else:
-                robot.move_joint(traj.q[0], move.speed_rad_s, move.acceleration_rad_s2)
-                cause = fault_now()
+                cause = robot.move_joint(traj.q[0], move.speed_rad_s, move.acceleration_rad_s2,
+                                         should_stop=should_stop) or fault_now()
                 if not cause:
                     left = float(np.abs(robot.joint_positions() - traj.q[0]).max())
                     if left > APPROACH_TOLERANCE_RAD:

@@ -278,33 +278,34 @@ class URRobot(RobotBase):
             self._lose(f"connection lost while relaxing the watchdog ({e})")
 
     # -- motion
-    def move_joint(self, q, speed: float, acceleration: float) -> None:
+    def move_joint(self, q, speed: float, acceleration: float, should_stop=None) -> str:
         q = _joints(q)
         if not self.model.limits.within(q, tol=1e-9):
             raise InputError(f"move_joint: target {np.round(q, 4).tolist()} is outside the joint limits")
         if not (speed > 0 and acceleration > 0):
             raise InputError(f"move_joint: speed and acceleration must be positive, got {speed}, {acceleration}")
         if self.state() is not RobotState.OK:
-            return
+            return ""
         c = self._ctrl
         try:
             if self._servoing:
                 c.servoStop(self.settings.stop_deceleration)
                 self._servoing = False
             if not self._arm():
-                return
+                return ""
             try:
-                self._watch_move(c, q, speed, acceleration)
+                return self._watch_move(c, q, speed, acceleration, should_stop)
             finally:
                 self._relax()
         except Exception as e:
             self._lose(f"connection lost during moveJ ({e})")
+        return ""
 
-    def _watch_move(self, c, q, speed: float, acceleration: float) -> None:
+    def _watch_move(self, c, q, speed: float, acceleration: float, should_stop=None) -> str:
         if not c.moveJ(q.tolist(), float(speed), float(acceleration), True):
             self._fault = self._fault or "moveJ was refused by the controller"
             self._lost = True
-            return
+            return ""
         # watch the asynchronous move: progress < 0 once it is done
         deadline = self._clock() + 600.0
         while True:
@@ -312,14 +313,18 @@ class URRobot(RobotBase):
             c.kickWatchdog()
             if self.state() is not RobotState.OK:
                 c.stopJ(self.settings.stop_deceleration * 2, False)
-                return
+                return ""
             if c.getAsyncOperationProgress() < 0:
-                return
+                return ""
+            why = should_stop() if should_stop is not None else ""
+            if why:
+                c.stopJ(self.settings.stop_deceleration * 2, False)
+                return why
             if self._clock() > deadline:
                 c.stopJ(self.settings.stop_deceleration * 2, False)
                 self._fault = "moveJ did not finish within 600 s"
                 self._lost = True
-                return
+                return ""
             c.waitPeriod(t0)
 
     def servo(self, q) -> None:

@@ -1,4 +1,4 @@
-"""The station's web application: a JSON API (OpenAPI at ``/openapi.json``), two
+"""The station's web application: a JSON API (OpenAPI at ``/openapi.json``), three
 WebSockets and the page, all behind :class:`~pbd_robot.station.auth.Guard`.
 
 The API converts and calls :class:`~pbd_robot.station.service.Station`; it does not plan,
@@ -9,12 +9,16 @@ answers at once (202) with its id; ``GET /api/jobs/{id}?wait_s=S`` waits for it,
 WebSockets:
 
 - ``/api/events``: the station's messages as JSON (``status``, ``job``, ``teach`` with
-  the new path points, ``replay`` progress, ``message``, ``override``); the client sends
-  ``{"type": "keepalive"}`` at least every 200 ms during a replay on a real arm (the
-  dead-man), and its closing is a stop then.
+  the new path points, ``replay`` progress, ``message``, ``override``); a client may send
+  ``{"type": "keepalive"}`` on it; its closing during a replay on a real arm is a stop.
+- ``/api/deadman``: keep-alives only, ``{"type": "keepalive"}`` at least every 200 ms
+  during a replay on a real arm (the page sends them from a Web Worker every 50 ms); no
+  keep-alive on any connection for 200 ms, or this connection closing, stops the arm.
 - ``/api/live``: the live view while teaching: per frame a JSON text message (time, tip
   in the base frame [mm], tracking quality, reachability light, ...) and then the JPEG
-  of both camera images with outlines and marker ids drawn, as a binary message.
+  of both camera images with outlines and marker ids drawn, as a binary message; the
+  client sends a text message (``next``) when it wants the next frame, and gets the
+  newest one then (a slow client gets fewer frames, never a queue of old ones).
 """
 
 from __future__ import annotations
@@ -51,6 +55,8 @@ class TeachBody(BaseModel):
     seed: int = Field(0, description="seed of the scripted operator's tremor and the sensor noise")
     max_duration_s: Optional[float] = Field(None, description="stop after this much source time [s]")
     holes: Optional[int] = Field(None, description="holes the scripted operator touches (1..8, default all 8)")
+    supersample: int = Field(2, description="the synthetic rig's rendering: 2 (default) or 1, 4x cheaper, edges "
+                                            "slightly more aliased (a more fluid live view on a small computer)")
 
 
 class ProcessBody(BaseModel):
@@ -278,6 +284,23 @@ def create_app(station: Station, token: str, allow_remote: bool = False):
             station.hub.unsubscribe(queue)
             station.connection_lost()
 
+    @app.websocket("/api/deadman")
+    async def deadman(ws: WebSocket):
+        """The page's dead-man, from a Web Worker of its own (a busy page does not miss a
+        beat): ``{"type": "keepalive"}`` every 50 ms; its closing during a replay on a real
+        arm is a stop. The station sends nothing on it."""
+        await ws.accept()
+        station.keepalive()
+        try:
+            while True:
+                msg = await ws.receive_json()
+                if isinstance(msg, dict) and msg.get("type") == "keepalive":
+                    station.keepalive()
+        except (WebSocketDisconnect, RuntimeError, ValueError):
+            pass
+        finally:
+            station.connection_lost()
+
     @app.websocket("/api/live")
     async def live(ws: WebSocket):
         await ws.accept()
@@ -297,6 +320,7 @@ def create_app(station: Station, token: str, allow_remote: bool = False):
                 meta = dict(meta, sent_unix_s=time.time())
                 await ws.send_json({"type": "frame", **meta})
                 await ws.send_bytes(jpeg)
+                await ws.receive_text()       # the page drew it and asks for the next (the newest then)
         except (WebSocketDisconnect, RuntimeError):
             pass
 

@@ -1,11 +1,17 @@
-"""The live view: the newest frame pair of a recording, annotated and JPEG-encoded for
-the page on demand, and the reachability light.
+"""The live view of a recording: the cameras' newest frame pair with the tracker's newest
+result drawn on it, JPEG-encoded for the page on demand, and the reachability light.
 
-:class:`LiveView` is fed by the teach loop (one :meth:`LiveView.publish` per pair, from
-the recording thread) and read by any number of viewers (:meth:`LiveView.wait_frame`,
-each from its own thread): a frame is drawn and encoded once, when the first viewer asks
-for it, so a station nobody watches spends nothing on it and one that is watched never
-holds up the recording (a viewer that is slower skips frames).
+The image stream does not wait for the tracker. :class:`LiveFeed` reads the source in a
+thread of its own, as a pair of live cameras delivers (no faster than the frames' times,
+as fast as the source renders them), and hands every pair to the :class:`LiveView`; the
+teach loop takes the newest pair it has not had, as it does from cameras when the tracker
+falls behind (the pairs it skipped are counted as ``overruns``). The teach loop publishes
+each tracking result (:meth:`LiveView.publish_track`); a viewer
+(:meth:`LiveView.wait_frame`, each from its own thread) gets the newest pair drawn with
+the newest result: the outlines the tracker found and the tool model's markers with their
+ids, from the pair it tracked last (``overlay_frame`` in the meta). A frame is drawn and
+encoded once, when the first viewer asks for it (half size, JPEG quality 70: a few ms), so
+a station nobody watches spends nothing on it and a slow viewer skips frames.
 
 :class:`ReachLight` is the reachability check of ``teach --robot`` (IK of the TCP pose
 for the selected robot) with a margin: the light turns red while the pose is still
@@ -18,13 +24,14 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
 
 from ..errors import UnreachableError
 
-JPEG_QUALITY = 75
+JPEG_QUALITY = 70
 
 
 @dataclass(frozen=True)
@@ -95,22 +102,32 @@ def _shoulder_height(robot) -> float:
 
 
 class LiveView:
-    """The newest annotated frame pair. ``render(pair, pose, details, status_line)`` draws
-    it (the teach preview's drawing, :meth:`pbd_robot.teach.PreviewWriter.render`)."""
+    """The newest frame pair and the newest tracking result. ``render(pair, pose, details,
+    status_line)`` draws them (the teach preview's drawing,
+    :meth:`pbd_robot.teach.PreviewWriter.render`)."""
 
-    def __init__(self, render):
+    def __init__(self, render: Callable):
         self._render = render
         self._cond = threading.Condition()
         self._index = 0
-        self._raw = None            # (pair, pose, details, line, meta)
+        self._frame = None          # (pair, {frame, frame_t_s, read_unix_s})
+        self._track = None          # (pose, details, line, meta)
         self._jpeg: tuple[int, dict, bytes] | None = None
         self.closed = False
 
-    def publish(self, pair, pose, details, line: str, meta: dict) -> None:
+    def publish_frame(self, pair, read_unix_s: float) -> None:
+        """A pair as the source delivered it (``read_unix_s``: when, wall clock [s])."""
         with self._cond:
             self._index += 1
-            self._raw = (pair, pose, details, line, dict(meta, frame=self._index))
+            self._frame = (pair, {"frame": self._index, "frame_index": pair.index, "frame_t_s": pair.t_s,
+                                  "read_unix_s": read_unix_s})
             self._cond.notify_all()
+
+    def publish_track(self, pair, pose, details, line: str, meta: dict) -> None:
+        """The tracker's result for ``pair`` (a ToolPose and its details) with the status
+        ``meta`` for the page (tip, quality, reachability, ...)."""
+        with self._cond:
+            self._track = (pose, details, line, dict(meta, overlay_frame=pair.index, overlay_t_s=pair.t_s))
 
     def close(self) -> None:
         with self._cond:
@@ -119,8 +136,9 @@ class LiveView:
 
     @property
     def meta(self) -> dict | None:
+        """The newest tracking meta (None before the first result)."""
         with self._cond:
-            return None if self._raw is None else dict(self._raw[4])
+            return None if self._track is None else dict(self._track[3])
 
     def wait_frame(self, after: int, timeout_s: float = 1.0) -> tuple[int, dict, bytes] | None:
         """The newest frame after frame number ``after``: (number, meta, JPEG bytes), or
@@ -136,12 +154,133 @@ class LiveView:
                 return None
             if self._jpeg is not None and self._jpeg[0] == self._index:
                 return self._jpeg
-            pair, pose, details, line, meta = self._raw
+            pair, frame_meta = self._frame
+            pose, details, line, track_meta = self._track or (_NOT_YET, None, "waiting for the tracker", {})
             index = self._index
         image = self._render(pair, pose, details, line)
         ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        frame = (index, dict(meta, encoded_unix_s=time.time()), data.tobytes() if ok else b"")
+        meta = {**track_meta, **frame_meta, "encoded_unix_s": time.time()}
+        if "overlay_frame" in meta:
+            meta["overlay_age_frames"] = pair.index - meta["overlay_frame"]
+        frame = (index, meta, data.tobytes() if ok else b"")
         with self._cond:
             if self._jpeg is None or self._jpeg[0] < index:
                 self._jpeg = frame
         return frame
+
+
+class _NotYet:
+    """The pose drawn before the tracker's first result: none."""
+    valid = False
+    T_cam_tool = None
+
+
+_NOT_YET = _NotYet()
+
+
+class LiveFeed:
+    """``source`` (a StereoSource) as live cameras for ``teach`` (a StereoSource itself).
+
+    A thread reads ``source`` as fast as it delivers, but no faster than its frames' times
+    (from the first pair on, as cameras run at their frame rate; a source slower than that
+    sets the pace), and publishes every pair to ``view`` with the wall time it arrived.
+    :meth:`read` returns the newest pair not yet read, waiting for one; the pairs it never
+    returned are counted in ``overruns`` (the tracker was slower than the source). With
+    ``every_pair`` (a source that renders its frames, like the synthetic rig: they exist
+    only once made, and ``teach --source sim`` records every one) :meth:`read` returns every
+    pair in order instead, and the thread reads at most ``ahead`` pairs before it: the view
+    then shows pairs as they are rendered, up to ``ahead`` before the tracker. Once ``stop``
+    is set :meth:`read` returns None (the recording ends). A fault of the source
+    (SourceFault) is raised by :meth:`read` after the pairs before it.
+    """
+
+    def __init__(self, source, view: LiveView, stop: threading.Event, every_pair: bool = False, ahead: int = 4):
+        self.source, self.view, self.stop = source, view, stop
+        self.every_pair, self.ahead = bool(every_pair), int(ahead)
+        self._queue: list = []
+        self.name = source.name
+        self.timing = getattr(source, "timing", "")
+        self.overruns = 0
+        self.read_unix_s = 0.0          # when the pair read() returned last arrived (wall clock)
+        self._cond = threading.Condition()
+        self._newest = None             # (pair, arrival wall time, number)
+        self._delivered = 0
+        self._taken = 0
+        self._ended = False
+        self._error: BaseException | None = None
+        self._closing = False
+        self._thread: threading.Thread | None = None
+
+    @property
+    def dropped_pairs(self) -> int:
+        return self.source.dropped_pairs
+
+    def __enter__(self):
+        self.source.__enter__()
+        self._thread = threading.Thread(target=self._run, name="live-feed", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join()
+        self.source.__exit__(*exc)
+
+    def _run(self) -> None:
+        t0 = first_t = None
+        try:
+            while not (self._closing or self.stop.is_set()):
+                pair = self.source.read()
+                if pair is None:
+                    break
+                now = time.monotonic()
+                if t0 is None:
+                    t0, first_t = now, pair.t_s
+                due = t0 + (pair.t_s - first_t)
+                if due > now:
+                    self.stop.wait(due - now)
+                elif now - due > 0.1:           # the source is slower than its frame rate: its pace
+                    t0 = now - (pair.t_s - first_t)
+                arrived = time.time()
+                self.view.publish_frame(pair, arrived)
+                with self._cond:
+                    self._delivered += 1
+                    self._newest = (pair, arrived, self._delivered)
+                    if self.every_pair:
+                        self._queue.append(self._newest)
+                        self._cond.notify_all()
+                        while len(self._queue) >= self.ahead and not (self._closing or self.stop.is_set()):
+                            self._cond.wait(0.1)
+                    self._cond.notify_all()
+        except BaseException as e:          # handed to the teach loop by read()
+            with self._cond:
+                self._error = e
+        finally:
+            with self._cond:
+                self._ended = True
+                self._cond.notify_all()
+
+    def read(self):
+        with self._cond:
+            while True:
+                if self.stop.is_set():
+                    return None
+                if self.every_pair and self._queue:
+                    pair, arrived, self._taken = self._queue.pop(0)
+                    self.read_unix_s = arrived
+                    self._cond.notify_all()
+                    return pair
+                if not self.every_pair and self._newest is not None and self._newest[2] > self._taken:
+                    pair, arrived, number = self._newest
+                    self.overruns += number - self._taken - 1
+                    self._taken = number
+                    self.read_unix_s = arrived
+                    return pair
+                if self._ended:
+                    if self._error is not None:
+                        raise self._error
+                    return None
+                self._cond.wait(0.1)

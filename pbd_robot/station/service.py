@@ -125,30 +125,6 @@ class _Marks:
         return out
 
 
-class _OperatorStop:
-    """A StereoSource that ends (``read() -> None``) once ``stop`` is set, and stamps the
-    wall time each pair was read (the live view's latency starts there)."""
-
-    def __init__(self, source, stop: threading.Event):
-        self.source, self.stop = source, stop
-        self.read_unix_s = 0.0
-
-    @property
-    def name(self):
-        return self.source.name
-
-    @property
-    def dropped_pairs(self):
-        return self.source.dropped_pairs
-
-    def read(self):
-        if self.stop.is_set():
-            return None
-        pair = self.source.read()
-        self.read_unix_s = time.time()
-        return pair
-
-
 class _Watched:
     """A connected Robot, paced on the wall clock if it is simulated (its servo returns
     when the period's wall time is over, as a real controller's does), whose ``stop``
@@ -176,10 +152,17 @@ class _Watched:
             elif now - self._next > 0.1:       # far behind (machine paused): restart the schedule
                 self._next = now
 
-    def move_joint(self, *a, **kw):
+    def move_joint(self, q, speed: float, acceleration: float, should_stop=None) -> str:
+        """The approach; a stop ``should_stop`` asks for stops the arm inside the move, in
+        that period: it is timed here."""
+        def asked() -> str:
+            why = should_stop() if should_stop is not None else ""
+            if why:
+                self.stop_calls.append((time.monotonic(), self.servos))
+            return why
         self._next = None
         try:
-            return self._robot.move_joint(*a, **kw)
+            return self._robot.move_joint(q, speed, acceleration, should_stop=asked)
         finally:
             self.move_ended_s = time.monotonic()
 
@@ -396,15 +379,18 @@ class Station:
     # ------------------------------------------------------------------ teach
     def start_teach(self, *, program: str | None = None, mode: str = "continuous", trigger: str = "none",
                     fps: float = 30.0, seed: int = 0, max_duration_s: float | None = None,
-                    holes: int | None = None) -> Job:
+                    holes: int | None = None, supersample: int = 2) -> Job:
         from ..teach import TeachSettings
         settings = TeachSettings(mode=mode, trigger=trigger, max_duration_s=max_duration_s)
         if not fps > 0:
             raise InputError(f"fps must be positive, got {fps}")
         if holes is not None and not 1 <= holes <= 8:
             raise InputError(f"the synthetic operator's task has 1..8 holes, got {holes}")
+        if supersample not in (1, 2):
+            raise InputError(f"supersample must be 1 or 2, got {supersample}")
         marks = _Marks()
-        job = self._start("teach", self._teach, program, settings, float(fps), int(seed), holes, marks)
+        job = self._start("teach", self._teach, program, settings, float(fps), int(seed), holes, int(supersample),
+                          marks)
         self._marks = marks      # marks and process switches count from the moment the job exists
         return job
 
@@ -422,7 +408,8 @@ class Station:
         m.add_event(name)
         return name
 
-    def _teach(self, job: Job, program, settings, fps: float, seed: int, holes: int | None, marks: _Marks) -> dict:
+    def _teach(self, job: Job, program, settings, fps: float, seed: int, holes: int | None, supersample: int,
+               marks: _Marks) -> dict:
         from ..handeye import load_handeye
         from ..kinematics import load_robot
         from ..sim.operator import hole_task
@@ -431,7 +418,7 @@ class Station:
         from ..tracker import Tracker
         from ..vision.camera import load_stereo
         from ..sim.source import SimSource
-        from .live import LiveView, ReachLight
+        from .live import LiveFeed, LiveView, ReachLight
 
         rig = load_stereo(self.cell_file("stereo"))
         tool = load_tool(self.cell_file("tool"))
@@ -451,8 +438,8 @@ class Station:
         self.live = live
         self._teach_path = []
         tracker = Tracker(rig, tool)
-        source = _OperatorStop(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers),
-                               self._stop)
+        source = LiveFeed(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers,
+                                    supersample=supersample), live, self._stop, every_pair=True)
         seen: dict = {}
         path_batch: list[list[float]] = []
 
@@ -474,13 +461,13 @@ class Station:
                     "samples": s.samples, "events": s.events, "waypoints": s.waypoints, "lost_s": s.lost_s,
                     "tip_base_mm": None if tip is None else [float(x * 1e3) for x in tip],
                     "reach": reach.state, "reach_reason": reach.reason, "read_unix_s": source.read_unix_s}
-            live.publish(seen["pair"], pose, tracker.last_details, s.line(), meta)
+            live.publish_track(seen["pair"], pose, tracker.last_details, s.line(), meta)
             if len(path_batch) >= 3 or not valid:
                 self.hub.publish({"type": "teach", "status": meta, "path_add": list(path_batch)})
                 path_batch.clear()
 
         try:
-            with source.source:
+            with source:
                 result = teach(source, tracker, path, settings, metadata={"station_program": pid},
                                key_trigger=marks, named_events=marks.pending_events, on_pose=on_pose,
                                on_status=on_status, on_message=lambda t: self.hub.publish({"type": "message",
@@ -500,7 +487,8 @@ class Station:
         if result.samples == 0:
             raise InputError("no pose was recorded (the tool was never tracked)")
         return {"program_id": pid, "demonstration_id": did, "file": path.name, "samples": result.samples,
-                "frames": result.frames, "events": result.events, "waypoints": result.waypoints,
+                "frames": result.frames, "skipped_frames": result.late_frames, "events": result.events,
+                "waypoints": result.waypoints,
                 "duration_s": result.duration_s, "stopped_by": stopped_by, "summary": result.summary()}
 
     def teach_path(self) -> list:

@@ -1,4 +1,4 @@
-// The station's JSON API and its two WebSockets. The session cookie rides along
+// The station's JSON API, its WebSockets and the dead-man's worker. The session cookie rides along
 // (same origin); the browser adds the Origin header the station checks.
 
 export async function call(method, path, body) {
@@ -30,23 +30,29 @@ function wsUrl(path) {
   return (location.protocol === "https:" ? "wss://" : "ws://") + location.host + path;
 }
 
-// /api/events: station messages; sends a keep-alive every 50 ms (the dead-man of a replay
-// on a real arm wants one at least every 200 ms). Reconnects when the connection drops.
+// /api/events: station messages. Reconnects when the connection drops.
 export function events(onMessage, onState) {
-  let ws = null, timer = null;
+  let ws = null;
   const open = () => {
     ws = new WebSocket(wsUrl("/api/events"));
-    ws.onopen = () => {
-      onState(true);
-      timer = setInterval(() => { if (ws.readyState === 1) ws.send('{"type":"keepalive"}'); }, 50);
-    };
+    ws.onopen = () => onState(true);
     ws.onmessage = (ev) => onMessage(JSON.parse(ev.data));
-    ws.onclose = () => { clearInterval(timer); onState(false); setTimeout(open, 500); };
+    ws.onclose = () => { onState(false); setTimeout(open, 500); };
   };
   open();
 }
 
-// /api/live: per frame a JSON message then the JPEG as a binary message.
+// The dead-man: keep-alives from a Web Worker over /api/deadman (static/deadman.js);
+// onMessage gets its {connected} and {beats} reports.
+export function deadman(onMessage) {
+  const worker = new Worker("/static/deadman.js");
+  worker.onmessage = (ev) => onMessage(ev.data);
+  return worker;
+}
+
+// /api/live: per frame a JSON message then the JPEG as a binary message; the station
+// sends the next (newest) frame when the page asks for it with "next", once it drew this
+// one: a slow page gets fewer frames, never older ones.
 export function live(onFrame) {
   let ws = null, meta = null;
   const open = () => {
@@ -54,7 +60,10 @@ export function live(onFrame) {
     ws.binaryType = "blob";
     ws.onmessage = (ev) => {
       if (typeof ev.data === "string") { meta = JSON.parse(ev.data); return; }
-      if (meta) onFrame(meta, ev.data);
+      const socket = ws;
+      let asked = false;
+      const next = () => { if (!asked && socket.readyState === 1) { asked = true; socket.send("next"); } };
+      if (meta) onFrame(meta, ev.data, next); else next();
       meta = null;
     };
     ws.onclose = () => setTimeout(open, 500);

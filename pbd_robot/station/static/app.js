@@ -1,6 +1,6 @@
 // The station page: one state machine over the API (idle -> teaching -> taught -> planned
 // -> rehearsed -> replaying -> done / stopped), the live view, the 3-D view and the plots.
-import { events, get, live, post, put, waitJob } from "/static/api.js";
+import { deadman, events, get, live, post, put, waitJob } from "/static/api.js";
 import { columns, plot } from "/static/plots.js";
 import { View3D } from "/static/view3d.js";
 
@@ -11,6 +11,7 @@ const page = {
   phase: "idle", demonstrationId: null, trajectoryId: null, dryRunId: null, runId: null, trajectory: null,
   worstT: null, run: null,
   stats: { frames: 0, shown: [], latencyMs: [], lastMeta: null },
+  deadman: { connected: false, beats: 0 },
 };
 window.station = page;               // read by the browser tests and handy in the console
 
@@ -229,11 +230,21 @@ events((m) => {
   }
 }, (connected) => { if (!connected) say("connection to the station lost; reconnecting ...", true); });
 
+// the dead-man's keep-alives come from a worker of their own (a busy page misses none)
+deadman((m) => {
+  if (m.connected !== undefined) page.deadman.connected = m.connected;
+  if (m.beats !== undefined) page.deadman.beats = m.beats;
+});
+
 let lastUrl = null;
-live((meta, blob) => {
-  const url = URL.createObjectURL(blob);
+live((meta, blob, next) => {
+  // the newest pair from the cameras, drawn with the tracker's newest result (overlay_frame)
+  const tracked = meta.overlay_frame !== undefined;
   const img = $("live");
+  const url = URL.createObjectURL(blob);
+  img.onerror = next;
   img.onload = () => {
+    next();                        // the station sends the newest frame once this one is drawn
     const now = Date.now() / 1000, st = page.stats;
     st.frames += 1;
     st.shown.push(now);
@@ -244,11 +255,12 @@ live((meta, blob) => {
     const fps = st.shown.length > 1 ? (st.shown.length - 1) / (st.shown[st.shown.length - 1] - st.shown[0]) : 0;
     const lat = st.latencyMs[st.latencyMs.length - 1];
     $("live-stats").textContent = `${fps.toFixed(1)} fps in the page, ${lat.toFixed(0)} ms from frame to page, ` +
-                                  `tracker ${meta.fps.toFixed(1)} fps`;
+                                  (tracked ? `tracker ${meta.fps.toFixed(1)} fps` : "waiting for the tracker");
     if (lastUrl) URL.revokeObjectURL(lastUrl);
     lastUrl = url;
   };
   img.src = url;
+  if (!tracked) return;
   $("tip").textContent = meta.tip_base_mm ? meta.tip_base_mm.map((x) => x.toFixed(1)).join(", ") : "-";
   $("markers").textContent = meta.valid ? String(meta.markers) : "LOST";
   $("residual").textContent = meta.valid ? meta.residual_mm.toFixed(2) : "-";

@@ -26,6 +26,7 @@ export class View3D {
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
     this.controls.target.set(0.35, 0.2, 0.15);
     this.controls.update();
+    this.controls.addEventListener("change", () => this.changed());
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x667788, 2.2));
     const sun = new THREE.DirectionalLight(0xffffff, 1.6);
     sun.position.set(1, -2, 3);
@@ -36,9 +37,22 @@ export class View3D {
     this.worst = null;
     new ResizeObserver(() => this.resize()).observe(el);
     this.resize();
-    const loop = () => { this.renderer.render(this.scene, this.camera); requestAnimationFrame(loop); };
+    // drawn only when something changed, at most 10 times a second: a software-rendered
+    // WebGL (no GPU) drawing every animation frame would take the CPU the live view needs
+    this.dirty = true;
+    let last = 0;
+    const loop = (now) => {
+      if (this.dirty && !(now - last < 100)) {
+        this.dirty = false;
+        last = now;
+        this.renderer.render(this.scene, this.camera);
+      }
+      requestAnimationFrame(loop);
+    };
     loop();
   }
+
+  changed() { this.dirty = true; }
 
   resize() {
     if (!this.ok) return;
@@ -46,6 +60,7 @@ export class View3D {
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / Math.max(h, 1);
     this.camera.updateProjectionMatrix();
+    this.changed();
   }
 
   setCell(cell) {
@@ -68,6 +83,7 @@ export class View3D {
       this.scene.add(m);
     }
     this.setArm(cell.arm_links_m);
+    this.changed();
   }
 
   setArm(points) {
@@ -101,11 +117,13 @@ export class View3D {
       link.quaternion.setFromUnitVectors(up, d.normalize());
     }
     points.forEach((p, i) => this.armJoints[i].position.set(...p));
+    this.changed();
   }
 
   setPath(name, points, color) {
     if (!this.ok) return;
     if (this.paths[name]) { this.scene.remove(this.paths[name]); this.paths[name].geometry.dispose(); }
+    this.changed();
     if (!points || points.length < 2) { delete this.paths[name]; return; }
     const g = new THREE.BufferGeometry().setFromPoints(points.map((p) => new THREE.Vector3(...p)));
     const line = new THREE.Line(g, new THREE.LineBasicMaterial({ color, linewidth: 2 }));
@@ -124,6 +142,7 @@ export class View3D {
     if (!this.ok) return;
     if (this.worst) this.scene.remove(this.worst);
     this.worst = null;
+    this.changed();
     if (!p) return;
     this.worst = new THREE.Mesh(new THREE.SphereGeometry(0.012, 20, 14), new THREE.MeshBasicMaterial({ color: 0xdc2626 }));
     this.worst.position.set(...p);
@@ -137,5 +156,6 @@ export class View3D {
     c.multiplyScalar(1 / points.length);
     this.controls.target.copy(c);
     this.controls.update();
+    this.changed();
   }
 }
