@@ -26,7 +26,8 @@ from .geometry import transform_points
 from .pose import identify_markers, kabsch, refine_pose
 from .tool import Tool
 from .vision.camera import RayLookup, StereoRig
-from .vision.detect import Circle, DetectorConfig, adapted_to_noise, estimate_noise, hough_candidates, refine_circles
+from .vision.detect import (Circle, DetectorConfig, adapted_to_noise, estimate_noise, hough_candidates, polar_circles,
+                            refine_circles)
 from .vision.outline_fit import MarkerFit, measure_markers_many
 from .vision.match import MatchConfig, StereoPoint, match_circles, triangulate
 from .errors import TrackingError
@@ -107,6 +108,7 @@ class Tracker:
         self._detector = replace(det, r_min_px=max(det.r_min_px, 0.8 * r_min_px), r_max_px=min(det.r_max_px, 1.2 * r_max_px))
         self._lookup = [RayLookup(rig.left), RayLookup(rig.right)]
         self.last_details: TrackDetails | None = None
+        self._turns = None          # per camera (markers, 3): each centre ray's turn over the exposure
 
     # ------------------------------------------------------------------ public
     def with_right_camera(self, T_cam2_cam: np.ndarray) -> "Tracker":
@@ -118,6 +120,15 @@ class Tracker:
         T_cam2_cam = np.asarray(T_cam2_cam, dtype=np.float64)
         other.rig = replace(self.rig, R=T_cam2_cam[:3, :3].copy(), T=T_cam2_cam[:3, 3].copy())
         other._T_cams_cam = [np.eye(4), other.rig.T_cam2_cam]
+        return other
+
+    def with_motion_blur(self, turns) -> "Tracker":
+        """This tracker for one frame pair whose markers moved during the exposure:
+        ``turns`` per camera, (markers, 3) how far each marker's centre ray turns over the
+        exposure (camera frame; see :mod:`pbd_robot.vision.timing`); the outline fit
+        models the streak. None: no motion blur."""
+        other = copy.copy(self)
+        other._turns = None if turns is None else [np.asarray(t, dtype=np.float64) for t in turns]
         return other
 
     def track(self, left: np.ndarray, right: np.ndarray, previous: ToolPose | None = None) -> ToolPose:
@@ -185,7 +196,8 @@ class Tracker:
                     depth = np.linalg.norm(transform_points(T, self.tool.P_tool), axis=1)
                     strips = np.column_stack([towards / np.maximum(dist, 1e-9)[:, None],
                                               np.where(dist > 1.0, self._f[c] * self.config.rod_strip_m / depth, 0.0)])
-            jobs.append((images[c], self._lookup[c], axes[seen], alphas[seen], noise[c], strips[seen]))
+            jobs.append((images[c], self._lookup[c], axes[seen], alphas[seen], noise[c], strips[seen],
+                         None if self._turns is None else self._turns[c][seen]))
             which.append(seen)
         fits: dict[tuple[int, int], MarkerFit] = {}
         for c, (seen, found) in enumerate(zip(which, measure_markers_many(jobs, self._detector, coarse=coarse))):
@@ -233,19 +245,28 @@ class Tracker:
         ids = tuple(self.tool.markers[k].id for k in markers_used)
         return ToolPose(T, ids, residual, reproj)
 
-    def _coarse_circles(self, images, noise) -> tuple[list[Circle], list[Circle]]:
-        """Per image, circle candidates of the reduced image (Hough), each refined from its
-        edge to a sub-pixel outline (RANSAC over edge points); those the edge supports."""
+    def _coarse_circles(self, images, noise, thorough: bool) -> tuple[list[Circle], list[Circle]]:
+        """Per image, circle candidates of the reduced image (Hough), each checked and
+        located by its coherent edge (:func:`~pbd_robot.vision.detect.polar_circles`, all
+        at once) or, ``thorough``, refined from its edge one by one (RANSAC over edge points)."""
         out = []
         for c, img in enumerate(images):
             cfg = adapted_to_noise(self._detector, noise[c])
-            out.append(refine_circles(img, self._lookup[c], hough_candidates(img, cfg), cfg))
+            candidates = hough_candidates(img, cfg if thorough else replace(cfg, hough_param2=cfg.polar_hough_param2))
+            out.append(refine_circles(img, self._lookup[c], candidates, cfg) if thorough
+                       else polar_circles(img, self._lookup[c], candidates, cfg))
         return tuple(out)
 
     def _track_from_scratch(self, images, noise) -> ToolPose:
+        """Coarse to fine: the fast check of the circle candidates first, the thorough
+        refinement of each only when that finds no pose (dim light, clutter)."""
+        pose = self._search(images, noise, thorough=False)
+        return pose if pose.valid else self._search(images, noise, thorough=True)
+
+    def _search(self, images, noise, thorough: bool) -> ToolPose:
         cfg = self.config
         tool_P, tool_r = self.tool.P_tool, self.tool.radii_m
-        circles = self._coarse_circles(images, noise)
+        circles = self._coarse_circles(images, noise, thorough)
         matches = match_circles(self.rig, circles[0], circles[1], tool_r, cfg.match)
         self.last_details = TrackDetails(circles, matches, [], False, {}, {}, noise)
         if len(matches) < cfg.min_markers:
@@ -258,4 +279,14 @@ class Tracker:
             return ToolPose(None, reason="no set of spheres matches the tool's geometry")
         ks = sorted(assignment)
         T0 = kabsch(tool_P[ks], P[[assignment[k] for k in ks]])
-        return self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
+        for coarse in ((True,) if thorough else (False, True)):   # the located outlines are near: narrow first
+            pose = self._track_from(images, noise, T0, local=False, coarse=coarse, matches=matches, candidates=circles)
+            if pose.valid:
+                break
+        if pose.valid and not thorough:
+            # the fast check's outlines are good to a pixel or so, and the wide fit from them
+            # stops short of where a fit from the right place ends: measure once more from it
+            again = self._track_from(images, noise, pose.T_cam_tool, local=False, coarse=False, matches=matches,
+                                     candidates=circles)
+            pose = again if again.valid else pose
+        return pose

@@ -16,9 +16,10 @@ from scipy.spatial.transform import Rotation
 from pbd_robot.cli import main
 from pbd_robot.errors import DryRunFailed, InputError
 from pbd_robot.geometry import inv_T, make_T, pose_error
-from pbd_robot.handeye import calibrate_robot_held, calibrate_touch_points, load_handeye, load_pose_pairs, load_touch_points
-from pbd_robot.handeye_record import (RecordSettings, ToolMeasurement, TourSettings, plan_tour, record_jogged,
-                                      record_touch, record_tour)
+from pbd_robot.handeye import calibrate_robot_held, calibrate_touch_points
+from pbd_robot.handeye_files import load_handeye, load_pose_pairs, load_touch_points
+from pbd_robot.handeye_record import RecordSettings, ToolMeasurement, record_jogged, record_touch, record_tour
+from pbd_robot.handeye_tour import TourSettings, plan_tour
 from pbd_robot.kinematics import load_robot
 from pbd_robot.robot.sim import SimFaults, SimRobot
 from pbd_robot.sim.arm import Box, Cell
@@ -71,10 +72,12 @@ def test_recorded_on_the_simulated_arm_the_samples_recover_T_base_cam(tmp_path, 
     lines = samples.read_text().splitlines()
     header = json.loads(lines[0])
     assert header["format"] == "pbd-robot.handeye-samples" and header["robot"] == "sim" and header["mode"] == "generated"
+    assert header["source_kind"] == "synthetic"
     assert len(header["stereo"]["sha256"]) == 64 and header["tool"]["file"].endswith("tool.yaml")
     assert len(lines) == 13 and all(json.loads(l)["frames"] == 1 for l in lines[1:])
     assert main(["calibrate", "handeye", "--samples", str(samples), "--out", str(out)]) == 0
     he = load_handeye(out)
+    assert he.method == "robot-held-tool" and he.source_kind == "synthetic"     # kept: a UR refuses it
     e_mm, e_deg = errors_mm_deg(he.T_base_cam, T_BASE_CAM)
     assert e_mm < 2.5 and e_deg < 0.2, f"{e_mm:.2f} mm {e_deg:.3f} deg"
     x_mm, x_deg = errors_mm_deg(he.T_flange_tool, true_flange_tool())

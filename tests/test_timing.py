@@ -16,7 +16,8 @@ from pbd_robot.sim.stereo_rig import Scene, default_rig, render_stereo
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import ToolPose, Tracker
 from pbd_robot.vision.camera import save_stereo
-from pbd_robot.vision.sources import FramePair, ImageFolderSource
+from pbd_robot.vision.file_sources import ImageFolderSource
+from pbd_robot.vision.sources import FramePair
 from pbd_robot.vision.timing import (CameraTiming, Observation, TimedRecord, TimedTracker, estimate_time_offset,
                                      fit_motion, refine_records)
 
@@ -109,7 +110,7 @@ def test_clock_offset_is_estimated_from_the_moving_tool_and_refused_for_a_still_
     recs, _ = _records(rig, tool, Sweep(0.2), 45, 0.011, 0.0072, 0.0, rng)
     est = estimate_time_offset(recs, tracker)
     assert est.offset_s == pytest.approx(0.0072, abs=0.3e-3)
-    assert est.sigma_s < 0.3e-3 and est.frames > 30
+    assert est.statistical_s < 0.3e-3 and est.sigma_s < 0.5e-3 and est.frames > 30
     recs, _ = _records(rig, tool, Sweep(0.0), 45, 0.011, 0.0072, 0.0, rng)
     with pytest.raises(InputError, match="a still tool says nothing"):
         estimate_time_offset(recs, tracker)
@@ -144,10 +145,12 @@ def test_clock_offset_within_its_bound_and_its_stated_uncertainty(rig_tool, seed
     white = estimate_time_offset(recs, tracker)
     shared = estimate_time_offset(_block_biased(rig, recs, rng, 0.15), tracker)
     for est in (white, shared):
+        # these outlines carry no bias that varies with the place: the statistical part holds alone
         assert abs(est.offset_s - offset) < 0.5e-3, (est.line(), offset)
-        assert abs(est.offset_s - offset) < 3 * est.sigma_s, (est.line(), offset)
-    assert white.sigma_s < 0.1e-3
-    assert shared.sigma_s > 1.5 * white.sigma_s, (white.line(), shared.line())
+        assert abs(est.offset_s - offset) < 3 * est.statistical_s, (est.line(), offset)
+        assert est.sigma_s >= est.statistical_s
+    assert white.statistical_s < 0.1e-3
+    assert shared.statistical_s > 1.5 * white.statistical_s, (white.line(), shared.line())
 
 
 def test_batched_offset_costs_are_refine_timed(rig_tool):
@@ -202,6 +205,51 @@ def test_rendered_skewed_pairs_are_tracked_at_the_left_time(rig_tool):
     old = [plain.track(p.left, p.right) for p in pairs[4:7]]
     old_err = [abs(o.T_cam_tool[2, 3] - p.truth[2, 3]) for o, p in zip(old, pairs[4:7]) if o.valid]
     assert len(old_err) < 3 or max(old_err) > 2e-3
+
+
+def test_motion_blur_modelled_in_the_outline_fit(rig_tool):
+    """0.3 m/s, 8 ms exposure: each marker a 3-4 px streak. Told how far each centre ray
+    turns over the exposure, the fit's centres are nearer the truth along the motion
+    (without it the unequally lit limbs pull them along by up to 0.6 px)."""
+    from pbd_robot.vision.camera import RayLookup
+    from pbd_robot.vision.detect import estimate_noise
+    from pbd_robot.vision.outline_fit import measure_markers_many
+    rig, tool = rig_tool
+    sweep, e = Sweep(0.3), 0.008
+    lookup = RayLookup(rig.left)
+
+    def rays(t):
+        P = transform_points(sweep.T_cam_tool([t])[0], tool.P_tool)
+        return P / np.linalg.norm(P, axis=1, keepdims=True)
+
+    bias = {False: [], True: []}
+    for t in (0.6, 1.0):
+        img = render_view_moving(rig, Scene(np.eye(4), tool), 0, np.random.default_rng(1), sweep.T_cam_tool, t,
+                                 Filming(exposure_s=e), 2)
+        axes = rays(t)
+        alphas = np.arcsin(tool.radii_m / np.linalg.norm(transform_points(sweep.T_cam_tool([t])[0], tool.P_tool), axis=1))
+        uv_true = rig.left.project(axes / axes[:, 2:3])
+        along = rig.left.project(rays(t + 1e-3) / rays(t + 1e-3)[:, 2:3]) - uv_true
+        along /= np.linalg.norm(along, axis=1, keepdims=True)
+        for modelled in (False, True):
+            turns = rays(t + e / 2) - rays(t - e / 2) if modelled else None
+            fits = measure_markers_many([(img, lookup, axes, alphas, estimate_noise(img), None, turns)])[0]
+            assert all(f.circle is not None for f in fits), [f.reason for f in fits]
+            bias[modelled] += [float((f.circle.uv - uv_true[k]) @ along[k]) for k, f in enumerate(fits)]
+    plain, modelled = np.abs(bias[False]).mean(), np.abs(bias[True]).mean()
+    assert modelled < 0.7 * plain, (bias[False], bias[True])
+    assert np.abs(bias[True]).max() < 0.45, bias[True]
+
+
+def test_exposure_is_part_of_the_timing_calibration(rig_tool, tmp_path):
+    from dataclasses import replace as _replace
+    from pbd_robot.vision.camera import load_stereo
+    rig, _ = rig_tool
+    path = save_stereo(_replace(rig, extra={"time_offset_s": 0.007, "exposure_s": 0.008}), tmp_path / "stereo.yaml")
+    timing = CameraTiming.from_rig(load_stereo(path))
+    assert timing == CameraTiming(time_offset_s=0.007, exposure_s=0.008)
+    with pytest.raises(InputError, match="exposure must be in 0..100 ms"):
+        CameraTiming(exposure_s=0.2)
 
 
 def _write_stamped(folder, stamps_ns, images):

@@ -104,7 +104,7 @@ def standin_cell(served) -> str:
     the TCP the stand-in must report active (its T_flange_tool) is returned as
     ``X,Y,Z,RX,RY,RZ`` [m, rad] for ``ControllerProcess(tcp=...)``."""
     from ..geometry import rotvec_from_matrix
-    from ..handeye import load_handeye
+    from ..handeye_files import load_handeye
     from ..resources import packaged_file
     shipped = packaged_file("calib", "handeye.yaml")
     text = shipped.read_text().replace("method: synthetic-truth", "method: robot-held-tool", 1)

@@ -308,6 +308,9 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
             "cpu_ratio_cold": med_cpu["cold"] / med_cpu["hough"],
             "cpu_ratio_with_previous_pose": med_cpu["local"] / med_cpu["hough"],
             "local_share": local_ok / max(len(wall["local"]), 1),
+            # the full search is coarse to fine (the thorough pass only when the fast one finds
+            # no pose): its slow frames, as the 90th percentile of the per-pair ratio
+            "ratio_cold_p90": float(np.percentile(np.array(wall["cold"]) / np.array(wall["hough"]), 90)),
             "frames": frames, "load_average_1min": load}
 
 
@@ -316,7 +319,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
     """``teach`` from two 1080p cameras at real rate: a clip of the synthetic rig (the
     tool circling 15 mm in ``clip_s``, a closed loop) rendered to two MJPG videos and
     served by :class:`~pbd_robot.sim.camera_standin.PacedVideoCapture` through
-    :class:`~pbd_robot.vision.sources.CameraSource`, the same code path as webcams
+    :class:`~pbd_robot.vision.camera_source.CameraSource`, the same code path as webcams
     (capture and JPEG decoding in its threads), looped for ``seconds``. Reports the
     share of the cameras' frames that became samples, frames dropped (unpaired, and
     pushed out because tracking fell behind), latency from a frame's arrival to its
@@ -327,7 +330,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
     from ..sim.camera_standin import paced_stereo_factory
     from ..teach import TeachSettings, teach
     from ..sim.source import process_pool, render_pair
-    from ..vision.sources import CameraSettings, CameraSource
+    from ..vision.camera_source import CameraSettings, CameraSource
 
     n = int(round(clip_s * fps))
     T0 = random_tool_pose(np.random.default_rng(seed + 3), 20.0, rig)
@@ -455,6 +458,7 @@ def _report_speed(sp: dict) -> str:
                         ["", "seconds", "ratio to yardstick", "CPU-time ratio"], [
         ["yardstick: cv2.HoughCircles on both full images", f"{sp['hough_both_images_s']:.4f}", "1.00", "1.00"],
         ["whole pipeline, no previous pose", f"{sp['ours_cold_s']:.4f}", f"{sp['ratio_cold']:.2f}", f"{sp['cpu_ratio_cold']:.2f}"],
+        ["    its 90th percentile (frames that need the thorough search)", "", f"{sp['ratio_cold_p90']:.2f}", ""],
         ["whole pipeline, with the previous pose", f"{sp['ours_with_previous_pose_s']:.4f}",
          f"{sp['ratio_with_previous_pose']:.2f}", f"{sp['cpu_ratio_with_previous_pose']:.2f}"]])
 
