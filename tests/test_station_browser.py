@@ -6,6 +6,7 @@ asserts what the page shows and takes a screenshot (into docs/ with
 PBD_STATION_SCREENSHOTS=docs, else into the test's folder)."""
 
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -40,21 +41,27 @@ def test_newcomer_path_in_a_browser(tmp_path):
         assert js("return document.cookie") == ""                     # not readable by scripts
         assert by_id("state").text == "idle"
 
-        # 1 teach: Mark and Process on/off record events; the live view and the path grow.
-        # 6 s of the scripted operator: 181 pairs at 30 fps, every one tracked and recorded.
-        # (The clicks come before the tracker's
-        # first pose: once it tracks, this headless Chromium's requests wait until the recording
-        # ends, under investigation)
-        by_id("teach-max").send_keys("6")
+        # 1 teach: the live view and the path grow; Mark and Process on/off, clicked while the
+        # tracker records poses and after the server's keep-alive timeout (5 s) has closed the
+        # page's idle connections, record events: the case in which the page's requests hung
+        # until the recording ended (the rig's render processes, forked, held those connections
+        # open). 8 s of the scripted operator: 241 pairs at 30 fps, every one tracked and recorded.
+        by_id("teach-max").send_keys("8")
         by_id("teach-start").click()
+        started = time.monotonic()
         wait_for(lambda: by_id("state").text == "teaching", 30, "teaching")
-        by_id("teach-mark").click()
-        by_id("teach-process").click()
-        wait_for(lambda: by_id("teach-process").text == "Process off", 60, "process on")
-        by_id("teach-process").click()
-        wait_for(lambda: by_id("teach-process").text == "Process on", 60, "process off")
         wait_for(lambda: js("return window.station.stats.frames") >= 5, 300, "live frames in the page")
         wait_for(lambda: int(by_id("samples").text) >= 10, 300, "samples")
+        time.sleep(max(0.0, started + 6.0 - time.monotonic()))
+        samples_before = int(by_id("samples").text)
+        by_id("teach-mark").click()
+        wait_for(lambda: js("return window.station.marks") == 1, 20, "the mark's answer")
+        by_id("teach-process").click()
+        wait_for(lambda: by_id("teach-process").text == "Process off", 20, "process on")
+        by_id("teach-process").click()
+        wait_for(lambda: by_id("teach-process").text == "Process on", 20, "process off")
+        assert by_id("state").text == "teaching"                  # answered during the recording
+        assert int(by_id("samples").text) > samples_before        # while poses kept arriving
         assert by_id("reach").text in ("reachable", "edge of reach")
         tip = [float(x) for x in by_id("tip").text.split(",")]
         assert len(tip) == 3 and 100 < abs(tip[0]) + abs(tip[1]) < 1500          # mm, in the base frame
@@ -62,7 +69,7 @@ def test_newcomer_path_in_a_browser(tmp_path):
         driver.save_screenshot(str(shots / "station-1-teach.png"))
         wait_for(lambda: by_id("state").text == "taught", 600, "the recording to end")
         result = by_id("teach-result").text
-        assert "181 samples, 3 events, 6.0 s (stopped by time limit)" in result, result
+        assert "241 samples, 3 events, 8.0 s (stopped by time limit)" in result, result
 
         # 2 plan
         by_id("plan").click()

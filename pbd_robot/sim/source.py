@@ -19,17 +19,23 @@ from ..vision.sources import SIDES, FramePair, SourceFault
 PARENT_WATCH_S = 0.5      # a worker looks this often whether its parent is still there [s]
 
 
-def process_pool(workers: int):
-    """A ``concurrent.futures`` pool of ``workers`` rendering processes (fork where the
-    platform has it: the workers inherit the loaded modules); None for 0 workers. The
-    workers end with their parent, however it ends (kill -9 included): each watches it
+def process_pool(workers: int, inherit: bool = True):
+    """A ``concurrent.futures`` pool of ``workers`` rendering processes; None for 0 workers.
+
+    inherit : fork where the platform has it (the workers inherit the loaded modules, and
+        every file and socket open at the time); False: fresh interpreters (spawn), which
+        inherit nothing: what a server wants, whose connections a forked worker would keep
+        open after the server closed them.
+
+    The workers end with their parent, however it ends (kill -9 included): each watches it
     (:func:`_watch_parent`)."""
     if workers <= 0:
         return None
     import concurrent.futures
     import multiprocessing
     import os
-    ctx = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+    fork = inherit and "fork" in multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if fork else "spawn")
     return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_watch_parent,
                                                   initargs=(os.getpid(),))
 

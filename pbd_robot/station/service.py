@@ -26,6 +26,7 @@ import shutil
 import threading
 import time
 import traceback
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -199,6 +200,7 @@ class Station:
         self._teach_path: list[list[float]] = []
         self.live = None
         self.progress: dict | None = None      # the newest replay progress message
+        self._render_pool = None               # the synthetic rig's render processes (made at the first teach)
         self._seed_cell()
 
     # ------------------------------------------------------------------ cell files
@@ -439,7 +441,8 @@ class Station:
         self._teach_path = []
         tracker = Tracker(rig, tool)
         source = LiveFeed(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers,
-                                    supersample=supersample), live, self._stop, every_pair=True)
+                                    executor=self.render_pool(), supersample=supersample), live, self._stop,
+                          every_pair=True)
         seen: dict = {}
         path_batch: list[list[float]] = []
 
@@ -472,8 +475,10 @@ class Station:
                                key_trigger=marks, named_events=marks.pending_events, on_pose=on_pose,
                                on_status=on_status, on_message=lambda t: self.hub.publish({"type": "message",
                                                                                           "text": t}))
-        except BaseException:
+        except BaseException as e:
             self.store.execute("UPDATE demonstrations SET state = 'interrupted' WHERE id = ?", (did,))
+            if isinstance(e, BrokenProcessPool):       # a render process died: fresh ones next time
+                self._close_render_pool()
             raise
         finally:
             self._marks = None
@@ -490,6 +495,27 @@ class Station:
                 "frames": result.frames, "skipped_frames": result.late_frames, "events": result.events,
                 "waypoints": result.waypoints,
                 "duration_s": result.duration_s, "stopped_by": stopped_by, "summary": result.summary()}
+
+    def render_pool(self):
+        """The synthetic rig's render processes, started at the first recording and kept for
+        the next ones; None with ``sim_workers=0``.
+
+        Fresh interpreters, not forks: a forked worker inherits every socket the station
+        has open at that moment, the page's idle keep-alive connections among them. When the
+        server then closes such a connection (after 5 s idle) the worker still holds it
+        open, so the browser sees no close, sends its next request on it, and nobody reads
+        it: the page's requests hung until the recording ended and the workers with it."""
+        from ..sim.source import process_pool
+        with self._lock:
+            if self._render_pool is None:
+                self._render_pool = process_pool(self.sim_workers, inherit=False)
+            return self._render_pool
+
+    def _close_render_pool(self) -> None:
+        with self._lock:
+            pool, self._render_pool = self._render_pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def teach_path(self) -> list:
         return list(self._teach_path)
@@ -809,6 +835,7 @@ class Station:
         j = self._job
         if j is not None:
             j.done.wait(10.0)
+        self._close_render_pool()
 
 
 def link_points(model, q) -> list:

@@ -9,7 +9,7 @@ const COLOR = { taught: 0xf59e0b, planned: 0x2563eb, executed: 0x16a34a };
 
 const page = {
   phase: "idle", demonstrationId: null, trajectoryId: null, dryRunId: null, runId: null, trajectory: null,
-  worstT: null, run: null,
+  worstT: null, run: null, marks: 0,
   stats: { frames: 0, shown: [], latencyMs: [], lastMeta: null },
   deadman: { connected: false, beats: 0 },
 };
@@ -70,7 +70,11 @@ $("teach-start").onclick = () => guarded(async () => {
   setPhase("taught");
   say(`recorded ${r.samples} samples: plan it next`);
 });
-$("teach-mark").onclick = () => guarded(() => post("/api/teach/mark"));
+$("teach-mark").onclick = () => guarded(async () => {
+  await post("/api/teach/mark");
+  page.marks += 1;
+  say(`mark ${page.marks} recorded`);
+});
 $("teach-process").onclick = () => guarded(async () => {
   const b = $("teach-process"), on = b.dataset.on !== "true";
   const r = await post("/api/teach/process", { on });
