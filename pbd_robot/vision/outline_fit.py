@@ -44,11 +44,18 @@ _DISC_MEAN = np.array([1.0, 0, 0, 2.0 / 3.0, 0.5, 0, 0, 0, 0])
 _LIMB_MEAN = np.array([1.0, 0, 0, np.sqrt(1 - 0.81), 0.81, 0, 0, 0, 0])
 
 
-_LIMB_T0, _LIMB_DT, _LIMB_N = -12.0, 0.01, 2001
+_LIMB_T0, _LIMB_DT, _LIMB_N = -80.0, 0.01, 8801
+_LIMB_CONV_T0 = -12.0     # the table is the numerical convolution above this, the asymptote below
+
+
+def _limb_far(tf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(h, h') deep inside the outline, at t = -tf (tf >= 12): the asymptote of h."""
+    return np.sqrt(tf) * (1.0 - 1.0 / (8.0 * tf * tf)), -0.5 / np.sqrt(tf)
 
 
 def _limb_table() -> tuple[np.ndarray, np.ndarray]:
-    """h(t) = (sqrt(-t)+ * unit Gaussian)(t) and h'(t) tabulated on t in [-12, 8], step 0.01."""
+    """h(t) = (sqrt(-t)+ * unit Gaussian)(t) and h'(t) tabulated on t in [-80, 8], step
+    0.01 (by numerical convolution from t = -12 on, by its asymptote below)."""
     step = 0.0025
     y = np.arange(-60.0, 12.0, step)
     g = np.arange(-8.0, 8.0 + step / 2, step)
@@ -56,8 +63,11 @@ def _limb_table() -> tuple[np.ndarray, np.ndarray]:
     kernel /= kernel.sum()
     h = np.convolve(np.sqrt(np.maximum(-y, 0.0)), kernel, mode="same")
     t = _LIMB_T0 + _LIMB_DT * np.arange(_LIMB_N)
+    near = t >= _LIMB_CONV_T0
     ht = np.interp(t, y, h)
-    return ht, np.gradient(ht, t)
+    dht = np.gradient(ht, t)
+    ht[~near], dht[~near] = _limb_far(-t[~near])
+    return ht, dht
 
 
 _LIMB_H, _LIMB_DH = (x.astype(np.float32) for x in _limb_table())
@@ -72,11 +82,9 @@ def _limb(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     w = x - i
     h = _LIMB_H[i] + w * _LIMB_H_STEP[i]
     dh = _LIMB_DH[i] + w * _LIMB_DH_STEP[i]
-    far = t < _LIMB_T0
-    if far.any():
-        tf = -t[far]
-        h[far] = np.sqrt(tf) * (1.0 - 1.0 / (8.0 * tf * tf))
-        dh[far] = -0.5 / np.sqrt(tf)
+    if t.min() < _LIMB_T0:
+        far = t < _LIMB_T0
+        h[far], dh[far] = _limb_far(-t[far])
     return h, dh
 
 
@@ -121,54 +129,68 @@ class _Crops:
     strip along the rod that carries the sphere left out."""
 
     def __init__(self, jobs: list, extra_blur: float):
-        parts = []
-        for image, grid, uv, reach, inner, sparse, strips in jobs:
-            H, W = image.shape
-            for (u, v), m, m0, sp, strip in zip(uv, reach, inner, sparse, strips):
-                x0, x1 = max(int(np.floor(u - m)), 0), min(int(np.ceil(u + m)) + 1, W)
-                y0, y1 = max(int(np.floor(v - m)), 0), min(int(np.ceil(v + m)) + 1, H)
-                if x1 - x0 < 3 or y1 - y0 < 3:
-                    parts.append(None)
-                    continue
-                xs, ys = np.arange(x0, x1)[None, :], np.arange(y0, y1)[:, None]
-                d2 = (xs - u) ** 2 + (ys - v) ** 2
-                sel = (d2 <= m * m) & (d2 >= m0 * m0)
-                if sp:
-                    sel &= (xs + ys) % 2 == 0
-                iy, ix = np.nonzero(sel)
-                yy, xx = iy + y0, ix + x0
-                blurred = None
-                if extra_blur > 0:
-                    crop = image[y0:y1, x0:x1].astype(np.float32)
-                    blurred = cv2.GaussianBlur(crop, (0, 0), extra_blur, borderType=cv2.BORDER_REPLICATE)[iy, ix]
-                keep = None
-                if strip[2] > 0:               # a strip to leave out: the rod that carries the sphere
-                    ox, oy = xx - u, yy - v
-                    keep = ~((ox * strip[0] + oy * strip[1] > 0) & (np.abs(ox * strip[1] - oy * strip[0]) < strip[2]))
-                parts.append((image[yy, xx], blurred, xx, yy, grid[yy, xx], keep))
-        K = len(parts)
-        self.count = np.array([0 if q is None else len(q[0]) for q in parts], int)
+        # every outline's square around it at once (padded to the largest), masked to its ring
+        J = len(jobs)
+        sizes = [len(job[2]) for job in jobs]
+        K = sum(sizes)
+        job_of = np.repeat(np.arange(J), sizes)
+        u, v = (np.concatenate([np.asarray(job[2], float).reshape(-1, 2)[:, i] for job in jobs]) for i in (0, 1))
+        m = np.concatenate([np.asarray(job[3], float).reshape(-1) for job in jobs])
+        m0 = np.concatenate([np.asarray(job[4], float).reshape(-1) for job in jobs])
+        sparse = np.concatenate([np.asarray(job[5], bool).reshape(-1) for job in jobs])
+        strip = np.concatenate([np.asarray(job[6], float).reshape(-1, 3) for job in jobs])
+        HW = np.array([job[0].shape for job in jobs], int).reshape(-1, 2)[job_of]
+        bx0, by0 = np.floor(u - m).astype(int), np.floor(v - m).astype(int)
+        bx1, by1 = np.ceil(u + m).astype(int) + 1, np.ceil(v + m).astype(int) + 1
+        x0, x1 = np.maximum(bx0, 0), np.minimum(bx1, HW[:, 1])
+        y0, y1 = np.maximum(by0, 0), np.minimum(by1, HW[:, 0])
+        usable = (x1 - x0 >= 3) & (y1 - y0 >= 3)
+        S = int(max((bx1 - bx0).max(), (by1 - by0).max())) if K else 1
+        xs = bx0[:, None] + np.arange(S)[None, :]                              # (K, S)
+        ys = by0[:, None] + np.arange(S)[None, :]
+        d2 = (xs[:, None, :] - u[:, None, None]) ** 2 + (ys[:, :, None] - v[:, None, None]) ** 2   # (K, S, S)
+        sel = (d2 <= (m * m)[:, None, None]) & (d2 >= (m0 * m0)[:, None, None])
+        sel &= ((xs >= x0[:, None]) & (xs < x1[:, None]))[:, None, :] & ((ys >= y0[:, None]) & (ys < y1[:, None]))[:, :, None]
+        sel &= usable[:, None, None]
+        sel &= ~sparse[:, None, None] | ((xs[:, None, :] + ys[:, :, None]) % 2 == 0)
+        kk, iy, ix = np.nonzero(sel)
+        xx, yy = xs[kk, ix], ys[kk, iy]
+        self.count = np.bincount(kk, minlength=K).astype(int)
         n = max(int(self.count.max()) if K else 0, 1)
-        kk = np.repeat(np.arange(K), self.count)
         col = np.arange(len(kk)) - np.repeat(np.cumsum(self.count) - self.count, self.count)
-        got = [q for q in parts if q is not None]
+        jk = job_of[kk]
+        vals = np.zeros(len(kk), np.float32)
+        xy = np.zeros((len(kk), 2))
+        for j, job in enumerate(jobs):
+            at = jk == j
+            vals[at] = job[0][yy[at], xx[at]]
+            xy[at] = job[1][yy[at], xx[at]]
+        blurred = None
+        if extra_blur > 0:
+            blurred = np.zeros(len(kk), np.float32)
+            ends = np.cumsum(self.count)
+            for k in np.nonzero(self.count)[0]:
+                at = slice(int(ends[k] - self.count[k]), int(ends[k]))
+                crop = jobs[job_of[k]][0][y0[k]:y1[k], x0[k]:x1[k]].astype(np.float32)
+                crop = cv2.GaussianBlur(crop, (0, 0), extra_blur, borderType=cv2.BORDER_REPLICATE)
+                blurred[at] = crop[yy[at] - y0[k], xx[at] - x0[k]]
+        # a strip to leave out: the rod that carries the sphere
+        ox, oy = xx - u[kk], yy - v[kk]
+        sk = strip[kk]
+        keep = ~((sk[:, 2] > 0) & (ox * sk[:, 0] + oy * sk[:, 1] > 0) & (np.abs(ox * sk[:, 1] - oy * sk[:, 0]) < sk[:, 2]))
 
-        def padded(j, dtype, shape=()):
-            out = np.zeros((K, n) + shape, dtype)
-            if got:
-                out[kk, col] = np.concatenate([q[j] for q in got])
+        def padded(values, dtype):
+            out = np.zeros((K, n) + values.shape[1:], dtype)
+            out[kk, col] = values
             return out
         self.present = np.zeros((K, n), bool)
         self.present[kk, col] = True
-        self.d = padded(0, np.float32)
-        self.d_blurred = padded(1, np.float32) if extra_blur > 0 else self.d
-        self.x, self.y = padded(2, np.float64), padded(3, np.float64)
-        xy = padded(4, np.float64, (2,))
-        self.U = _unit(np.concatenate([xy, np.ones((K, n, 1))], axis=2)).astype(np.float32)   # (0, 0, 1) where padded
+        self.d = padded(vals, np.float32)
+        self.d_blurred = padded(blurred, np.float32) if extra_blur > 0 else self.d
+        self.x, self.y = padded(xx.astype(np.float64), np.float64), padded(yy.astype(np.float64), np.float64)
+        self.U = _unit(np.concatenate([padded(xy, np.float64), np.ones((K, n, 1))], axis=2)).astype(np.float32)   # (0, 0, 1) where padded
         self.saturated = self.present & (self.d >= 254.5)
-        kept = self.present.copy()
-        if got:
-            kept[kk, col] = np.concatenate([np.ones(len(q[0]), bool) if q[5] is None else q[5] for q in got])
+        kept = padded(keep, bool)
         self.valid = (kept & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
 
 
@@ -307,16 +329,16 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         C = ndtr(-t)
         dC = np.exp(-0.5 * t * t) * (-1.0 / (np.sqrt(2 * np.pi) * sig))
         sa = np.sin(al)
+        dx, dy = p1 / sa, p2 / sa                # the background plane's coordinates (outline radii)
         rho_raw = sin_t / sa
         inside = rho_raw < 1.0
         rho = np.minimum(rho_raw, 1.0)
-        shrink = np.where(inside, 1.0, 1.0 / np.maximum(rho_raw, 1e-12))
-        q1, q2 = p1 / sa * shrink, p2 / sa * shrink
+        inv = 1.0 / np.maximum(rho_raw, 1.0)     # outside the outline q is held at its value on the outline
+        q1, q2 = dx * inv, dy * inv
         h, dh = _limb(t)
         rootr = np.sqrt(sig / rk)
         root1 = np.sqrt(1.0 + rho)
         nz = rootr * root1 * h
-        dx, dy = p1 / sa, p2 / sa                # the background plane's coordinates (outline radii)
         out = 1.0 - C
         # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), with the light's
         # direction l from the linear terms of the previous pass
@@ -324,8 +346,14 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
             lam = (coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)).astype(np.float32)
         g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
         shadow = np.minimum(g, 0.0)
-        A = np.stack([C, C * q1, C * q2, nz, C * rho * rho, C * (q1 * q1 - q2 * q2), C * q1 * q2,
-                      nz * q1, nz * q2, out, out * dx, out * dy, C * shadow], axis=1).astype(np.float32)   # (K, 13, n)
+        rho2, q11, q12 = rho * rho, q1 * q1 - q2 * q2, q1 * q2
+        A = np.empty((len(ia), NB, n), np.float32)                  # (K, 13, n)
+        for j, (x, y) in enumerate(((C, None), (C, q1), (C, q2), (nz, None), (C, rho2), (C, q11), (C, q12),
+                                    (nz, q1), (nz, q2), (out, None), (out, dx), (out, dy), (C, shadow))):
+            if y is None:
+                A[:, j] = x
+            else:
+                np.multiply(x, y, out=A[:, j])
         Aw = A * wts[:, None, :]
         Nm = (Aw @ A.transpose(0, 2, 1)).astype(np.float64)
         Nm += eye_nb * (1e-6 * np.trace(Nm, axis1=1, axis2=2) / NB + 1e-9)[:, None, None]
@@ -335,7 +363,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         # d(model)/d(parameter) per pixel: the chain through s, q1, q2 and rho for a tangent
         # turn of the axis by delta_1, delta_2 (and alpha, when free)
         cc = [c[:, j:j + 1] for j in range(NB)]
-        cs = cc[0] + cc[1] * q1 + cc[2] * q2 + cc[4] * rho * rho + cc[5] * (q1 * q1 - q2 * q2) + cc[6] * q1 * q2 \
+        cs = cc[0] + cc[1] * q1 + cc[2] * q2 + cc[4] * rho2 + cc[5] * q11 + cc[6] * q12 \
             - cc[9] - cc[10] * dx - cc[11] * dy + cc[12] * shadow     # times dC
         in_shadow = (g < 0) * cc[12] * C                                # times dg
         cn = cc[3] + cc[7] * q1 + cc[8] * q2                          # times d nz
@@ -343,18 +371,16 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         dnz_ds = rootr * root1 * dh / sig
         dnz_drho = rootr * h * 0.5 / root1
         mask = inside.astype(np.float32)
-        cols = []
-        for pi, first in ((p1, True), (p2, False)):
-            ds_i = -fk * pi / sin_safe
-            dq = -p3 / sa * mask
-            drho = -pi * p3 / (sin_safe * sa) * mask
-            dq1, dq2 = (dq, 0.0) if first else (0.0, dq)
-            dnz_i = dnz_ds * ds_i + dnz_drho * drho
-            cols.append(cs * dC * ds_i + cn * dnz_i
-                        + C * (cc[1] * dq1 + cc[2] * dq2 + cc[4] * 2 * rho * drho
-                               + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
-                        + nz * (cc[7] * dq1 + cc[8] * dq2)
-                        + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_i))
+        # A tangent turn delta_i of the axis moves a pixel's signed distance by
+        # ds = -f u_i (u: the unit direction of the pixel from the centre), its rho by
+        # -u_i w and its q_i by -w (w = p3 / sin(alpha) inside the outline, 0 outside);
+        # the derivative of the model is then -(u_i B + w S_i), B and S_i gathered below.
+        w = p3 / sa * mask
+        dnz = dnz_ds * fk + dnz_drho * w                             # -d nz / (u_i d delta_i)
+        B = cs * dC * fk + (cn + in_shadow * lam[:, 2:3]) * dnz + C * cc[4] * 2 * rho * w
+        S1 = C * (cc[1] + 2 * cc[5] * q1 + cc[6] * q2) + nz * cc[7] + in_shadow * lam[:, :1]
+        S2 = C * (cc[2] - 2 * cc[5] * q2 + cc[6] * q1) + nz * cc[8] + in_shadow * lam[:, 1:2]
+        cols = [-(p1 / sin_safe * B + w * S1), -(p2 / sin_safe * B + w * S2)]
         if fit_size:
             ca = np.cos(al)
             dq1, dq2 = -q1 * ca / sa * mask, -q2 * ca / sa * mask
