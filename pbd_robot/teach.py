@@ -42,7 +42,9 @@ from .errors import InputError, PbdError, TrackingError, UnreachableError
 from .geometry import transform_points
 from .tracker import Tracker, ToolPose
 from .vision.sources import FramePair, SourceFault, StereoSource, check_size
-from .vision.timing import CameraTiming, TimedTracker, estimate_time_offset
+from .timed_tracker import TimedTracker
+from .vision.time_offset import estimate_time_offset
+from .vision.timing import CameraTiming
 
 MODES = ("continuous", "waypoints")
 TRIGGERS = ("key", "dwell", "none")
@@ -404,7 +406,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     ``named_events()`` is polled at every tracked sample; each name it returns (e.g.
     ``process_on``) is recorded as an event at that sample's time (while the tool is not
     tracked they wait for the next tracked sample).
-    Poses are estimated at the left frames' times (:class:`~pbd_robot.vision.timing.TimedTracker`)
+    Poses are estimated at the left frames' times (:class:`~pbd_robot.timed_tracker.TimedTracker`)
     with ``timing`` (default: the calibration's); ``estimate_offset`` estimates the clock
     offset from the moving tool once enough of it was seen, and uses it from then on.
     ``scripted_events`` ((t [s], name), ...): events a script marks (the synthetic cell's

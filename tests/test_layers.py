@@ -23,7 +23,7 @@ LAYERS: list[set[str]] = [
     # workflows that use several stages; testing: synthetic fixtures with ground truth
     {"planning", "replay", "teach", "edit", "handeye_record", "handeye_tour", "testing"},
     # the stages that move things: tracking, planning the motion, the arm and its stand-ins
-    {"tracker", "trajectory", "robot", "dryrun", "export", "report", "sim"},
+    {"tracker", "timed_tracker", "trajectory", "robot", "dryrun", "export", "report", "sim"},
     # models and estimators
     {"vision", "kinematics", "limits", "ur_ik", "reachability", "handeye", "handeye_files", "pose", "tool",
      "demonstration", "process", "provenance", "tcp"},
@@ -34,12 +34,6 @@ LAYERS: list[set[str]] = [
 # Imports that break the order today, each with its reason. (importing module, imported unit).
 # Remove an entry when its import goes; the test fails on an entry that no longer happens.
 EXCEPTIONS: dict[tuple[str, str], str] = {
-    # TimedTracker (time-compensated tracking of free-running cameras) wraps the Tracker and
-    # makes its ToolPose, so it sits above tracker.py; it was written beside the temporal
-    # model in vision/timing.py. Its home is a module in the tracker's layer (or tracker.py),
-    # with vision/timing.py keeping the model and the motion fits.
-    ("pbd_robot.vision.timing", "tracker"):
-        "TimedTracker, a wrapper of the Tracker, lives in vision/timing.py",
     # The cell file's format tag CELL_FORMAT is defined with the PyBullet cell model
     # (sim/arm.py); process.py reads the 'process' section of the same file. The cell file
     # model (format tag, loading) belongs in a lower module both use.

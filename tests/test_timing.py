@@ -18,8 +18,9 @@ from pbd_robot.tracker import ToolPose, Tracker
 from pbd_robot.vision.camera import save_stereo
 from pbd_robot.vision.file_sources import ImageFolderSource
 from pbd_robot.vision.sources import FramePair
-from pbd_robot.vision.timing import (CameraTiming, Observation, TimedRecord, TimedTracker, estimate_time_offset,
-                                     fit_motion, refine_records)
+from pbd_robot.timed_tracker import TimedTracker
+from pbd_robot.vision.time_offset import estimate_time_offset
+from pbd_robot.vision.timing import CameraTiming, Observation, TimedRecord, fit_motion, refine_records
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +158,8 @@ def test_batched_offset_costs_are_refine_timed(rig_tool):
     """The offset search's costs of all records at once equal refine_timed's one by one
     (rolling shutter, a still record among moving ones)."""
     from dataclasses import replace as _replace
-    from pbd_robot.vision.timing import _FrameCosts, _geometry, _refine_all, refine_timed
+    from pbd_robot.vision.time_offset import _FrameCosts
+    from pbd_robot.vision.timing import _geometry, _refine_all, refine_timed
     rig, tool = rig_tool
     rng = np.random.default_rng(4)
     tracker = Tracker(rig, tool)

@@ -2,7 +2,7 @@
 
 Each case sweeps the tool at a speed and films it as webcams do (phase between the
 cameras, exposure, rolling shutter, clock offset; :mod:`pbd_robot.sim.filming`); the
-tracker with the time compensation (:mod:`pbd_robot.vision.timing`) is compared with the
+tracker with the time compensation (:mod:`pbd_robot.timed_tracker`) is compared with the
 plain one against the sweep's ground truth at the left frame's time. Errors as in
 :mod:`.tracking`: tip per axis of the left camera frame, angles between the true and
 estimated tool axes.
@@ -91,7 +91,8 @@ def run_motion(frames: int = 90, seed: int = 0, cases=MOTION_CASES, workers: int
     from ..sim.filming import Filming, Sweep, frame_times
     from ..sim.source import process_pool, render_pair_moving
     from ..vision.sources import FramePair
-    from ..vision.timing import CameraTiming, TimedTracker, refine_records, track_recording
+    from ..timed_tracker import TimedTracker, track_recording
+    from ..vision.timing import CameraTiming, refine_records
     rig, tool = default_rig(), load_tool()
     tracker = Tracker(rig, tool)
     out = {"frames": frames, "seed": seed, "cases": {}}

@@ -152,7 +152,7 @@ def _timing(args, rig):
 def _run_tracking(args, rig, tool, timing, estimate: bool):
     from ..tracker import Tracker
     from ..vision.file_sources import ImageFolderSource
-    from ..vision.timing import track_recording
+    from ..timed_tracker import track_recording
     source = ImageFolderSource(args.left, args.right, fps=args.fps, time_offset_s=timing.time_offset_s)
     unpaired = len(source.files[0]) - len(source)
     print(f"{source.timing}; {len(source)} pairs by time"

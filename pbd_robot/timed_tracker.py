@@ -1,0 +1,309 @@
+"""Poses at the left frames' times from two free-running cameras: the tracker with time.
+
+:class:`TimedTracker` wraps the :class:`~pbd_robot.tracker.Tracker` with the temporal model
+of :mod:`pbd_robot.vision.timing` (frame times, clock offset, rolling shutter, the tool's
+motion): each pair is tracked with the right camera's pose corrected for the motion
+predicted between the two exposures, then the pose at the left frame's time is refined on
+the time-stamped outlines (live, causal). :func:`track_recording` tracks a whole recording
+offline: it estimates the clock offset (:mod:`pbd_robot.vision.time_offset`) and refines
+every pose with the motion on both sides.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .errors import InputError, TrackingError
+from .geometry import inv_T
+from .tracker import ToolPose
+from .vision.sources import check_size
+from .vision.time_offset import OffsetEstimate, estimate_time_offset
+from .vision.timing import (LEFT, RIGHT, CameraTiming, Motion, TimedRecord, fit_motion, observations_from,
+                            refine_records, refine_timed)
+
+
+class TimedTracker:
+    """Poses at the left frames' times from two free-running cameras (module docstring).
+
+    tracker : a :class:`~pbd_robot.tracker.Tracker` for the calibrated rig
+    timing : the temporal calibration (clock offset, line delay)
+    compensate : False tracks every pair as if both frames were exposed at the left
+        frame's time (the plain tracker; for comparisons)
+    half_window_s : the motion model's reach on either side [s]
+    """
+
+    def __init__(self, tracker, timing: CameraTiming = CameraTiming(), compensate: bool = True,
+                 half_window_s: float = 0.075):
+        self.tracker = tracker
+        self.timing = timing
+        self.compensate = compensate
+        self.half_window_s = float(half_window_s)
+        self.records: list[TimedRecord] = []
+        self.last_details = None
+        self._history: list[tuple[float, np.ndarray, tuple]] = []     # (t [s], T_cam_tool, observations)
+        self._seeds: list = []             # the pairs that seeded the motion, to be measured again
+        self._wide_tracker = tracker
+        self._T_cams_cam = [np.eye(4), tracker.rig.T_cam2_cam]
+        self._f = [tracker.rig.left.f_px, tracker.rig.right.f_px]
+        self._min_sigma = float(getattr(tracker.config, "min_sigma_px", 0.0))
+
+    @property
+    def rig(self):
+        return self.tracker.rig
+
+    def reset(self) -> None:
+        """Forget the motion so far (a new recording)."""
+        self._history.clear()
+        self._seeds.clear()
+        self.records.clear()
+
+    def _motion(self, t_s: float, extra: tuple[float, np.ndarray] | None = None) -> Motion | None:
+        hist = [h[:2] for h in self._history] + ([extra] if extra is not None else [])
+        if not hist:
+            return None
+        return fit_motion(np.array([h[0] for h in hist]), np.array([h[1] for h in hist]), t_s, self.half_window_s,
+                          causal=True)
+
+    def _row(self, camera: int, T_cam_tool: np.ndarray) -> float:
+        """Row [px] of the tool's markers' centroid in a camera's image."""
+        c = T_cam_tool[:3, :3] @ self.tracker.tool.P_tool.mean(axis=0) + T_cam_tool[:3, 3]
+        c = self._T_cams_cam[camera][:3, :3] @ c + self._T_cams_cam[camera][:3, 3]
+        return float(self.rig.camera(camera).project(c[None])[0, 1])
+
+    def _measure(self, pair, motion: Motion | None, start):
+        """Track ``pair`` with the right camera's pose corrected for ``motion`` (and the
+        streaks of the exposure modelled) when one is known, else from ``start``, widened
+        when no motion is known. Returns (pose, the tracker used, dt_L: when the left
+        camera saw the tool's rows after the left frame's time [s])."""
+        t_L = float(pair.t_s)
+        tracker = self.tracker
+        dt_L = 0.0
+        if motion is not None:
+            T_pred = motion.T_at([t_L - motion.t_s])[0]
+            # the tool's motion from when the left camera saw it to when the right one did,
+            # folded into the right camera's pose for this pair
+            dt_L = self.timing.line_delay_s * self._row(LEFT, T_pred)
+            dt_R = self.timing.observed_at(RIGHT, float(pair.t_right_s), self._row(RIGHT, T_pred)) - t_L
+            B = motion.relative(np.array([dt_L, dt_R]) + (t_L - motion.t_s))
+            B0 = motion.relative([t_L - motion.t_s])[0]
+            T_at_L = T_pred @ inv_T(B0) @ B[0]                 # the pose when the left camera saw it
+            T_at_R = T_pred @ inv_T(B0) @ B[1]
+            delta = T_at_R @ inv_T(T_at_L)                     # left camera frame, left seen -> right seen
+            tracker = self.tracker.with_right_camera(self._T_cams_cam[RIGHT] @ delta)
+            if self.timing.exposure_s > 0:
+                tracker = tracker.with_motion_blur(self._turns(motion, T_pred @ inv_T(B0), t_L - motion.t_s,
+                                                               (dt_L, dt_R)))
+            start = ToolPose(T_at_L)
+        pose = tracker.track(pair.left, pair.right, start)
+        if not pose.valid and (motion is None or motion.p_coef.shape[1] < 2) \
+                and abs(pair.skew_s - self.timing.time_offset_s) > 1e-3:
+            # no motion known yet: the right frame may show the tool several pixels off
+            # its epipolar line; look again with the line widened by what a hand can move
+            pose = self._wide(abs(pair.skew_s - self.timing.time_offset_s)).track(pair.left, pair.right, start)
+            tracker = self._wide_tracker
+        return pose, tracker, dt_L
+
+    def track(self, pair, previous=None):
+        """The tool's pose at ``pair.t_s`` (a ToolPose). ``previous``: a pose to search
+        from when this tracker has no motion of its own yet (e.g. the caller's prediction)."""
+        t_L = float(pair.t_s)
+        t_R_stamp = float(pair.t_right_s)
+        if not self.compensate:
+            pose = self.tracker.track(pair.left, pair.right, previous)
+            self.last_details = self.tracker.last_details
+            self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma) if pose.valid else ())
+            return pose
+        motion = self._motion(t_L)
+        pose, tracker, dt_L = self._measure(pair, motion, previous)
+        self.last_details = tracker.last_details
+        if not pose.valid:
+            self._keep(pair, t_L, pose, ())
+            return pose
+        obs = observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma)
+        # first guess at t_L: the pose found (it is at the left camera's view time)
+        T0 = pose.T_cam_tool
+        if motion is not None and dt_L:
+            T0 = T0 @ inv_T(motion.relative([dt_L])[0])
+        # the motion through the poses so far and this one, then the pose at t_L, twice
+        T = T0
+        for _ in range(2):
+            m = self._motion(t_L, (t_L, T))
+            T, res = refine_timed(T, obs, self.timing, t_L, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+        earlier = sum(1 for h in self._history if t_L - 2 * self.half_window_s <= h[0] < t_L)
+        self._history.append((t_L, T, obs))
+        del self._history[:-8]
+        seed = earlier < 2 and self._seen_apart(obs) > 1e-3
+        if seed:
+            self._seeds.append(pair)
+        elif self._seeds:
+            self._measure_seeds()
+        if self._rerefine():
+            # the earlier poses are better now: the motion through them, and this pose again
+            m = self._motion(t_L)
+            T, res = refine_timed(T, obs, self.timing, t_L, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+            self._history[-1] = (t_L, T, obs)
+        pose = replace(pose, T_cam_tool=T, reproj_px=float(np.sqrt(np.mean(res ** 2))))
+        self._keep(pair, t_L, pose, obs)
+        if seed:
+            # the first two poses after (re)acquisition: their frames were seen apart in
+            # time and the motion in between is not known well enough yet. They seed the
+            # motion, they are not given (offline, refine_records gives them).
+            return ToolPose(None, reason=f"first frame pairs after acquisition: the cameras saw the tool "
+                                         f"{self._seen_apart(obs) * 1e3:.1f} ms apart and its motion is not known yet")
+        return pose
+
+    def _measure_seeds(self) -> None:
+        """The pairs that seeded the motion measured again, now that it is known: found
+        without it, their outlines were measured from a pose the skew had pulled off (and
+        with no streaks modelled), millimetres off in depth, and the motion fitted
+        through them predicted the next pairs as far off (at 0.3 m/s and 20 ms of
+        exposure, further than the marker fit reaches). Their kept poses and outlines
+        (history and records) are replaced where the new measurement holds."""
+        times = np.array([h[0] for h in self._history])
+        Ts = np.array([h[1] for h in self._history])
+        for pair in self._seeds:
+            t = float(pair.t_s)
+            k = int(np.argmin(np.abs(times - t)))
+            if abs(times[k] - t) > 1e-9:
+                continue                                   # no longer in the history
+            m = fit_motion(times, Ts, t, self.half_window_s)
+            pose, tracker, dt_L = self._measure(pair, m, ToolPose(Ts[k]))
+            if not pose.valid:
+                continue
+            obs = observations_from(tracker.last_details, t, float(pair.t_right_s), self._min_sigma)
+            T0 = pose.T_cam_tool @ inv_T(m.relative([dt_L])[0]) if dt_L else pose.T_cam_tool
+            T, _ = refine_timed(T0, obs, self.timing, t, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+            self._history[k] = (t, T, obs)
+            for j in range(len(self.records) - 1, max(len(self.records) - 8, -1), -1):
+                r = self.records[j]
+                if r.index == int(pair.index) and r.observations:
+                    self.records[j] = replace(r, pose=replace(r.pose, T_cam_tool=T), observations=obs)
+                    break
+        self._seeds.clear()
+
+    def _turns(self, motion: Motion, T_origin: np.ndarray, dt_pose: float, dts) -> list[np.ndarray]:
+        """Per camera, (markers, 3) how far each marker's centre ray turns over the
+        exposure around ``dt_pose + dts[camera]`` [s] (its camera's frame), with the pose
+        at motion time tau being ``T_origin @ motion.relative(tau)``."""
+        e = self.timing.exposure_s
+        out = []
+        for c, dt in enumerate(dts):
+            B = motion.relative(np.array([dt - e / 2, dt + e / 2]) + dt_pose)
+            rays = []
+            for Bk in B:
+                T = self._T_cams_cam[c] @ T_origin @ Bk
+                P = self.tracker.tool.P_tool @ T[:3, :3].T + T[:3, 3]
+                rays.append(P / np.linalg.norm(P, axis=1, keepdims=True))
+            out.append(rays[1] - rays[0])
+        return out
+
+    def _seen_apart(self, obs) -> float:
+        """Largest time between two of the outlines [s]."""
+        t = [self.timing.observed_at(o.camera, o.frame_t_s, o.row_px) for o in obs]
+        return float(max(t) - min(t)) if t else 0.0
+
+    def _rerefine(self) -> bool:
+        """The poses kept for the motion model refined again with the motion fitted on both
+        sides of them, now that a newer pose is known (what is given is not changed)."""
+        if len(self._history) < 2:
+            return False
+        times = np.array([h[0] for h in self._history])
+        Ts = np.array([h[1] for h in self._history])
+        for i in range(len(self._history) - 1):
+            t, T, obs = self._history[i]
+            m = fit_motion(times, Ts, t, self.half_window_s)
+            T2, _ = refine_timed(T, obs, self.timing, t, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+            self._history[i] = (t, T2, obs)
+        return True
+
+    def _wide(self, skew_s: float):
+        """The tracker with its gates widened by ``skew_s`` of hand motion (0.5 m/s)."""
+        f = self.rig.right.f_px
+        tol = self.tracker.config.match.epipolar_tol_px + f * 0.5 * skew_s / 1.0
+        t = copy.copy(self.tracker)
+        cfg = self.tracker.config
+        # the gates on the reprojection and on the 3-D fit widened alike: this pose only
+        # seeds the motion (see track), it is not given
+        t.config = replace(cfg, match=replace(cfg.match, epipolar_tol_px=tol),
+                           max_reproj_px=cfg.max_reproj_px + f * 0.5 * skew_s,
+                           max_residual_m=cfg.max_residual_m + 0.3 * skew_s)
+        self._wide_tracker = t
+        return t
+
+    def _keep(self, pair, t_L, pose, obs) -> None:
+        self.records.append(TimedRecord(int(pair.index), t_L, pose, obs))
+
+
+# ------------------------------------------------------------------------ recordings
+
+@dataclass(frozen=True, eq=False)
+class OfflineTrack:
+    """A whole recording tracked (:func:`track_recording`).
+
+    records : what the live pass kept per pair; poses : per pair, the pose at the left
+    frame's time refined with the motion on both sides; timing : the timing used (with
+    the estimated offset); offset : the estimate, None when not estimated; offset_note :
+    why not, when it was asked for and could not be made
+    """
+
+    records: list
+    poses: list
+    timing: CameraTiming
+    offset: OffsetEstimate | None
+    offset_note: str = ""
+
+
+def _track_pass(source, tracker, timing: CameraTiming, compensate: bool, progress) -> TimedTracker:
+    """One pass of a TimedTracker over every pair of ``source`` (opened here)."""
+    tt = TimedTracker(tracker, timing, compensate=compensate)
+    rig = tracker.rig
+    with source:
+        while True:
+            pair = source.read()
+            if pair is None:
+                break
+            check_size(pair, rig.left.width, rig.left.height, source.name)
+            try:
+                tt.track(pair)
+            except TrackingError as e:
+                raise InputError(f"{source.name}, pair {pair.index}: {e}") from None
+            if progress is not None:
+                progress(len(tt.records))
+    return tt
+
+
+#: A clock offset estimated this far [s] from the one the pairs were tracked with is
+#: estimated again from a second pass tracked with it (see track_recording).
+RETRACK_OFFSET_S = 0.1e-3
+
+
+def track_recording(source, tracker, timing: CameraTiming = CameraTiming(), *, estimate_offset: bool = True,
+                    compensate: bool = True, progress=None) -> OfflineTrack:
+    """Track every pair of a finite ``source`` (opened here, and again for a second
+    pass); estimate the clock offset from the moving tool when ``estimate_offset`` (else
+    keep ``timing``'s), then refine every pose at its left frame's time.
+
+    The outlines are measured where the tracker expects them, and those expectations of
+    the right camera's depend on the offset: measured with a wrong one they keep a trace
+    of it (0.49 ms of a 7 ms offset on the synthetic rig). So when the estimate differs
+    from the offset tracked with by more than RETRACK_OFFSET_S, the source is tracked
+    again with the estimate and the offset estimated again from that pass (0.22 ms off).
+    ``progress(pairs done)`` after each pair. Frames of another size than the calibration
+    raise InputError."""
+    tt = _track_pass(source, tracker, timing, compensate, progress)
+    offset, note = None, ""
+    if estimate_offset and compensate:
+        try:
+            offset = estimate_time_offset(tt.records, tracker, timing)
+            if abs(offset.offset_s - timing.time_offset_s) > RETRACK_OFFSET_S:
+                first = replace(timing, time_offset_s=offset.offset_s)
+                tt = _track_pass(source, tracker, first, compensate, progress)
+                offset = estimate_time_offset(tt.records, tracker, first)
+            timing = replace(timing, time_offset_s=offset.offset_s)
+        except InputError as e:
+            offset, note = None, str(e)
+    poses = refine_records(tt.records, tracker, timing) if compensate else [r.pose for r in tt.records]
+    return OfflineTrack(tt.records, poses, timing, offset, note)
