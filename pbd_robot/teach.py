@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import select
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -375,8 +376,9 @@ class PreviewWriter:
                     cv2.drawMarker(im, at, (255, 120, 0), cv2.MARKER_CROSS, 8, 1)
                     cv2.putText(im, str(mid), (at[0] + 6, at[1] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 200, 0), 1,
                                 cv2.LINE_AA)
-            if c == 0 and len(self._tips) >= 2:
-                uv = cam.project(np.array(self._tips)) * s
+            tips = list(self._tips)          # a copy: the teach loop adds tips while this draws
+            if c == 0 and len(tips) >= 2:
+                uv = cam.project(np.array(tips)) * s
                 cv2.polylines(im, [np.round(uv).astype(np.int32).reshape(-1, 1, 2)], False, (0, 230, 230), 1,
                               cv2.LINE_AA)
             cv2.putText(im, "left" if c == 0 else "right", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1)
@@ -386,6 +388,47 @@ class PreviewWriter:
         cv2.putText(bar, status_line[:200], (8, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     (255, 255, 255) if pose.valid else (60, 60, 255), 1, cv2.LINE_AA)
         return np.vstack([canvas, bar])
+
+
+class _LatestWorker:
+    """Runs ``fn(*job)`` in its own thread for the newest job submitted; a job submitted
+    while another waits replaces it (the preview shows the latest pair, and drawing and
+    encoding it never holds up tracking). ``close`` finishes the job waiting, stops the
+    thread and returns the first error a job raised (None)."""
+
+    def __init__(self, fn: Callable[..., Any]):
+        self._fn = fn
+        self._job: tuple | None = None
+        self._cv = threading.Condition()
+        self._closing = False
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="preview writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, *job) -> None:
+        with self._cv:
+            self._job = job
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._job is None and not self._closing:
+                    self._cv.wait()
+                job, self._job = self._job, None
+                if job is None:
+                    return
+            try:
+                self._fn(*job)
+            except Exception as e:          # reported by close(); the recording goes on
+                self.error = self.error or e
+
+    def close(self) -> BaseException | None:
+        with self._cv:
+            self._closing = True
+            self._cv.notify()
+        self._thread.join()
+        return self.error
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -442,6 +485,9 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     latencies: list[float] = []
     wall0 = time.perf_counter()
     recent: list[float] = []
+    # the pipeline: the source's threads capture and decode, this loop tracks and records,
+    # the preview is drawn and written in a thread of its own
+    previews = _LatestWorker(preview.write) if preview is not None else None
     try:
         with DemoRecorder(out_path, meta, overwrite=overwrite) as rec:
             try:
@@ -563,14 +609,18 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                                          p_cam)
                     if on_status is not None:
                         on_status(status)
-                    if preview is not None and (frames - 1) % settings.preview_every == 0:
-                        preview.write(pair, pose, timed.last_details, status.line())
+                    if previews is not None and (frames - 1) % settings.preview_every == 0:
+                        previews.submit(pair, pose, timed.last_details, status.line())
             except KeyboardInterrupt:
                 stopped_by = "interrupted (Ctrl-C)"
     except PbdError:
         if samples == 0:    # nothing recorded: leave no empty demonstration behind
             Path(out_path).unlink(missing_ok=True)
         raise
+    finally:
+        preview_error = previews.close() if previews is not None else None
+    if preview_error is not None:
+        say(f"the preview could not be written: {preview_error}")
     if lost_since is not None:
         say(f"tracking still lost at the end (since t = {lost_since:.2f} s)")
     latency = (float(np.percentile(latencies, 50) * 1e3), float(np.percentile(latencies, 95) * 1e3)) if latencies else None

@@ -168,3 +168,43 @@ def test_paced_video_capture_serves_a_file_at_its_frame_rate(tmp_path):
     dt = np.diff([p.t_s for p in pairs])
     assert np.all(np.abs(dt - 0.02) < 0.012), dt            # 50 fps, paced, not as fast as it decodes
     assert abs(int(pairs[0].right[0, 0]) - 90) <= 3 and abs(int(pairs[5].left[0, 0]) - 30) <= 3
+
+
+def test_mjpg_frames_are_decoded_to_grey_in_the_camera_threads(tmp_path):
+    """A capture whose codec is MJPG hands over its JPEG frames, decoded to their luma by
+    the camera's thread: the grey image of the BGR decode, to a grey level or two (the
+    luma is the encoder's own grey, the BGR route adds a rounding), at a fraction of the cost."""
+    from pbd_robot.sim.camera_standin import PacedVideoCapture, paced_stereo_factory
+    from pbd_robot.vision.camera_source import ask_for_mjpg, to_grey
+    rng = np.random.default_rng(0)
+    grey = cv2.GaussianBlur(rng.integers(0, 256, (120, 160)).astype(np.uint8), (0, 0), 2.0)
+    path = str(tmp_path / "v.avi")
+    w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 50.0, (160, 120))
+    for i in range(3):
+        w.write(cv2.cvtColor(np.roll(grey, 7 * i, axis=1), cv2.COLOR_GRAY2BGR))
+    w.release()
+    cap, plain = PacedVideoCapture(path, loop=False), cv2.VideoCapture(path)
+    assert ask_for_mjpg(cap)
+    for i in range(3):
+        (ok, raw), (ok2, bgr) = cap.read(), plain.read()
+        assert ok and ok2 and raw.size < grey.size           # the compressed frame, not an image
+        mine = to_grey(raw, "test")
+        assert mine.shape == grey.shape
+        assert np.abs(mine.astype(int) - cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)).max() <= 3
+        assert abs(float(np.mean(mine.astype(float) - np.roll(grey, 7 * i, axis=1)))) < 0.5
+    with pytest.raises(SourceFault, match="test: a JPEG frame of 5 bytes that does not decode"):
+        to_grey(np.array([0xFF, 0xD8, 0, 1, 2], np.uint8), "test")
+    with pytest.raises(SourceFault, match="unusable frame"):
+        to_grey(np.zeros((4, 4, 2), np.float32), "test")
+    # through CameraSource: both cameras' frames arrive grey, from their JPEG frames
+    src = CameraSource(["0", "1"], CameraSettings(pair_tolerance_s=0.01, newest=False),
+                       capture_factory=paced_stereo_factory(path, path, start_delay_s=0.05))
+    with src:
+        pair = src.read()
+    assert src.grey_mjpg == [True, True] and pair.left.shape == (120, 160) and pair.left.dtype == np.uint8
+    # a camera that is not MJPG (the fakes say nothing of their codec) is left to its backend
+    caps = {0: FakeCapture(0.01), 1: FakeCapture(0.01)}
+    src = CameraSource(["0", "1"], CameraSettings(pair_tolerance_s=0.004), capture_factory=lambda d: caps[d])
+    with src:
+        assert src.read().left.shape == (48, 64)
+    assert src.grey_mjpg == [False, False] and cv2.CAP_PROP_FORMAT not in caps[0].props

@@ -138,3 +138,34 @@ def test_light_warnings_name_the_camera_and_what_to_change():
     good = TrackDetails(([], []), [], [], True, {}, {(c, k): fit(30.0, 0.0) for c in range(2) for k in range(4)},
                         (2.0, 2.0))
     assert light_warnings(good) == [] and light_warnings(None) == []
+
+
+def test_preview_worker_draws_the_newest_pair_beside_the_loop_and_reports_its_error():
+    """The preview is written in its own thread: submitting never waits for the drawing,
+    a job waiting is replaced by a newer one, close finishes the last one and returns the
+    first error (the recording itself goes on)."""
+    import threading
+    import time
+
+    from pbd_robot.teach import _LatestWorker
+    done, gate = [], threading.Event()
+
+    def slow(i):
+        gate.wait(5.0)
+        if i == 3:
+            raise InputError("disk full")
+        done.append(i)
+    worker = _LatestWorker(slow)
+    t0 = time.perf_counter()
+    for i in range(6):
+        worker.submit(i)
+        time.sleep(0.01)                 # the first job is taken and blocks on the gate
+    assert time.perf_counter() - t0 < 1.0          # submit never waited for the drawing
+    gate.set()
+    assert worker.close() is None
+    assert done[-1] == 5 and len(done) <= 2        # the jobs in between were replaced, not queued
+    worker = _LatestWorker(slow)
+    worker.submit(3)
+    worker.submit(3)
+    err = worker.close()
+    assert isinstance(err, InputError) and "disk full" in str(err)

@@ -3,7 +3,8 @@ frames, each at its own time (real rate, not as fast as the file decodes), throu
 same ``cv2.VideoCapture`` code path that :class:`~pbd_robot.vision.camera_source.CameraSource`
 uses for a real camera. Two of them opened with one ``start_s`` are a synchronised
 stereo pair. A file cannot take camera settings: ``set`` answers False, as a driver
-does for a property it does not support.
+does for a property it does not support; what the file's decoder does take (its raw
+MJPG frames, ``CAP_PROP_FORMAT`` -1, as a webcam's MJPG stream gives them) is passed on.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ class PacedVideoCapture:
         self._start = clock() if start_s is None else float(start_s)
         self._n = 0
         self.loop = loop
+        self._decoder: dict = {}          # the decoder's properties set, again on each loop
 
     def isOpened(self) -> bool:
         return self._cap.isOpened()
@@ -42,11 +44,16 @@ class PacedVideoCapture:
         if not ok and self.loop:
             self._cap.release()
             self._cap = cv2.VideoCapture(self.path)
+            for prop, value in self._decoder.items():
+                self._cap.set(prop, value)
             ok, frame = self._cap.read()
         self._n += 1
         return ok, frame
 
     def set(self, prop, value) -> bool:
+        if prop in (cv2.CAP_PROP_FORMAT, cv2.CAP_PROP_CONVERT_RGB) and self._cap.set(prop, value):
+            self._decoder[prop] = value
+            return True
         return False
 
     def get(self, prop) -> float:

@@ -1,6 +1,12 @@
 """Live frame pairs: :class:`CameraSource`, two ``cv2.VideoCapture`` devices read by a
 thread each, with their capture settings (:class:`CameraSettings`); the
-:class:`~.sources.StereoSource` protocol."""
+:class:`~.sources.StereoSource` protocol.
+
+Each camera's thread captures and decodes: it stamps a frame when the driver hands it
+over, turns it into the grey image the tracker reads (from a camera's MJPG stream by
+decoding the JPEG's luma only, see ``grey_mjpg``) and keeps the newest few. The tracker
+reads pairs from them in its own thread, so it never holds a camera back: when it falls
+behind, the frames it did not read are pushed out and counted (``overruns``)."""
 
 from __future__ import annotations
 
@@ -11,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import cv2
+import numpy as np
 
 from ..errors import InputError
 from .sources import SIDES, FramePair, SourceFault, grey_frame
@@ -32,6 +39,10 @@ class CameraSettings:
     newest : when the reader falls behind, skip to the newest frames (the skipped ones
         are counted in ``overruns``): latency stays at a frame or two instead of the
         buffer's length
+    grey_mjpg : a camera (or stream) sending MJPG is asked for its JPEG frames as they
+        come, and those are decoded to grey directly (the JPEG's luma: what the BGR
+        decode and its grey conversion give, to a grey level, at a third of the cost);
+        False: the backend's own BGR decode
     """
 
     width: int | None = None
@@ -44,6 +55,7 @@ class CameraSettings:
     time_offset_s: float = 0.0
     timeout_s: float = 2.0
     newest: bool = True
+    grey_mjpg: bool = True
 
     def __post_init__(self):
         if not (self.pair_tolerance_s > 0 and self.timeout_s > 0):
@@ -53,6 +65,44 @@ class CameraSettings:
             v = getattr(self, name)
             if v is not None and (int(v) != v or v <= 0):
                 raise InputError(f"camera {name} must be a positive integer, got {v!r}")
+
+
+def to_grey(frame, what: str) -> np.ndarray:
+    """(H, W) uint8 grey image of what a capture delivered: a compressed JPEG frame (a
+    1-D or one-row uint8 buffer starting with the JPEG marker FF D8, from a capture asked
+    for its raw MJPG) decoded to its luma; else a grey, BGR or BGRA image
+    (:func:`~.sources.grey_frame`). SourceFault naming ``what`` when it is neither."""
+    f = np.asarray(frame)
+    if f.dtype == np.uint8 and (f.ndim == 1 or (f.ndim == 2 and f.shape[0] == 1)) and f.size > 2:
+        buf = f.reshape(-1)
+        if buf[0] == 0xFF and buf[1] == 0xD8:
+            grey = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+            if grey is None:
+                raise SourceFault(f"{what}: a JPEG frame of {buf.size} bytes that does not decode")
+            return grey
+    return grey_frame(f, what)
+
+
+def _fourcc(cap) -> str:
+    """The capture's codec as four characters ("MJPG"), "" when it does not say."""
+    try:
+        code = int(cap.get(cv2.CAP_PROP_FOURCC) or 0)
+    except Exception:
+        return ""
+    return "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00 ").upper()
+
+
+def ask_for_mjpg(cap) -> bool:
+    """Ask a capture whose codec is MJPG for its JPEG frames undecoded (FFmpeg backend:
+    files and network streams, ``CAP_PROP_FORMAT`` -1; V4L2 webcams: ``CAP_PROP_CONVERT_RGB``
+    off), so :func:`to_grey` decodes only their luma. True when the capture agreed; other
+    codecs are left alone (their raw packets are no image)."""
+    if _fourcc(cap) not in ("MJPG", "MJPEG"):
+        return False
+    try:
+        return bool(cap.set(cv2.CAP_PROP_FORMAT, -1) or cap.set(cv2.CAP_PROP_CONVERT_RGB, 0))
+    except Exception:
+        return False
 
 
 class _Grabber(threading.Thread):
@@ -82,10 +132,15 @@ class _Grabber(threading.Thread):
             now = time.monotonic()
             if ok and frame is not None:
                 stamp = self._driver_time(now)
+                try:                         # decoded here, beside the tracker, not in its way
+                    grey = to_grey(frame, f"{self.what} camera's frame {self.count}")
+                except SourceFault as e:
+                    self.error = str(e)
+                    return
                 with self.lock:
                     if len(self.frames) == self.frames.maxlen:
                         self.overruns += 1
-                    self.frames.append((now if stamp is None else stamp, frame))
+                    self.frames.append((now if stamp is None else stamp, grey))
                     self.last_frame_s = now
                     self.count += 1
                 self.failures = 0
@@ -156,6 +211,7 @@ class CameraSource:
         self._t0: float | None = None
         self.timing = "frame times on arrival"
         self.unsupported: list[str] = []      # settings the drivers refused (exposure, gain)
+        self.grey_mjpg: list[bool] = []       # per camera opened: its JPEG frames decoded to grey here
         self._overruns_closed = 0
 
     @property
@@ -188,10 +244,13 @@ class CameraSource:
                 # where the backend ignores it, say so (the operator sets the light instead)
                 if not cap.set(prop, float(value)):
                     self.unsupported.append(f"the {side} camera's driver does not set {name}")
+        if s.grey_mjpg:
+            self.grey_mjpg.append(ask_for_mjpg(cap))
         return cap
 
     def __enter__(self):
         caps = []
+        self.grey_mjpg = []
         try:
             for device, side in zip(self.devices, SIDES):
                 caps.append(self._open(device, side))
@@ -257,5 +316,4 @@ class CameraSource:
                        else "frame times on arrival (the driver gives no timestamps)"
                        if not (g[0].stamped or g[1].stamped) else "frame times from one camera's driver timestamps, "
                        "the other's on arrival")
-        return FramePair(n, tl - self._t0, grey_frame(fl, f"{self.devices[0]} frame"), grey_frame(fr, f"{self.devices[1]} frame"),
-                         t_right_s=tr - self._t0)
+        return FramePair(n, tl - self._t0, fl, fr, t_right_s=tr - self._t0)     # grey already (the grabbers)
