@@ -45,6 +45,8 @@ from pathlib import Path
 from ..errors import InputError
 
 DB_NAME = "station.sqlite3"
+#: the kinds of a cell's files and the shipped default each starts from
+CELL_KINDS = {"stereo": "stereo.yaml", "tool": "tool.yaml", "handeye": "handeye.yaml", "cell": "cell.yaml"}
 
 MIGRATIONS: tuple[tuple[int, str], ...] = (
     (1, """
