@@ -16,23 +16,30 @@ Rendering is a ray caster (see :mod:`pbd_robot.sim.render`): every (sub)pixel is
 into a ray through the lens model (``Camera.normalized``, OpenCV's distortion) and
 intersected analytically with spheres, cylinders and planes.
 
-Chessboards are rendered by :mod:`.chessboard`; random tool poses and stray reflections
-are drawn by :mod:`.random_scenes`.
+The parts: the lighting conditions (:mod:`.lighting`), what a pair shows and the tool's
+primitives (:mod:`.scene`), exact outlines in the image (:mod:`.outlines`); here the rig,
+rendering and the markers' ground truth. Chessboards are rendered by :mod:`.chessboard`;
+random tool poses and stray reflections are drawn by :mod:`.random_scenes`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from functools import lru_cache
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
 from ..geometry import inv_T, look_at, make_T, transform_points
-from ..resources import default_file
-from ..tool import Tool, load_tool
 from ..vision.camera import Camera, StereoRig
 from . import render as _r
+from .lighting import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, Lighting
+from .outlines import _clip_halfplane, _outline_bbox, _primitive_bbox, _union, polygon_area_centroid, sphere_outline
+from .scene import _OCCLUDER_LABEL, Distractor, Occluder, Scene, _default_tool, tool_primitives  # noqa: F401
+
+# Names of the parts, used here and where the synthetic rig is used, re-exported
+__all__ = ["IMAGE_SIZE", "BASELINE_M", "WORK_DISTANCE_M", "WORK_SIZE_M", "WORK_CENTER_CAM", "WORK_AXES_CAM",
+           "default_rig", "camera_centers", "T_cami_cam", "render_view", "render_stereo", "project_markers",
+           "MarkerTruth", "VISIBLE_MIN_FRACTION", "Lighting", "LIGHTING_CONDITIONS", "DEFAULT_LIGHTING", "Scene",
+           "Distractor", "Occluder", "sphere_outline", "polygon_area_centroid"]
 
 # ----------------------------------------------------------------------- the rig
 
@@ -94,346 +101,6 @@ def camera_centers(rig: StereoRig) -> np.ndarray:
 def T_cami_cam(rig: StereoRig, index: int) -> np.ndarray:
     """(4, 4) pose of the left camera frame in camera ``index``'s frame (0 left, 1 right)."""
     return np.eye(4) if index == 0 else rig.T_cam2_cam
-
-
-# ------------------------------------------------------------------------ lighting
-
-
-@dataclass(frozen=True)
-class Lighting:
-    """Light, surfaces' response and sensor settings of one condition.
-
-    direction : unit vector in the LEFT camera frame pointing towards the (directional) light
-    intensity : light strength (radiance of a white surface lit head-on = albedo * intensity)
-    ambient : ambient level (radiance of a white surface in shadow = albedo * ambient)
-    specular, shininess : Blinn-Phong highlight strength and exponent
-    gain : exposure x gain, grey level = 255 * gain * radiance
-    noise_sigma : read noise [grey levels]; shot_noise : variance per grey level (0 = off)
-    blur_sigma : optical blur [px]
-    background : brightness of the background (texture in [0, 1] x this)
-    """
-
-    direction: tuple[float, float, float] = (0.25, -0.6, -0.76)
-    intensity: float = 0.75
-    ambient: float = 0.25
-    specular: float = 0.25
-    shininess: float = 30.0
-    gain: float = 1.0
-    noise_sigma: float = 1.5
-    shot_noise: float = 0.0
-    blur_sigma: float = 0.6
-    background: float = 0.5
-
-    def __post_init__(self):
-        d = np.asarray(self.direction, dtype=np.float64)
-        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
-            raise InputError(f"lighting: direction must be a non-zero 3-vector, got {self.direction!r}")
-        for name in ("intensity", "ambient", "specular", "shininess", "gain", "noise_sigma", "shot_noise",
-                     "blur_sigma", "background"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise InputError(f"lighting: {name} must be a finite number >= 0, got {v!r}")
-        object.__setattr__(self, "direction", tuple(float(x) for x in d / np.linalg.norm(d)))
-
-    @property
-    def direction_cam(self) -> np.ndarray:
-        """(3,) unit vector towards the light in the left camera frame."""
-        return np.array(self.direction)
-
-    def shading(self, R_cami_cam: np.ndarray) -> _r.Shading:
-        """The light as seen in camera i's frame (R_cami_cam rotates left-camera vectors)."""
-        return _r.Shading(R_cami_cam @ self.direction_cam, self.intensity, self.ambient, self.specular,
-                          self.shininess)
-
-
-def _conditions() -> dict[str, Lighting]:
-    L = Lighting
-    return {
-        # very dim, low gain, noisy: markers only ~40 grey levels above black
-        "dim_noisy": L(direction=(0.2, -0.5, -0.85), intensity=0.6, ambient=0.08, specular=0.1, gain=0.32,
-                       noise_sigma=5.0, shot_noise=0.3, blur_sigma=0.7, background=0.45),
-        "dim": L(direction=(0.1, -0.4, -0.9), intensity=0.65, ambient=0.12, specular=0.15, gain=0.5,
-                 noise_sigma=3.0, blur_sigma=0.65, background=0.45),
-        # far ceiling light, gain up: the discs stand only 2x / 1.5x the noise above the
-        # background on average (some markers less), the limbs hardly at all
-        "dim_contrast2": L(direction=(0.15, -0.7, -0.7), intensity=0.5, ambient=0.1, specular=0.05, gain=0.45,
-                           noise_sigma=5.0, shot_noise=0.3, blur_sigma=0.8, background=0.53),
-        "dim_contrast1.5": L(direction=(0.15, -0.7, -0.7), intensity=0.5, ambient=0.1, specular=0.05, gain=0.45,
-                             noise_sigma=5.0, shot_noise=0.3, blur_sigma=0.8, background=0.57),
-        "office": L(),
-        # light from the cameras' side: evenly lit discs, dark rim all round
-        "frontal": L(direction=(0.0, 0.0, -1.0), intensity=0.8, ambient=0.2, specular=0.35, shininess=40.0,
-                     noise_sigma=1.5, blur_sigma=0.6),
-        # a lamp beside the cameras and a bright background: the limb, lit at a grazing
-        # angle, is darker than the background: a dark ring around a bright disc
-        "frontal_bright_background": L(direction=(0.0, 0.0, -1.0), intensity=0.75, ambient=0.08, specular=0.3,
-                                       shininess=40.0, noise_sigma=1.5, blur_sigma=0.6, background=1.0),
-        # ceiling light straight above: lower halves dark
-        "overhead": L(direction=(0.0, -1.0, -0.05), intensity=0.9, ambient=0.18, specular=0.3, shininess=30.0,
-                      noise_sigma=2.0, blur_sigma=0.6),
-        # a lamp above and to the right, inclined 45 deg
-        "inclined": L(direction=(0.55, -0.55, -0.63), intensity=0.85, ambient=0.2, specular=0.35, shininess=35.0,
-                      noise_sigma=1.8, blur_sigma=0.7),
-        # window on the left: right limbs dark
-        "side_left": L(direction=(-0.95, -0.1, -0.3), intensity=0.9, ambient=0.12, specular=0.3, shininess=30.0,
-                       noise_sigma=2.0, blur_sigma=0.6),
-        # bright side light from the right, strong highlights, dark left limbs
-        "bright_side": L(direction=(0.9, -0.25, -0.35), intensity=1.1, ambient=0.1, specular=0.8, shininess=50.0,
-                         gain=1.15, noise_sigma=2.0, blur_sigma=0.6, background=0.6),
-        # bright, glossy: strong, small highlights, some saturation
-        "bright_specular": L(direction=(-0.3, -0.45, -0.84), intensity=1.0, ambient=0.25, specular=1.0,
-                             shininess=80.0, gain=1.25, noise_sigma=2.0, blur_sigma=0.55, background=0.6),
-        # light behind the spheres as seen from the left camera: a lit crescent, a strong dark limb
-        "backlit": L(direction=(0.35, -0.35, 0.87), intensity=1.0, ambient=0.22, specular=0.4, shininess=30.0,
-                     gain=1.1, noise_sigma=2.0, blur_sigma=0.6, background=0.55),
-    }
-
-
-#: name -> Lighting, thirteen conditions from very dim and noisy to bright and back-lit.
-LIGHTING_CONDITIONS: dict[str, Lighting] = _conditions()
-DEFAULT_LIGHTING = "office"
-
-
-# -------------------------------------------------------------------------- scenes
-
-
-@dataclass(frozen=True)
-class Distractor:
-    """A stray bright reflection: a soft-edged bright disc drawn on the background of one image.
-
-    camera : 0 left, 1 right; center_px : (2,) [px]; radius_px [px];
-    brightness : radiance (1.0 = a white surface lit head-on); softness_px : edge width [px]
-    """
-
-    camera: int
-    center_px: tuple[float, float]
-    radius_px: float
-    brightness: float = 1.2
-    softness_px: float = 1.0
-
-
-@dataclass(frozen=True)
-class Occluder:
-    """A flat matt patch in front of the tool hiding ``fraction`` (0..1) of marker
-    ``marker_id``'s disc in image ``camera`` (0 left, 1 right).
-
-    The patch is a square in the image (side 3.2 disc radii around the disc) cut by one
-    straight edge; the edge is perpendicular to ``angle_deg`` (image direction from the
-    disc towards the patch: 0 = from +u (right), 90 = from +v (below)) and placed so the
-    patch covers exactly ``fraction`` of the disc's area (the exact projected outline,
-    not a circle). It also hides whatever else lies behind it. ``albedo`` : its
-    reflectance, lit by the scene's light with its normal towards the camera.
-    """
-
-    camera: int
-    marker_id: int
-    fraction: float
-    angle_deg: float = 0.0
-    albedo: float = 0.3
-
-
-@dataclass(frozen=True, eq=False)
-class Scene:
-    """What one stereo pair shows.
-
-    T_cam_tool : (4, 4) tool pose in the left camera frame [m]
-    tool : the tool's geometry (None = ``load_tool()``, the default tool)
-    background_seed : texture seed (None = plain grey background)
-    body : render the tool's body (shaft, hub, rods) as well as its spheres
-    thumb : the operator's thumb covers the tool's switch sphere (if it has one)
-    """
-
-    T_cam_tool: np.ndarray
-    tool: Tool | None = None
-    lighting: Lighting = field(default_factory=lambda: LIGHTING_CONDITIONS[DEFAULT_LIGHTING])
-    distractors: tuple[Distractor, ...] = ()
-    occluders: tuple[Occluder, ...] = ()
-    background_seed: int | None = 0
-    body: bool = True
-    thumb: bool = False
-
-    def __post_init__(self):
-        T = np.asarray(self.T_cam_tool, dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise InputError(f"scene: T_cam_tool must be a finite 4x4 pose, got shape {T.shape}")
-        object.__setattr__(self, "T_cam_tool", T)
-        object.__setattr__(self, "distractors", tuple(self.distractors))
-        object.__setattr__(self, "occluders", tuple(self.occluders))
-        if self.tool is None:
-            object.__setattr__(self, "tool", _default_tool())
-        ids = set(self.tool.ids)
-        for o in self.occluders:
-            if o.camera not in (0, 1):
-                raise InputError(f"scene: occluder camera must be 0 (left) or 1 (right), got {o.camera}")
-            if o.marker_id not in ids:
-                raise InputError(f"scene: occluder hides marker {o.marker_id}, the tool has {sorted(ids)}")
-            if not 0.0 <= o.fraction <= 1.0:
-                raise InputError(f"scene: occluder fraction must be in 0..1, got {o.fraction}")
-        for d in self.distractors:
-            if d.camera not in (0, 1):
-                raise InputError(f"scene: distractor camera must be 0 (left) or 1 (right), got {d.camera}")
-            if not (d.radius_px > 0 and d.softness_px > 0 and d.brightness >= 0):
-                raise InputError(f"scene: distractor at {d.center_px} needs radius_px > 0, softness_px > 0 and "
-                                 f"brightness >= 0, got {d.radius_px}, {d.softness_px}, {d.brightness}")
-
-
-# --------------------------------------------------------------------- tool geometry
-
-
-def _default_tool() -> Tool:
-    """``load_tool()`` (the user's calib/tool.yaml, else the shipped one), parsed once per file version."""
-    path = default_file("calib", "tool.yaml")
-    return _load_tool_cached(str(path), path.stat().st_mtime_ns)
-
-
-@lru_cache(maxsize=4)
-def _load_tool_cached(path: str, mtime_ns: int) -> Tool:
-    return load_tool(path)
-
-
-MARKER_ALBEDO = 0.85
-BODY_ALBEDO = 0.12
-SHAFT_RADIUS_M = 0.004
-HUB_RADIUS_M = 0.006
-ROD_RADIUS_M = 0.0015
-_BODY_LABEL = 100      # hub 100, shaft 101, tip ball 102, rods 110 + k
-_OCCLUDER_LABEL = 200
-SWITCH_LABEL = 90      # the switch sphere; its rod 91, the thumb 92 (tip) and 93
-SKIN_ALBEDO = 0.35
-THUMB_RADIUS_M = 0.009
-
-
-def _marker_label(k: int) -> int:
-    return k + 1
-
-
-def tool_primitives(tool: Tool, T_c_tool: np.ndarray, body: bool = True, thumb: bool = False) -> list:
-    """Ray-castable primitives of the tool in a camera frame c: the marker spheres first
-    (label k + 1 for marker index k), then, with ``body``, the hub (a ball at the imaginary
-    sphere's centre), the shaft (tip -> hub, with a ball at the tip) and the rods (hub ->
-    each marker). A tool with a switch sphere: that sphere (marker white) and its rod from
-    the hub, and with ``thumb`` the operator's thumb over it (:func:`thumb_primitives`)."""
-    R, p = T_c_tool[:3, :3], T_c_tool[:3, 3]
-    prims: list = []
-    for k, m in enumerate(tool.markers):
-        prims.append(_r.Sphere(R @ m.center_m + p, float(m.radius_m), _marker_label(k), MARKER_ALBEDO, 1.0))
-    if tool.switch is not None:
-        prims.append(_r.Sphere(R @ tool.switch.center_m + p, float(tool.switch.radius_m), SWITCH_LABEL,
-                               MARKER_ALBEDO, 1.0))
-        if thumb:
-            prims += thumb_primitives(tool, T_c_tool)
-    if not body:
-        return prims
-    if tool.switch is not None:
-        hub_c = R @ tool.sphere()[0] + p
-        rod = R @ tool.switch.center_m + p - hub_c
-        Lr = float(np.linalg.norm(rod))
-        prims.append(_r.Cylinder(hub_c, rod / Lr, Lr, ROD_RADIUS_M, SWITCH_LABEL + 1, BODY_ALBEDO))
-    hub_tool, _ = tool.sphere()
-    hub = R @ hub_tool + p
-    prims.append(_r.Sphere(hub, HUB_RADIUS_M, _BODY_LABEL, BODY_ALBEDO, 0.2))
-    prims.append(_r.Sphere(p.copy(), SHAFT_RADIUS_M, _BODY_LABEL + 2, BODY_ALBEDO, 0.2))
-    shaft = hub - p
-    L = float(np.linalg.norm(shaft))
-    prims.append(_r.Cylinder(p.copy(), shaft / L, L, SHAFT_RADIUS_M, _BODY_LABEL + 1, BODY_ALBEDO))
-    for k, m in enumerate(tool.markers):
-        c = R @ m.center_m + p
-        rod = c - hub
-        Lr = float(np.linalg.norm(rod))
-        prims.append(_r.Cylinder(hub, rod / Lr, Lr, ROD_RADIUS_M, _BODY_LABEL + 10 + k, BODY_ALBEDO))
-    return prims
-
-
-def thumb_primitives(tool: Tool, T_c_tool: np.ndarray) -> list:
-    """The operator's thumb pressed on the switch sphere, in a camera frame c: a round tip
-    (radius THUMB_RADIUS_M, skin) that encloses the sphere, pushed 2 mm out from the hub,
-    and the thumb's first joint running from it along the shaft towards the tip."""
-    R, p = T_c_tool[:3, :3], T_c_tool[:3, 3]
-    c_tool = tool.switch.center_m
-    out = c_tool - tool.sphere()[0]
-    out = out / np.linalg.norm(out)
-    tip_tool = c_tool + 2e-3 * out
-    along = np.array([0.0, 0.0, 1.0]) - 0.5 * out          # towards the work, leaning off the shaft
-    along /= np.linalg.norm(along)
-    tip = R @ tip_tool + p
-    return [_r.Sphere(tip, THUMB_RADIUS_M, SWITCH_LABEL + 2, SKIN_ALBEDO, 0.3),
-            _r.Cylinder(tip, R @ along, 0.035, THUMB_RADIUS_M, SWITCH_LABEL + 3, SKIN_ALBEDO, 0.3)]
-
-
-def _circle_points(center: np.ndarray, normal: np.ndarray, radius: float, n: int) -> np.ndarray:
-    """(n, 3) points on a circle in 3-D."""
-    a = np.cross(normal, [1.0, 0.0, 0.0])
-    if np.linalg.norm(a) < 1e-6:
-        a = np.cross(normal, [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(normal, a)
-    th = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    return center + radius * (np.cos(th)[:, None] * a + np.sin(th)[:, None] * b)
-
-
-def sphere_outline(camera: Camera, center_c: np.ndarray, radius: float, n: int = 256) -> np.ndarray:
-    """(n, 2) exact outline [px] of a sphere (centre (3,) in the camera frame [m]) in the
-    image: the forward projection (distortion applied) of the circle where the cone of
-    rays from the camera centre touches the sphere. Counter-clockwise in the image
-    (u right, v down) is not guaranteed; use the absolute area."""
-    L2 = float(center_c @ center_c)
-    if L2 <= radius ** 2 or center_c[2] <= 0:
-        raise InputError("sphere_outline: the sphere contains or is behind the camera centre")
-    c_touch = center_c * (1.0 - radius ** 2 / L2)
-    rho = radius * np.sqrt(L2 - radius ** 2) / np.sqrt(L2)
-    return camera.project(_circle_points(c_touch, center_c / np.sqrt(L2), rho, n))
-
-
-def polygon_area_centroid(poly: np.ndarray) -> tuple[float, np.ndarray]:
-    """(|area|, centroid (2,)) of a simple polygon (n, 2) (shoelace formula)."""
-    x, y = poly[:, 0], poly[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
-    cross = x * yn - xn * y
-    a = cross.sum() / 2.0
-    cx = ((x + xn) * cross).sum() / (6.0 * a)
-    cy = ((y + yn) * cross).sum() / (6.0 * a)
-    return abs(a), np.array([cx, cy])
-
-
-def _clip_halfplane(poly: np.ndarray, n: np.ndarray, s: float) -> np.ndarray:
-    """Part of polygon (k, 2) with (p . n) >= s (Sutherland-Hodgman, one edge)."""
-    d = poly @ n - s
-    out = []
-    k = len(poly)
-    for i in range(k):
-        j = (i + 1) % k
-        if d[i] >= 0:
-            out.append(poly[i])
-        if (d[i] >= 0) != (d[j] >= 0):
-            t = d[i] / (d[i] - d[j])
-            out.append(poly[i] + t * (poly[j] - poly[i]))
-    return np.array(out) if out else np.zeros((0, 2))
-
-
-def _outline_bbox(points: np.ndarray) -> tuple[float, float, float, float]:
-    return float(points[:, 0].min()), float(points[:, 1].min()), float(points[:, 0].max()), float(points[:, 1].max())
-
-
-def _primitive_bbox(camera: Camera, prim) -> tuple[float, float, float, float] | None:
-    """Float pixel box around a primitive's image (generous: polygons are inscribed)."""
-    if isinstance(prim, _r.Sphere):
-        if prim.center[2] <= prim.radius:
-            return None
-        pts = sphere_outline(camera, prim.center, prim.radius * 1.03, 32)
-    else:
-        ends = [prim.start, prim.start + prim.length * prim.axis]
-        if min(e[2] for e in ends) <= prim.radius:
-            return None
-        pts = camera.project(np.vstack([_circle_points(e, prim.axis, prim.radius * 1.1, 16) for e in ends]))
-    return _outline_bbox(pts)
-
-
-def _union(boxes):
-    boxes = [b for b in boxes if b is not None]
-    if not boxes:
-        return None
-    b = np.array(boxes)
-    return float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].max())
 
 
 @dataclass(frozen=True)
@@ -626,4 +293,3 @@ def project_markers(rig: StereoRig, scene: Scene, supersample: int = _r.SUPERSAM
             out[index][marker.id] = MarkerTruth(center_px, centroid, float(np.sqrt(area / np.pi)), float(c[2]),
                                                 fraction, fraction >= VISIBLE_MIN_FRACTION)
     return out
-
