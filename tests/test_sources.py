@@ -208,3 +208,27 @@ def test_mjpg_frames_are_decoded_to_grey_in_the_camera_threads(tmp_path):
     with src:
         assert src.read().left.shape == (48, 64)
     assert src.grey_mjpg == [False, False] and cv2.CAP_PROP_FORMAT not in caps[0].props
+
+
+def test_synthetic_source_with_fast_noise_tracks_within_a_millimetre_and_needs_still_cameras():
+    """The station's rig (sensor noise from OpenCV's generator) is tracked as well; with
+    cameras filming motion the option is refused, not ignored."""
+    from pbd_robot.errors import InputError
+    from pbd_robot.sim.filming import WEBCAMS
+    from pbd_robot.sim.operator import hole_task
+    from pbd_robot.sim.source import SimSource
+    from pbd_robot.sim.stereo_rig import default_rig
+    from pbd_robot.tool import load_tool
+    from pbd_robot.tracker import Tracker
+    script = hole_task(holes=1, seed=3)
+    tracker = Tracker(default_rig(), load_tool())
+    errors = []
+    with SimSource(script, fps=2.0, seed=3, workers=0, fast_noise=True) as src:
+        for _ in range(3):
+            pair = src.read()
+            pose = tracker.track(pair.left, pair.right)
+            assert pose.valid, pose.reason
+            errors.append(np.linalg.norm(pose.T_cam_tool[:3, 3] - pair.truth[:3, 3]))
+    assert max(errors) < 1.0e-3
+    with pytest.raises(InputError, match="still cameras"):
+        SimSource(script, filming=WEBCAMS, fast_noise=True)

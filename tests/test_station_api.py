@@ -150,3 +150,17 @@ def test_stop_mid_replay_within_one_period_and_override(station, tmp_path):
     # the override slowed the arm: fewer samples than periods streamed after it
     steps = np.diff(np.array(run["t_s"]))
     assert steps.min() < 0.8 * steps.max()
+
+
+def test_teach_with_the_rig_filming_at_its_frame_rate(station):
+    """every_pair false: the rig films as cameras do and the tracker takes the newest pair;
+    the pairs it had no time for are counted, none is recorded twice."""
+    st, app = station
+    c = client(app, headers=BEARER)
+    job = c.post("/api/teach/start", json={"holes": 1, "max_duration_s": 0.6, "seed": 2, "every_pair": False}).json()
+    taught = _wait(c, job)["result"]
+    assert taught["stopped_by"] == "time limit" and taught["samples"] >= 2
+    assert taught["samples"] <= taught["frames"]
+    assert taught["frames"] + taught["skipped_frames"] <= 19          # 0.6 s at 30 fps: 19 pairs
+    read = read_demo(st.store.root / "programs" / str(taught["program_id"]) / taught["file"])
+    assert len(read.demo) == taught["samples"] and np.all(np.diff(read.demo.times) > 0)

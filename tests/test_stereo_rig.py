@@ -429,6 +429,35 @@ def test_noise_on_a_flat_region_matches_the_setting(name):
     assert flat.std() == pytest.approx(expected, rel=0.04)
 
 
+@pytest.mark.parametrize("name", ["office", "dim_noisy", "dim_contrast1.5"])
+def test_opencv_noise_matches_the_setting(name):
+    """The station's cheaper sensor noise (OpenCV's generator) has the setting's statistics,
+    as numpy's has (test above), and follows its seed."""
+    L = LIGHTING_CONDITIONS[name]
+    camera = _small_camera()
+    scene = Scene(make_T(np.eye(3), [0.03, 0.02, 0.5]), tool=_single_sphere_tool(0.01), lighting=L,
+                  background_seed=None, body=False)
+    render = lambda seed: render_view(_mono_rig(camera), scene, 0, R.OpenCVNormal(np.random.default_rng(seed)))  # noqa: E731
+    img = render(2).astype(float)
+    flat = img[:160, :220]
+    level = 255 * L.gain * 0.5 * L.background
+    assert flat.mean() == pytest.approx(level, abs=0.3)
+    expected = np.sqrt(L.noise_sigma ** 2 + L.shot_noise * level + 1 / 12)
+    assert flat.std() == pytest.approx(expected, rel=0.04)
+    assert np.array_equal(render(2), render(2)) and not np.array_equal(render(2), render(3))
+
+
+def test_opencv_normal_is_standard_normal_to_the_tails():
+    z = R.OpenCVNormal(np.random.default_rng(5)).standard_normal((2000, 2000)).astype(np.float64)
+    assert abs(z.mean()) < 3e-3 and z.std() == pytest.approx(1.0, abs=3e-3)
+    assert np.mean(np.abs(z) > 2.0) == pytest.approx(0.0455, rel=0.03)
+    assert np.mean(np.abs(z) > 3.0) == pytest.approx(0.0027, rel=0.08)
+    assert np.mean(np.abs(z) > 4.0) == pytest.approx(6.33e-5, rel=0.35)
+    assert abs(np.corrcoef(z[:, :-1].ravel(), z[:, 1:].ravel())[0, 1]) < 3e-3     # neighbours independent
+    with pytest.raises(TypeError):
+        R.OpenCVNormal(np.random.default_rng(5)).standard_normal((2, 2), dtype=np.float64)
+
+
 # ------------------------------------------------------------------- determinism
 
 

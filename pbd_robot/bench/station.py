@@ -136,13 +136,13 @@ def jog_standin(served, host: str, tid: int, offset_rad: float = 0.05) -> None:
         arm.move_joint(q, 1.0, 2.0)
 
 
-def _live(served, seconds: float, supersample: int = 2) -> dict:
+def _live(served, seconds: float, supersample: int = 2, every_pair: bool = True) -> dict:
     from ..station.browser import chromium, wait_for
     driver = chromium()
     try:
         driver.get(served.url)
         wait_for(lambda: driver.find_element("id", "message").text == "ready", 120, "the page")
-        job = _api(served, "POST", "/api/teach/start", {"supersample": supersample})
+        job = _api(served, "POST", "/api/teach/start", {"supersample": supersample, "every_pair": every_pair})
         wait_for(lambda: (driver.execute_script("return window.station.stats.lastMeta") or {}).get("fps", 0) > 0,
                  300, "the first tracked frames")
         st0 = driver.execute_script("return window.station.stats")
@@ -156,7 +156,7 @@ def _live(served, seconds: float, supersample: int = 2) -> dict:
         shown = st["frames"] - st0["frames"]
         lat = np.array(st["latencyMs"][-shown:]) if shown > 0 else np.array([np.nan])
         return {"page_fps": shown / wall, "source_fps": (meta["frame"] - meta0["frame"]) / wall,
-                "tracker_fps": float(meta["fps"]), "supersample": supersample,
+                "tracker_fps": float(meta["fps"]), "supersample": supersample, "every_pair": every_pair,
                 "latency_ms_p50": float(np.nanpercentile(lat, 50)), "latency_ms_p95": float(np.nanpercentile(lat, 95)),
                 "latency_ms_max": float(np.nanmax(lat)), "frames_shown": int(shown), "seconds": wall,
                 "overlay_age_frames": meta.get("overlay_age_frames"),
@@ -235,7 +235,7 @@ def _page_killed(served, tid: int, host: str) -> float:
 
 
 def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=None, seed: int = 0,
-        supersample: int = 2) -> dict:
+        supersample: int = 2, every_pair: bool = True) -> dict:
     from ..station.browser import Served, browser_missing
     rng = np.random.default_rng(seed)
     load = os.getloadavg()
@@ -258,12 +258,13 @@ def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=Non
             if why:
                 results["live"] = {"skipped": why}
             else:
-                live = section("live", lambda: _live(served, live_s, supersample))
+                live = section("live", lambda: _live(served, live_s, supersample, every_pair))
                 if live:
                     results["live"] = live
                     rows.append(("live view: frames shown in the page", f"{live['page_fps']:.1f} /s",
                                  f"{live['page_fps'] / max(live['source_fps'], 1e-9):.2f} x the source's "
-                                 f"{live['source_fps']:.1f} /s (supersample {supersample}); tracker "
+                                 f"{live['source_fps']:.1f} /s (supersample {supersample}"
+                                 f"{', every pair tracked' if every_pair else ', the tracker takes the newest pair'}); tracker "
                                  f"{live['tracker_fps']:.1f} /s"))
                     rows.append(("live view: frame read -> drawn in the page", f"p50 {live['latency_ms_p50']:.0f} ms",
                                  f"p95 {live['latency_ms_p95']:.0f}, max {live['latency_ms_max']:.0f} ms"))

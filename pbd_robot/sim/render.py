@@ -374,7 +374,27 @@ def draw_soft_disc(image: np.ndarray, center_px: np.ndarray, radius_px: float, r
 # -------------------------------------------------------------------------- sensor
 
 
-def sensor(radiance: np.ndarray, rng: np.random.Generator, gain: float, noise_sigma: float,
+class OpenCVNormal:
+    """Standard normal draws for :func:`sensor` from OpenCV's generator (``cv2.randn``),
+    about 4x cheaper than numpy's for a full frame (a 1920x1080 frame: ~5 instead of ~21 ms
+    on one core): the same distribution, other numbers than ``rng`` would draw. Seeded
+    from ``rng`` (a numpy Generator), so a frame's noise is still reproducible from its
+    seed. Used where frames must come fast (the station's live view of the synthetic rig);
+    the default everywhere else is ``rng`` itself."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+
+    def standard_normal(self, shape, dtype=np.float32) -> np.ndarray:
+        if np.dtype(dtype) != np.float32:
+            raise TypeError("OpenCVNormal draws float32 only")
+        out = np.empty(shape, np.float32)
+        cv2.setRNGSeed(int(self.rng.integers(1, 2 ** 31 - 1)))
+        cv2.randn(out, 0.0, 1.0)
+        return out
+
+
+def sensor(radiance: np.ndarray, rng: np.random.Generator | OpenCVNormal, gain: float, noise_sigma: float,
            blur_sigma: float, shot_noise: float = 0.0) -> np.ndarray:
     """8-bit image (H, W) uint8 from scene radiance (H, W): optical blur (Gaussian,
     ``blur_sigma`` [px], 0 = none), grey = 255 * gain * radiance, shot noise (variance

@@ -58,12 +58,18 @@ def _watch_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="watch-parent", daemon=True).start()
 
 
-def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int, thumb: bool = False):
+def render_pair(rig, T_cam_tool, tool, lighting, seed: int, index: int, supersample: int, thumb: bool = False,
+                fast_noise: bool = False):
     """Worker: one rendered pair (picklable arguments; the noise drawn from (seed, index));
-    ``thumb``: the thumb covers the tool's switch sphere."""
+    ``thumb``: the thumb covers the tool's switch sphere; ``fast_noise``: the sensor noise
+    from OpenCV's generator (:class:`.render.OpenCVNormal`: the same distribution, 4x
+    cheaper, other numbers)."""
+    from .render import OpenCVNormal
     from .stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, Scene, render_stereo
     lighting = lighting or LIGHTING_CONDITIONS[DEFAULT_LIGHTING]
     rng = np.random.default_rng([seed, index])
+    if fast_noise:
+        rng = OpenCVNormal(rng)
     if T_cam_tool is None:                       # out of view: only the background
         T = np.eye(4)
         T[:3, 3] = (0.0, 0.0, 1000.0)            # a kilometre away: far below a pixel
@@ -107,11 +113,13 @@ class SimSource:
         existing ``concurrent.futures`` executor to use instead
     filming : how the cameras film (:class:`.filming.Filming`: phase, drift, clock
         offset, exposure, rolling shutter; default: both at once, instantly)
+    fast_noise : the sensor noise from OpenCV's generator, 4x cheaper (still cameras only;
+        :func:`render_pair`)
     """
 
     def __init__(self, script, *, rig=None, tool=None, lighting=None, fps: float = 30.0, seed: int = 0,
                  supersample: int = 2, workers: int = 2, executor=None, faults: CameraFaults = CameraFaults(),
-                 duration_s: float | None = None, filming=None):
+                 duration_s: float | None = None, filming=None, fast_noise: bool = False):
         from .stereo_rig import DEFAULT_LIGHTING, LIGHTING_CONDITIONS, default_rig
         from ..tool import load_tool
         if not fps > 0:
@@ -123,9 +131,12 @@ class SimSource:
         self.fps = float(fps)
         self.seed = int(seed)
         self.supersample = int(supersample)
+        self.fast_noise = bool(fast_noise)
         self.faults = faults
         from .filming import Filming, frame_times
         self.filming = filming or Filming()
+        if fast_noise and not self.filming.still:
+            raise InputError("synthetic rig: fast_noise is for still cameras (filming with motion draws numpy's noise)")
         duration = script.duration_s if duration_s is None else float(duration_s)
         n = int(np.floor(duration * self.fps)) + 1
         self.times, self._t_right, self._right_stamps = frame_times(n, self.fps, self.filming)
@@ -169,7 +180,7 @@ class SimSource:
         thumb = bool(self._thumb[k])
         if self.filming.still or self._truth[k] is None:
             return render_pair, (self.rig, self._truth[k], self.tool, self.lighting, self.seed, k, self.supersample,
-                                 thumb)
+                                 thumb, self.fast_noise)
         return render_pair_moving, (self.rig, self.script.T_cam_tool, self.tool, self.lighting, self.seed, k,
                                     self.supersample, float(self.times[k]), float(self._t_right[k]), self.filming,
                                     thumb)

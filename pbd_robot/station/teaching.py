@@ -47,7 +47,7 @@ class Teaching:
 
     def start_teach(self, *, program: str | None = None, mode: str = "continuous", trigger: str = "none",
                     fps: float = 30.0, seed: int = 0, max_duration_s: float | None = None,
-                    holes: int | None = None, supersample: int = 2) -> Job:
+                    holes: int | None = None, supersample: int = 2, every_pair: bool = True) -> Job:
         from ..teach import TeachSettings
         settings = TeachSettings(mode=mode, trigger=trigger, max_duration_s=max_duration_s)
         if not fps > 0:
@@ -58,7 +58,7 @@ class Teaching:
             raise InputError(f"supersample must be 1 or 2, got {supersample}")
         marks = _Marks()
         job = self._start("teach", self._teach, program, settings, float(fps), int(seed), holes, int(supersample),
-                          marks)
+                          bool(every_pair), marks)
         self._marks = marks      # marks and process switches count from the moment the job exists
         return job
 
@@ -77,7 +77,7 @@ class Teaching:
         return name
 
     def _teach(self, job: Job, program, settings, fps: float, seed: int, holes: int | None, supersample: int,
-               marks: _Marks) -> dict:
+               every_pair: bool, marks: _Marks) -> dict:
         from ..handeye_files import load_handeye
         from ..kinematics import load_robot
         from ..sim.operator import hole_task
@@ -107,8 +107,8 @@ class Teaching:
         self._teach_path = []
         tracker = Tracker(rig, tool)
         source = LiveFeed(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers,
-                                    executor=self.render_pool(), supersample=supersample), live, self._stop,
-                          every_pair=True)
+                                    executor=self.render_pool(), supersample=supersample, fast_noise=True), live,
+                          self._stop, every_pair=every_pair)
         seen: dict = {}
         path_batch: list[list[float]] = []
 
