@@ -28,6 +28,7 @@ function setPhase(phase) {
   badge.textContent = phase;
   badge.dataset.state = phase;
   const teaching = phase === "teaching", busy = ["teaching", "planning", "rehearsing", "replaying"].includes(phase);
+  view.maxFps = teaching ? 3 : 10;         // while teaching, the CPU goes to the live view (the path grows 3x a second)
   $("teach-start").disabled = busy;
   $("teach-mark").disabled = !teaching;
   $("teach-process").disabled = !teaching;

@@ -37,12 +37,14 @@ export class View3D {
     this.worst = null;
     new ResizeObserver(() => this.resize()).observe(el);
     this.resize();
-    // drawn only when something changed, at most 10 times a second: a software-rendered
-    // WebGL (no GPU) drawing every animation frame would take the CPU the live view needs
+    // drawn only when something changed, at most maxFps times a second (10; the page sets 3
+    // while teaching): a software-rendered WebGL (no GPU) drawing every animation frame would
+    // take the CPU the live view needs
     this.dirty = true;
+    this.maxFps = 10;
     let last = 0;
     const loop = (now) => {
-      if (this.dirty && !(now - last < 100)) {
+      if (this.dirty && !(now - last < 1000 / this.maxFps)) {
         this.dirty = false;
         last = now;
         this.renderer.render(this.scene, this.camera);
