@@ -40,6 +40,12 @@ def process_pool(workers: int, inherit: bool = True):
                                                   initargs=(os.getpid(),))
 
 
+def warm_up() -> None:
+    """Worker: import what rendering a pair needs (a fresh interpreter's first pair then
+    does not wait for the imports)."""
+    from . import filming, operator, stereo_rig  # noqa: F401
+
+
 def _watch_parent(parent_pid: int) -> None:
     """Worker initializer: a daemon thread that ends this process within PARENT_WATCH_S of
     its parent's end (it is then re-parented: getppid changes). A thread rather than

@@ -74,7 +74,7 @@ class Station(Teaching, Replaying, PageViews):
         self._teach_path: list[list[float]] = []
         self.live = None
         self.progress: dict | None = None      # the newest replay progress message
-        self._render_pool = None               # the synthetic rig's render processes (made at the first teach)
+        self._render_pool = None               # the synthetic rig's render processes (Teaching.render_pool)
         self._seed_cell()
 
     # ------------------------------------------------------------------ cell files

@@ -163,18 +163,22 @@ class Teaching:
                 "duration_s": result.duration_s, "stopped_by": stopped_by, "summary": result.summary()}
 
     def render_pool(self):
-        """The synthetic rig's render processes, started at the first recording and kept for
-        the next ones; None with ``sim_workers=0``.
+        """The synthetic rig's render processes, started once (``pbd-robot serve`` starts
+        them with the station, else the first recording does) and kept for the next
+        recordings; None with ``sim_workers=0``. Each imports the renderer at once, so the
+        first recording does not wait for a fresh interpreter's imports.
 
         Fresh interpreters, not forks: a forked worker inherits every socket the station
         has open at that moment, the page's idle keep-alive connections among them. When the
         server then closes such a connection (after 5 s idle) the worker still holds it
         open, so the browser sees no close, sends its next request on it, and nobody reads
         it: the page's requests hung until the recording ended and the workers with it."""
-        from ..sim.source import process_pool
+        from ..sim.source import process_pool, warm_up
         with self._lock:
             if self._render_pool is None:
                 self._render_pool = process_pool(self.sim_workers, inherit=False)
+                for _ in range(self.sim_workers):
+                    self._render_pool.submit(warm_up)
             return self._render_pool
 
     def _close_render_pool(self) -> None:
