@@ -141,7 +141,7 @@ class Tracker:
             for coarse in (False, True):
                 pose = self._track_from(images, noise, previous.T_cam_tool, local=True, coarse=coarse)
                 if pose.valid:
-                    return pose
+                    return self._again_if_moved(images, noise, previous.T_cam_tool, pose, local=True)
         return self._track_from_scratch(images, noise)
 
     def expected_outlines(self, T_cam_tool: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -279,10 +279,33 @@ class Tracker:
             return ToolPose(None, reason="no set of spheres matches the tool's geometry")
         ks = sorted(assignment)
         T0 = kabsch(tool_P[ks], P[[assignment[k] for k in ks]])
-        pose = self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
-        if pose.valid and not thorough:
-            # the fast check's outlines are good to a pixel or so, and the wide fit from them
-            # stops short of where a fit from the right place ends: measure once more from it
-            again = self._track_from(images, noise, pose.T_cam_tool, local=False, matches=matches, candidates=circles)
-            pose = again if again.valid else pose
-        return pose
+        # Fine, from the coarse pose: the candidates' outlines are good to a pixel or so, so
+        # the narrow fit (as from a previous pose) usually holds; the wide one only when not.
+        pose = self._track_from(images, noise, T0, local=False, coarse=False, matches=matches, candidates=circles)
+        if not pose.valid:
+            pose = self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
+        return self._again_if_moved(images, noise, T0, pose, local=False, matches=matches, candidates=circles)
+
+    #: a pose found further than this from where its measurement started (the largest
+    #: shift of a marker's image) is measured once more from itself [px]
+    AGAIN_PX = 1.0
+
+    def _again_if_moved(self, images, noise, T_start: np.ndarray, pose: ToolPose, local: bool, **kw) -> ToolPose:
+        """The outline fit from a start a few pixels off stops short of where a fit from
+        the right place ends (the weights are chosen near the start): from 1 mm off, 0.04 mm
+        further from the truth; 2 mm, 0.07 mm. So when ``pose`` lies more than AGAIN_PX from
+        ``T_start`` in either image, measure once more, narrow, from it."""
+        if not pose.valid or self._shift_px(T_start, pose.T_cam_tool) <= self.AGAIN_PX:
+            return pose
+        again = self._track_from(images, noise, pose.T_cam_tool, local=local, coarse=False, **kw)
+        return again if again.valid else pose
+
+    def _shift_px(self, T_a: np.ndarray, T_b: np.ndarray) -> float:
+        """Largest shift of a marker centre's image between tool poses T_a and T_b, in
+        either camera [px] (pinhole: a shift, not a place)."""
+        out = 0.0
+        for c in range(2):
+            P = [transform_points(self._T_cams_cam[c] @ T, self.tool.P_tool) for T in (T_a, T_b)]
+            x = [Q[:, :2] / Q[:, 2:3] for Q in P]
+            out = max(out, float(np.max(np.linalg.norm(x[0] - x[1], axis=1))) * self._f[c])
+        return out
