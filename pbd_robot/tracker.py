@@ -107,6 +107,7 @@ class Tracker:
         r_max_px = max(self._f) * tool.radii_m.max() / z0
         self._detector = replace(det, r_min_px=max(det.r_min_px, 0.8 * r_min_px), r_max_px=min(det.r_max_px, 1.2 * r_max_px))
         self._lookup = [RayLookup(rig.left), RayLookup(rig.right)]
+        self._hub_tool = tool.sphere()[0]       # the centre of the sphere the rods point at (tool frame)
         self.last_details: TrackDetails | None = None
         self._turns = None          # per camera (markers, 3): each centre ray's turn over the exposure
 
@@ -179,7 +180,7 @@ class Tracker:
     def _measure(self, images, noise, T_cam_tool, coarse: bool = False) -> dict[tuple[int, int], MarkerFit]:
         """Every marker that T_cam_tool puts in view, fitted in both images (one batch)."""
         jobs, which = [], []
-        hub_tool = self.tool.sphere()[0]
+        hub_tool = self._hub_tool
         for c, (axes, alphas) in enumerate(self.expected_outlines(T_cam_tool)):
             cam = self.rig.camera(c)
             uv = cam.project(axes / axes[:, 2:3])
@@ -279,11 +280,9 @@ class Tracker:
             return ToolPose(None, reason="no set of spheres matches the tool's geometry")
         ks = sorted(assignment)
         T0 = kabsch(tool_P[ks], P[[assignment[k] for k in ks]])
-        # Fine, from the coarse pose: the candidates' outlines are good to a pixel or so, so
-        # the narrow fit (as from a previous pose) usually holds; the wide one only when not.
-        pose = self._track_from(images, noise, T0, local=False, coarse=False, matches=matches, candidates=circles)
-        if not pose.valid:
-            pose = self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
+        # fine, from the coarse pose: the wide fit (a narrow one from it was less accurate:
+        # tip RMSE 0.19 / 0.29 / 0.26 mm against 0.15 / 0.10 / 0.16 over 40 random poses)
+        pose = self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
         return self._again_if_moved(images, noise, T0, pose, local=False, matches=matches, candidates=circles)
 
     #: a pose found further than this from where its measurement started (the largest

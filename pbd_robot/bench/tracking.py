@@ -323,7 +323,8 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
     (capture and JPEG decoding in its threads), looped for ``seconds``. Reports the
     share of the cameras' frames that became samples, frames dropped (unpaired, and
     pushed out because tracking fell behind), latency from a frame's arrival to its
-    sample, the process's CPU use and the machine's load."""
+    sample, the process's CPU use and the machine's load, and what decoding a frame
+    costs alone (:func:`decode_cost`, before the run)."""
     import tempfile
     from pathlib import Path
 
@@ -354,6 +355,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
             for pair in pairs:
                 writer.write(cv2.cvtColor(pair[c], cv2.COLOR_GRAY2BGR))
             writer.release()
+        decode = decode_cost(paths[0])
         tracker = Tracker(rig, tool)
         errors = []
 
@@ -380,8 +382,35 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
             "latency_p50_ms": result.latency_ms[0] if result.latency_ms else np.nan,
             "latency_p95_ms": result.latency_ms[1] if result.latency_ms else np.nan,
             "cpu_cores_used": cpu / wall, "load_average_1min": [load0, load1], "cores": os.cpu_count(),
+            "grey_mjpg": list(source.grey_mjpg), **decode,
+            "decode_cores_at_rate": 2 * fps * (decode["decode_grey_ms"] if all(source.grey_mjpg)
+                                               else decode["decode_bgr_ms"]) * 1e-3,
             "tip_error_rms_mm": float(np.sqrt(np.mean(np.square(errors)))) if errors else np.nan,
             "tip_error_max_mm": float(np.max(errors)) if errors else np.nan}
+
+
+def decode_cost(path: str, frames: int = 30) -> dict:
+    """Per 1080p frame of the MJPG video ``path``, the median wall time [ms] of what a
+    camera's thread does: the backend's BGR decode plus the grey conversion, and the
+    JPEG frame as it comes decoded to its luma (:func:`~pbd_robot.vision.camera_source.to_grey`)."""
+    from ..vision.camera_source import ask_for_mjpg, to_grey
+    out = {}
+    for key, raw in (("decode_bgr_ms", False), ("decode_grey_ms", True)):
+        cap = cv2.VideoCapture(path)
+        if raw and not ask_for_mjpg(cap):
+            out[key] = float("nan")
+            continue
+        times = []
+        for _ in range(frames):
+            t0 = time.perf_counter()
+            ok, frame = cap.read()
+            if not ok:
+                break
+            to_grey(frame, path)
+            times.append(time.perf_counter() - t0)
+        cap.release()
+        out[key] = float(np.median(times) * 1e3) if times else float("nan")
+    return out
 
 
 def _report_live(v: dict) -> str:
@@ -396,6 +425,10 @@ def _report_live(v: dict) -> str:
         ["dropped: unpaired / tracking behind", f"{v['dropped_unpaired']} / {v['dropped_behind']}"],
         ["pairs without a pose", f"{v['lost_frames']}"],
         ["CPU used by the process", f"{v['cpu_cores_used']:.2f} cores"],
+        ["decoding a 1080p frame: BGR + grey / grey from the JPEG (used: "
+         f"{'grey from the JPEG' if all(v.get('grey_mjpg') or [False]) else 'BGR + grey'})",
+         f"{v['decode_bgr_ms']:.1f} / {v['decode_grey_ms']:.1f} ms, "
+         f"{v['decode_cores_at_rate']:.2f} cores for both cameras at {v['camera_fps']:g} fps"],
         ["tip error vs the rendered truth, RMS / max", f"{v['tip_error_rms_mm']:.2f} / {v['tip_error_max_mm']:.2f} mm"]])
 
 

@@ -279,8 +279,9 @@ class CameraSource:
         while True:
             now = time.monotonic()
             if self.settings.newest:
-                for g in self._grabbers:
-                    g.skip_to_newest(2)
+                # the newest left frame, and the right ones that can still be its partner
+                self._grabbers[0].skip_to_newest(1)
+                self._grabbers[1].skip_to_newest(2)
             left_head = self._grabbers[0].take_oldest()
             rights = self._grabbers[1].snapshot()
             off = self.settings.time_offset_s
