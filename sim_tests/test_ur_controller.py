@@ -179,6 +179,12 @@ def test_movej_movel_and_readback(ur_standin):
         took = time.monotonic() - t0
         expected = 0.6 / 1.0 + 1.0 / 2.0
         assert expected - 0.05 <= took <= expected + 0.6
+        # the receive interface is a second connection: under load its newest package can be
+        # a few periods older than the control interface's "done"; read one stamped later
+        stamp = r.getTimestamp()
+        deadline = time.monotonic() + 1.0
+        while r.getTimestamp() < stamp + 0.01 and time.monotonic() < deadline:
+            time.sleep(0.002)
         q = np.array(r.getActualQ())
         assert np.max(np.abs(q - target)) <= 1e-3
         assert np.max(np.abs(r.getActualQd())) <= 1e-2
