@@ -53,7 +53,7 @@ def test_teach_plan_dry_run_replay(station):
         for _ in range(3):
             meta = live.receive_json()
             image = cv2.imdecode(np.frombuffer(live.receive_bytes(), np.uint8), cv2.IMREAD_COLOR)
-            assert meta["type"] == "frame" and image is not None and image.shape[1] == 960 * 2
+            assert meta["type"] == "frame" and image is not None and image.shape[1] == 640 * 2      # a third
             assert meta["read_unix_s"] <= meta["encoded_unix_s"] <= meta["sent_unix_s"]
             numbers.append(meta["frame"])
             live.send_text("next")

@@ -36,8 +36,17 @@ def process_pool(workers: int, inherit: bool = True):
     import os
     fork = inherit and "fork" in multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("fork" if fork else "spawn")
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_watch_parent,
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                                   initargs=(os.getpid(),))
+
+
+def _init_worker(parent_pid: int) -> None:
+    """Worker initializer: OpenCV single-threaded (the pool's processes are the parallelism:
+    a second OpenCV thread per process doubled a blur's CPU on two busy cores, the images
+    are the same) and :func:`_watch_parent`."""
+    import cv2
+    cv2.setNumThreads(1)
+    _watch_parent(parent_pid)
 
 
 def warm_up() -> None:

@@ -10,7 +10,7 @@ each tracking result (:meth:`LiveView.publish_track`); a viewer
 (:meth:`LiveView.wait_frame`, each from its own thread) gets the newest pair drawn with
 the newest result: the outlines the tracker found and the tool model's markers with their
 ids, from the pair it tracked last (``overlay_frame`` in the meta). A frame is drawn and
-encoded once, when the first viewer asks for it (half size, JPEG quality 70: a few ms), so
+encoded once, when the first viewer asks for it (JPEG quality 70: a few ms), so
 a station nobody watches spends nothing on it and a slow viewer skips frames.
 
 :class:`ReachLight` is the reachability check of ``teach --robot`` (IK of the TCP pose

@@ -13,6 +13,9 @@ from .jobs import Job
 from .storage import sha256_file
 
 PROCESS_EVENTS = {True: "process_on", False: "process_off"}
+#: the live view's image: each camera at a third of its size (1920x1080 -> 640x360), about
+#: what the page shows; 44 % of the pixels of half size to draw, encode, send and decode
+LIVE_SCALE = 1 / 3
 
 
 class _Marks:
@@ -101,7 +104,7 @@ class Teaching:
         did = self.store.execute("INSERT INTO demonstrations (program_id, path, state, created_s) "
                                  "VALUES (?, ?, 'recording', ?)", (pid, self.store.rel(path), time.time()))
         job.result = {"program_id": pid, "demonstration_id": did}
-        drawer = PreviewWriter(self.store.path("programs", str(pid)), rig, tool)
+        drawer = PreviewWriter(self.store.path("programs", str(pid)), rig, tool, scale=LIVE_SCALE)
         live = LiveView(drawer.render)
         self.live = live
         self._teach_path = []
