@@ -66,6 +66,8 @@ def test_newcomer_path_in_a_browser(tmp_path):
         tip = [float(x) for x in by_id("tip").text.split(",")]
         assert len(tip) == 3 and 100 < abs(tip[0]) + abs(tip[1]) < 1500          # mm, in the base frame
         assert "fps in the page" in by_id("live-stats").text
+        wait_for(lambda: by_id("state").text != "teaching" or int(by_id("samples").text) >= 150, 600,
+                 "150 samples (a path to see in the screenshot)")
         driver.save_screenshot(str(shots / "station-1-teach.png"))
         wait_for(lambda: by_id("state").text == "taught", 600, "the recording to end")
         result = by_id("teach-result").text
