@@ -309,3 +309,20 @@ def test_times_csv_and_bad_lines(tmp_path):
     (tmp_path / "R" / "times.csv").write_text("000.png,10.04\n001.png,ten\n")
     with pytest.raises(InputError, match=r"times.csv: line 2: expected 'file,t_s'"):
         ImageFolderSource(str(tmp_path / "L/*.png"), str(tmp_path / "R/*.png"))
+
+
+def test_bench_motion_cases_by_key_and_a_small_run_against_truth():
+    """bench tracking --motion --motion-cases: keys select cases in order, an unknown key is
+    refused naming the keys; a small case (6 pairs, right camera 13 ms late, no exposure)
+    is posed from the third pair on (live) and in every pair offline, near the truth."""
+    from pbd_robot.bench.tracking_motion import MOTION_CASES, MotionCase, run_motion, select_cases
+    assert select_cases(None) == MOTION_CASES
+    assert [c.key for c in select_cases("exposure20,phase13")] == ["phase13", "exposure20"]
+    with pytest.raises(InputError, match="unknown case 'nope'.*phase13"):
+        select_cases("phase13,nope")
+    case = MotionCase("tiny", "0.2 m/s, phase 13 ms", 0.2, 0.013, 0.0)
+    res = run_motion(6, 0, (case,), workers=0, show_progress=False)["cases"][case.name]
+    assert res["key"] == "tiny"
+    assert res["live"]["poses"] == 4                 # the first two pairs seed the motion
+    assert res["offline"]["poses"] == 6
+    assert max(res["offline"]["position_rmse_mm"]) < 0.5

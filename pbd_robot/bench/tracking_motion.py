@@ -23,11 +23,14 @@ from .tracking import _Bar, _errors, _summary
 
 @dataclass(frozen=True)
 class MotionCase:
-    """One filmed motion: the tool swept at ``speed_m_s``, the cameras as ``filming``
-    films them; ``estimate_offset``: the offset is not told to the tracker;
-    ``model_line_delay``: the tracker knows the rolling shutter's line delay;
-    ``plain``: also track with the plain tracker (both frames taken as at the left time)."""
+    """One filmed motion: the tool swept at ``speed_m_s``, the right camera ``phase_s``
+    after the left, ``exposure_s`` of exposure, a rolling shutter's ``line_delay_s`` and a
+    clock offset ``offset_s`` (then also estimated as ``track`` does, the offset not told);
+    ``plain``: also track with the plain tracker (both frames taken as at the left time)
+    and with the motion blur not modelled. ``key``: its name on the command line
+    (``bench tracking --motion --motion-cases``)."""
 
+    key: str
     name: str
     speed_m_s: float
     phase_s: float
@@ -38,17 +41,33 @@ class MotionCase:
 
 
 MOTION_CASES = (
-    MotionCase("0.2 m/s, phase 13 ms, exposure 8 ms", 0.2, 0.013, 0.008, plain=True),
-    MotionCase("0.2 m/s, phase 16.7 ms, exposure 8 ms", 0.2, 0.0167, 0.008, plain=True),
-    MotionCase("0.2 m/s, cameras at the same instant, exposure 8 ms", 0.2, 0.0, 0.008),
-    MotionCase("0.2 m/s, phase 11 ms, clock offset 7 ms, exposure 8 ms", 0.2, 0.011, 0.008, offset_s=0.007),
-    MotionCase("0.2 m/s, phase 13 ms, exposure 8 ms, rolling shutter 30 ms", 0.2, 0.013, 0.008,
+    MotionCase("phase13", "0.2 m/s, phase 13 ms, exposure 8 ms", 0.2, 0.013, 0.008, plain=True),
+    MotionCase("phase16.7", "0.2 m/s, phase 16.7 ms, exposure 8 ms", 0.2, 0.0167, 0.008, plain=True),
+    MotionCase("same-instant", "0.2 m/s, cameras at the same instant, exposure 8 ms", 0.2, 0.0, 0.008),
+    MotionCase("offset7", "0.2 m/s, phase 11 ms, clock offset 7 ms, exposure 8 ms", 0.2, 0.011, 0.008,
+               offset_s=0.007),
+    MotionCase("rolling30", "0.2 m/s, phase 13 ms, exposure 8 ms, rolling shutter 30 ms", 0.2, 0.013, 0.008,
                line_delay_s=0.030 / 1080),
-    MotionCase("0.3 m/s, phase 13 ms, exposure 20 ms", 0.3, 0.013, 0.020, plain=True),
-    MotionCase("0.05 m/s, phase 13 ms, exposure 8 ms", 0.05, 0.013, 0.008),
-    MotionCase("0.1 m/s, phase 8 ms, exposure 4 ms", 0.1, 0.008, 0.004),
-    MotionCase("0.3 m/s, phase 16.7 ms, exposure 8 ms", 0.3, 0.0167, 0.008),
+    MotionCase("exposure20", "0.3 m/s, phase 13 ms, exposure 20 ms", 0.3, 0.013, 0.020, plain=True),
+    MotionCase("slow", "0.05 m/s, phase 13 ms, exposure 8 ms", 0.05, 0.013, 0.008),
+    MotionCase("exposure4", "0.1 m/s, phase 8 ms, exposure 4 ms", 0.1, 0.008, 0.004),
+    MotionCase("fast", "0.3 m/s, phase 16.7 ms, exposure 8 ms", 0.3, 0.0167, 0.008),
 )
+
+
+def select_cases(keys: str | None) -> tuple[MotionCase, ...]:
+    """The cases named in ``keys`` (comma-separated :attr:`MotionCase.key`), in the table's
+    order; all for None or empty. An unknown key raises InputError naming the keys."""
+    from ..errors import InputError
+    if not keys:
+        return MOTION_CASES
+    wanted = [k.strip() for k in keys.split(",") if k.strip()]
+    known = {c.key for c in MOTION_CASES}
+    unknown = [k for k in wanted if k not in known]
+    if unknown or not wanted:
+        raise InputError(f"--motion-cases {keys!r}: unknown case {unknown[0] if unknown else keys!r}; the cases are "
+                         f"{', '.join(c.key for c in MOTION_CASES)}")
+    return tuple(c for c in MOTION_CASES if c.key in wanted)
 
 
 class _Pairs:
@@ -116,8 +135,8 @@ def run_motion(frames: int = 90, seed: int = 0, cases=MOTION_CASES, workers: int
                 bar.step()
             bar.close()
             truths = sweep.T_cam_tool(t_left)
-            res: dict = {"speed_m_s": case.speed_m_s, "phase_ms": case.phase_s * 1e3, "exposure_ms": case.exposure_s * 1e3,
-                         "readout_ms": case.line_delay_s * 1080 * 1e3, "clock_offset_ms": case.offset_s * 1e3}
+            res: dict = {"key": case.key, "speed_m_s": case.speed_m_s, "phase_ms": case.phase_s * 1e3,
+                         "exposure_ms": case.exposure_s * 1e3, "readout_ms": case.line_delay_s * 1080 * 1e3, "clock_offset_ms": case.offset_s * 1e3}
 
             def compensated(timing):
                 tt = TimedTracker(tracker, timing)
@@ -195,8 +214,8 @@ def report_motion(results: dict) -> str:
                         ["case", "pose rate", "tip RMSE x/y/z mm", "tip max mm", "axis RMSE x/y/z deg"], rows)
 
 
-def main_motion(frames: int = 90, seed: int = 0, out: str | None = None) -> int:
-    results = run_motion(frames, seed)
+def main_motion(frames: int = 90, seed: int = 0, out: str | None = None, cases: str | None = None) -> int:
+    results = run_motion(frames, seed, select_cases(cases))
     print(report_motion(results))
     path = write_results("tracking_motion", results, out)
     print(f"\nwritten {path}")

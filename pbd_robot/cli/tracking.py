@@ -80,13 +80,18 @@ def register(commands, groups) -> None:
                         "exposure, rolling shutter, clock offset), with and without the compensation "
                         "(writes bench_results/tracking_motion.json)")
     p.add_argument("--motion-frames", type=int, default=90, help="pairs per motion case (default 90)")
+    p.add_argument("--motion-cases", metavar="KEYS",
+                   help="comma-separated motion cases (phase13, phase16.7, same-instant, offset7, rolling30, "
+                        "exposure20, slow, exposure4, fast; default all)")
     p.set_defaults(run=_bench_tracking)
 
 
 def _bench_tracking(args) -> int:
+    if args.motion_cases and not args.motion:
+        raise InputError("--motion-cases selects cases of the motion section: give --motion too")
     if args.motion:
         from ..bench import tracking_motion
-        return tracking_motion.main_motion(args.motion_frames, args.seed, args.out)
+        return tracking_motion.main_motion(args.motion_frames, args.seed, args.out, args.motion_cases)
     from ..bench import tracking   # renders hundreds of frames; imported only when run
     only = None
     if args.only:
