@@ -9,7 +9,7 @@ const COLOR = { taught: 0xf59e0b, planned: 0x2563eb, executed: 0x16a34a };
 
 const page = {
   phase: "idle", demonstrationId: null, trajectoryId: null, dryRunId: null, runId: null, trajectory: null,
-  worstT: null, run: null,
+  worstT: null, run: null, marks: 0,
   stats: { frames: 0, shown: [], latencyMs: [], lastMeta: null },
   deadman: { connected: false, beats: 0 },
 };
@@ -28,6 +28,7 @@ function setPhase(phase) {
   badge.textContent = phase;
   badge.dataset.state = phase;
   const teaching = phase === "teaching", busy = ["teaching", "planning", "rehearsing", "replaying"].includes(phase);
+  view.maxFps = teaching ? 3 : 10;         // while teaching, the CPU goes to the live view (the path grows 3x a second)
   $("teach-start").disabled = busy;
   $("teach-mark").disabled = !teaching;
   $("teach-process").disabled = !teaching;
@@ -70,7 +71,11 @@ $("teach-start").onclick = () => guarded(async () => {
   setPhase("taught");
   say(`recorded ${r.samples} samples: plan it next`);
 });
-$("teach-mark").onclick = () => guarded(() => post("/api/teach/mark"));
+$("teach-mark").onclick = () => guarded(async () => {
+  await post("/api/teach/mark");
+  page.marks += 1;
+  say(`mark ${page.marks} recorded`);
+});
 $("teach-process").onclick = () => guarded(async () => {
   const b = $("teach-process"), on = b.dataset.on !== "true";
   const r = await post("/api/teach/process", { on });
