@@ -361,7 +361,12 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
 
         factory = paced_stereo_factory(*paths)
 
+        reasons: dict[str, int] = {}
+
         def on_pose(pair, pose):
+            if not pose.valid:          # why, without the figures that vary (first words)
+                why = " ".join(pose.reason.split(":")[0].split()[:8])
+                reasons[why] = reasons.get(why, 0) + 1
             if pose.valid:        # which frame of the clip: from its arrival time on the stand-in's clock
                 k = int(np.floor((source.t0_s + pair.t_s - factory.start_s) * fps)) % n
                 errors.append(float(np.linalg.norm(pose.T_cam_tool[:3, 3] - poses[k][:3, 3])) * 1e3)
@@ -383,6 +388,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
             "latency_p95_ms": result.latency_ms[1] if result.latency_ms else np.nan,
             "cpu_cores_used": cpu / wall, "load_average_1min": [load0, load1], "cores": os.cpu_count(),
             "grey_mjpg": list(source.grey_mjpg), **decode,
+            "no_pose_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
             "decode_cores_at_rate": 2 * fps * (decode["decode_grey_ms"] if all(source.grey_mjpg)
                                                else decode["decode_bgr_ms"]) * 1e-3,
             "tip_error_rms_mm": float(np.sqrt(np.mean(np.square(errors)))) if errors else np.nan,
@@ -423,7 +429,8 @@ def _report_live(v: dict) -> str:
         ["sample rate", f"{v['rate_pairs_per_s']:.1f} /s"],
         ["latency, frame arrival -> recorded sample, p50 / p95", f"{v['latency_p50_ms']:.0f} / {v['latency_p95_ms']:.0f} ms"],
         ["dropped: unpaired / tracking behind", f"{v['dropped_unpaired']} / {v['dropped_behind']}"],
-        ["pairs without a pose", f"{v['lost_frames']}"],
+        ["pairs without a pose", f"{v['lost_frames']}" + "".join(
+            f"; {n}x {why}" for why, n in list(v.get("no_pose_reasons", {}).items())[:2])],
         ["CPU used by the process", f"{v['cpu_cores_used']:.2f} cores"],
         ["decoding a 1080p frame: BGR + grey / grey from the JPEG (used: "
          f"{'grey from the JPEG' if all(v.get('grey_mjpg') or [False]) else 'BGR + grey'})",
