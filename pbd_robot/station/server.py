@@ -83,7 +83,7 @@ def serve(host: str, port: int, data: str, *, cell: str = "default", allow_remot
                 for s, h in saved.items():
                     signal.signal(s, h)
 
-    station.render_pool()           # the synthetic rig's render processes start now, not at the first recording
+    station.warm_up()               # render processes and tracker now, not at the first recording
     config = uvicorn.Config(app, log_level="warning", ws="auto", timeout_graceful_shutdown=3, lifespan="on")
     server = Server(config)
     try:

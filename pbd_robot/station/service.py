@@ -75,6 +75,9 @@ class Station(Teaching, Replaying, PageViews):
         self.live = None
         self.progress: dict | None = None      # the newest replay progress message
         self._render_pool = None               # the synthetic rig's render processes (Teaching.render_pool)
+        self._tracker = None                   # (cell files, Tracker) (Teaching.tracker)
+        self._tracker_lock = threading.Lock()
+        self._warming: threading.Thread | None = None     # Teaching.warm_up's thread
         self._seed_cell()
 
     # ------------------------------------------------------------------ cell files
@@ -318,6 +321,8 @@ class Station(Teaching, Replaying, PageViews):
         j = self._job
         if j is not None:
             j.done.wait(10.0)
+        if self._warming is not None:
+            self._warming.join(120.0)
         self._close_render_pool()
 
 

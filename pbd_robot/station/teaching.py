@@ -8,7 +8,7 @@ import threading
 import time
 from concurrent.futures.process import BrokenProcessPool
 
-from ..errors import InputError
+from ..errors import InputError, PbdError
 from .jobs import Job
 from .storage import sha256_file
 
@@ -86,7 +86,6 @@ class Teaching:
         from ..sim.operator import hole_task
         from ..teach import PreviewWriter, teach
         from ..tool import load_tool
-        from ..tracker import Tracker
         from ..vision.camera import load_stereo
         from ..sim.source import SimSource
         from .live import LiveFeed, LiveView, ReachLight
@@ -108,7 +107,7 @@ class Teaching:
         live = LiveView(drawer.render)
         self.live = live
         self._teach_path = []
-        tracker = Tracker(rig, tool)
+        tracker = self.tracker()
         source = LiveFeed(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers,
                                     executor=self.render_pool(), supersample=supersample, fast_noise=True), live,
                           self._stop, every_pair=every_pair)
@@ -164,6 +163,34 @@ class Teaching:
                 "frames": result.frames, "skipped_frames": result.late_frames, "events": result.events,
                 "waypoints": result.waypoints,
                 "duration_s": result.duration_s, "stopped_by": stopped_by, "summary": result.summary()}
+
+    def tracker(self):
+        """The cell's :class:`~pbd_robot.tracker.Tracker`, made once per version of its
+        stereo and tool files and kept (its ray lookups take seconds to build; its only
+        state, ``last_details``, is renewed by every pair it tracks)."""
+        from ..tool import load_tool
+        from ..tracker import Tracker
+        from ..vision.camera import load_stereo
+        key = (self.cell_file("stereo"), self.cell_file("tool"))
+        with self._tracker_lock:
+            if self._tracker is None or self._tracker[0] != key:
+                self._tracker = (key, Tracker(load_stereo(key[0]), load_tool(key[1])))
+            return self._tracker[1]
+
+    def warm_up(self) -> None:
+        """Start what the first recording needs, so that it does not wait: the render
+        processes, and the tracker in a thread of its own (a calibration that does not
+        read fails the recording later, with its message). :meth:`close` waits for it:
+        OpenCV aborts the process when it exits under a thread still working in it."""
+        self.render_pool()
+
+        def make():
+            try:
+                self.tracker()
+            except PbdError:
+                pass
+        self._warming = threading.Thread(target=make, name="station-warm-up")
+        self._warming.start()
 
     def render_pool(self):
         """The synthetic rig's render processes, started once (``pbd-robot serve`` starts
