@@ -51,20 +51,29 @@ export function deadman(onMessage) {
 }
 
 // /api/live: per frame a JSON message then the JPEG as a binary message; the station
-// sends the next (newest) frame when the page asks for it with "next", once it drew this
-// one: a slow page gets fewer frames, never older ones.
+// sends the next (newest) frame when the page asks for it with "next". The page asks as
+// soon as a frame arrives (one frame in flight while it draws this one) and draws the
+// newest it has when the previous one is drawn: a slow page draws fewer frames, never
+// older ones. onFrame(meta, blob, drawn) must call drawn() once the frame is on screen.
 export function live(onFrame) {
-  let ws = null, meta = null;
   const open = () => {
-    ws = new WebSocket(wsUrl("/api/live"));
+    const ws = new WebSocket(wsUrl("/api/live"));
     ws.binaryType = "blob";
+    let meta = null, drawing = false, pending = null;
+    const draw = (m, blob) => {
+      drawing = true;
+      onFrame(m, blob, () => {
+        drawing = false;
+        if (pending) { const [pm, pb] = pending; pending = null; draw(pm, pb); }
+      });
+    };
     ws.onmessage = (ev) => {
       if (typeof ev.data === "string") { meta = JSON.parse(ev.data); return; }
-      const socket = ws;
-      let asked = false;
-      const next = () => { if (!asked && socket.readyState === 1) { asked = true; socket.send("next"); } };
-      if (meta) onFrame(meta, ev.data, next); else next();
+      const m = meta;
       meta = null;
+      if (ws.readyState === 1) ws.send("next");
+      if (!m) return;
+      if (drawing) pending = [m, ev.data]; else draw(m, ev.data);
     };
     ws.onclose = () => setTimeout(open, 500);
   };

@@ -242,14 +242,14 @@ deadman((m) => {
 });
 
 let lastUrl = null;
-live((meta, blob, next) => {
+live((meta, blob, drawn) => {
   // the newest pair from the cameras, drawn with the tracker's newest result (overlay_frame)
   const tracked = meta.overlay_frame !== undefined;
   const img = $("live");
   const url = URL.createObjectURL(blob);
-  img.onerror = next;
+  img.onerror = drawn;
   img.onload = () => {
-    next();                        // the station sends the newest frame once this one is drawn
+    drawn();                       // the newest frame that came meanwhile is drawn next
     const now = Date.now() / 1000, st = page.stats;
     st.frames += 1;
     st.shown.push(now);
