@@ -37,15 +37,18 @@ def process_pool(workers: int, inherit: bool = True):
     fork = inherit and "fork" in multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("fork" if fork else "spawn")
     return concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                                  initargs=(os.getpid(),))
+                                                  initargs=(os.getpid(), not fork))
 
 
-def _init_worker(parent_pid: int) -> None:
-    """Worker initializer: OpenCV single-threaded (the pool's processes are the parallelism:
-    a second OpenCV thread per process doubled a blur's CPU on two busy cores, the images
-    are the same) and :func:`_watch_parent`."""
-    import cv2
-    cv2.setNumThreads(1)
+def _init_worker(parent_pid: int, fresh: bool) -> None:
+    """Worker initializer: :func:`_watch_parent`; in a fresh interpreter also OpenCV
+    single-threaded (the pool's processes are the parallelism: a second OpenCV thread per
+    process doubled a blur's CPU on two busy cores; the images are the same). Never in a
+    fork: reconfiguring the OpenCV thread pool a fork inherited deadlocks (the parent's
+    pool threads do not exist in the child)."""
+    if fresh:
+        import cv2
+        cv2.setNumThreads(1)
     _watch_parent(parent_pid)
 
 
