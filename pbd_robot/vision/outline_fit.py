@@ -19,6 +19,15 @@ what the model does not describe (a sharp highlight, the rod carrying the sphere
 neighbour, an occluder); saturated pixels are left out. All markers of an image are
 fitted together, as flat arrays: no per-pixel Python.
 
+The terminator needs the light's direction. Taken from the linear terms of the fit, it
+can be 20-30 degrees off where little of the sphere is lit (back light) or the limb is
+as bright as the background, and the outline then moves up to 0.4 px to make up for it
+(a depth bias of 0.3-0.4 mm on the rig). So the fit runs twice from the same start:
+once so, once with the direction fitted by Gauss-Newton on the first passes (the
+outline held, :func:`_fit_light`); the second is kept where both converge within half a
+pixel of each other (further apart, the fitted direction took up an offset of the
+outline instead: a start a pixel or more off, background texture).
+
 A marker moving during the exposure is a streak: when the job gives how far its centre
 ray turns over the exposure, the blur across the outline at each pixel widens by that
 streak's component along the pixel's direction from the centre (a box of length L as a
@@ -252,9 +261,16 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
     crops = _Crops(prepared, config.fit_coarse_blur_px if coarse else 0.0)
     f = np.concatenate(f_all)
     cam_of = np.repeat(np.arange(len(jobs)), sizes)
-    fits = _fit(crops, [j[1] for j in jobs], cam_of, np.concatenate(ax_all), np.concatenate(al_all).copy(),
-                np.concatenate(uv_all), f, np.concatenate(noise_all), config, fit_size, coarse, gate_px, widen,
-                np.concatenate(turns_all))
+    cameras, uv0, noise, turns = [j[1] for j in jobs], np.concatenate(uv_all), np.concatenate(noise_all), np.concatenate(turns_all)
+    args = (crops, cameras, cam_of, np.concatenate(ax_all), np.concatenate(al_all), uv0, f, noise, config, fit_size,
+            coarse, gate_px, widen, turns)
+    fits, ok, uv_a = _fit(*args)
+    # the same fit with the light's direction fitted (see _fit_light), kept where both
+    # converge and end within a fraction of a pixel of each other: further apart, the
+    # light took up an offset of the outline (a start a pixel or more off, texture)
+    lit, ok_l, uv_l = _fit(*args, fit_light=True)
+    agree = ok & ok_l & (np.hypot(*(uv_l - uv_a).T) < _LIGHT_AGREE_PX)
+    fits = [b if use else a for a, b, use in zip(fits, lit, agree)]
     out, i = [], 0
     for n in sizes:
         out.append(fits[i:i + n])
@@ -271,7 +287,74 @@ def _project_all(cameras, cam_of, axes):
     return uv
 
 
-def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen, turns=None):
+_LIGHT_STEPS = 7          # Gauss-Newton steps of the light's direction per pass that fits it
+_LIGHT_AGREE_PX = 0.5     # the fit with the light fitted is kept when it ends this close to the other [px]
+
+
+def _fit_light(A, C, q1, q2, nz, d, wts, coef, noise, steps=_LIGHT_STEPS):
+    """The light's direction per marker, (K, 3) unit, in the basis of (q1, q2, nz) (the
+    surface normal's components along e1, e2 and towards the camera): Gauss-Newton on
+    the model's residual with the outline held (A: the model's columns, the last, the
+    terminator's, is overwritten; C the silhouette), from the linear terms of a fit
+    without the quadratic terms, itself from the linear terms of the previous pass's
+    coefficients ``coef`` (zeros on the first pass: no terminator).
+
+    Taking l from the linear terms of the full fit (a fixed point) is not enough: where
+    the sphere is in shadow the model is flat for whatever direction the terminator's
+    term has (the linear terms cancel it there), so only the lit part pulls l, and the
+    quadratic terms absorb part of that. In back light (a thin lit crescent) that left l
+    20-30 degrees off (noise-free renders), and with a limb as bright as the background
+    (dim light, frontal light on a bright background) the outline moved 0.1-0.4 px to
+    make up for it, towards the side the light comes from."""
+    K, NB = A.shape[0], A.shape[1]
+    A12 = A[:, :NB - 1]
+    Aw = A12 * wts[:, None, :]
+    N0 = (Aw @ A12.transpose(0, 2, 1)).astype(np.float64)
+    b0 = (Aw @ d[..., None]).astype(np.float64)[..., 0]
+    N = np.empty((K, NB, NB))
+    N[:, :NB - 1, :NB - 1] = N0
+    b = np.empty((K, NB))
+    b[:, :NB - 1] = b0
+
+    def normal(lam):
+        l32 = lam.astype(np.float32)
+        g = l32[:, :1] * q1 + l32[:, 1:2] * q2 + l32[:, 2:3] * nz
+        A[:, NB - 1] = C * np.minimum(g, 0.0)
+        aw = A[:, NB - 1] * wts
+        N[:, :NB - 1, NB - 1] = N[:, NB - 1, :NB - 1] = (A12 @ aw[..., None])[..., 0]
+        N[:, NB - 1, NB - 1] = (aw * A[:, NB - 1]).sum(axis=1)
+        b[:, NB - 1] = (aw * d).sum(axis=1)
+        return g, N + np.eye(NB) * (1e-6 * np.trace(N, axis1=1, axis2=2) / NB + 1e-9)[:, None, None]
+
+    def unit_or_camera(x):
+        norm = np.linalg.norm(x, axis=1, keepdims=True)
+        return np.where(norm > 1e-9, x / np.maximum(norm, 1e-12), [0.0, 0.0, 1.0])
+    # the start: l from the linear terms of the previous pass's fit (none on the first),
+    # then once more from a fit without the quadratic terms
+    lam = np.asarray(coef, np.float64)[:, 1:4]
+    lam = np.where(np.linalg.norm(lam, axis=1, keepdims=True) > 1e-9, unit_or_camera(lam), 0.0)
+    g, Nreg = normal(lam)
+    sel = [0, 1, 2, 3, 9, 10, 11, 12]
+    lam = unit_or_camera(np.linalg.solve(Nreg[:, sel][:, :, sel], b[:, sel, None])[:, 1:4, 0])
+    for _ in range(steps):
+        g, Nreg = normal(lam)
+        coef = np.linalg.solve(Nreg, b[..., None])[..., 0]
+        e = d - (coef.astype(np.float32)[:, None, :] @ A)[:, 0, :]
+        f1, f2 = (x.astype(np.float32) for x in _tangent_basis(lam))
+        lit = (coef[:, NB - 1:].astype(np.float32) * C) * (g < 0)
+        J = np.stack([lit * (fi[:, :1] * q1 + fi[:, 1:2] * q2 + fi[:, 2:3] * nz) for fi in (f1, f2)], axis=1)
+        # variable projection, as for the outline
+        J = J - np.linalg.solve(Nreg, (A * wts[:, None, :]) @ J.transpose(0, 2, 1)).astype(np.float32).transpose(0, 2, 1) @ A
+        Jw = J * wts[:, None, :]
+        NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) + np.eye(2) * (noise ** 2)[:, None, None]
+        step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
+        step *= np.minimum(1.0, 0.25 / np.maximum(np.linalg.norm(step, axis=1), 1e-12))[:, None]
+        lam = _unit(lam + step[:, :1] * f1 + step[:, 1:] * f2)
+    return lam.astype(np.float32)
+
+
+def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen, turns=None,
+         fit_light=False):
     K, n_all = crops.d.shape
     axes, alphas = axes.copy(), alphas.copy()
     r_all = alphas * f
@@ -340,20 +423,26 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         root1 = np.sqrt(1.0 + rho)
         nz = rootr * root1 * h
         out = 1.0 - C
-        # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), with the light's
-        # direction l from the linear terms of the previous pass
-        if it <= max(reweight):          # then held, like the weights: the model must stay put to converge
-            lam = (coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)).astype(np.float32)
-        g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
-        shadow = np.minimum(g, 0.0)
         rho2, q11, q12 = rho * rho, q1 * q1 - q2 * q2, q1 * q2
         A = np.empty((len(ia), NB, n), np.float32)                  # (K, 13, n)
         for j, (x, y) in enumerate(((C, None), (C, q1), (C, q2), (nz, None), (C, rho2), (C, q11), (C, q12),
-                                    (nz, q1), (nz, q2), (out, None), (out, dx), (out, dy), (C, shadow))):
+                                    (nz, q1), (nz, q2), (out, None), (out, dx), (out, dy))):
             if y is None:
                 A[:, j] = x
             else:
                 np.multiply(x, y, out=A[:, j])
+        # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), the light's
+        # direction l from the linear terms of the previous pass or (fit_light) fitted,
+        # the outline held (see _fit_light), on the first passes; then held like the
+        # weights: the model must stay put to converge
+        if it <= max(reweight):
+            if fit_light:
+                lam = _fit_light(A, C, q1, q2, nz, d, wts, coef, noise_a)
+            else:
+                lam = (coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)).astype(np.float32)
+        g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
+        shadow = np.minimum(g, 0.0)
+        np.multiply(C, shadow, out=A[:, 12])
         Aw = A * wts[:, None, :]
         Nm = (Aw @ A.transpose(0, 2, 1)).astype(np.float64)
         Nm += eye_nb * (1e-6 * np.trace(Nm, axis1=1, axis2=2) / NB + 1e-9)[:, None, None]
@@ -466,4 +555,4 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
                             n_edges=int(band[k].sum()), snr=float(snr[k]), contrast=float(contrast[k]),
                             limb_contrast=float(limb[k]), saturated=float(saturated[k]))
         out.append(MarkerFit(circle, float(snr[k]), float(contrast[k]), float(limb[k]), float(saturated[k]), reason))
-    return out
+    return out, converged, uv
