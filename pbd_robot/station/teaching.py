@@ -13,6 +13,9 @@ from .jobs import Job
 from .storage import sha256_file
 
 PROCESS_EVENTS = {True: "process_on", False: "process_off"}
+#: the live view's image: each camera at a third of its size (1920x1080 -> 640x360), about
+#: what the page shows; 44 % of the pixels of half size to draw, encode, send and decode
+LIVE_SCALE = 1 / 3
 
 
 class _Marks:
@@ -47,7 +50,7 @@ class Teaching:
 
     def start_teach(self, *, program: str | None = None, mode: str = "continuous", trigger: str = "none",
                     fps: float = 30.0, seed: int = 0, max_duration_s: float | None = None,
-                    holes: int | None = None, supersample: int = 2) -> Job:
+                    holes: int | None = None, supersample: int = 2, every_pair: bool = True) -> Job:
         from ..teach import TeachSettings
         settings = TeachSettings(mode=mode, trigger=trigger, max_duration_s=max_duration_s)
         if not fps > 0:
@@ -58,7 +61,7 @@ class Teaching:
             raise InputError(f"supersample must be 1 or 2, got {supersample}")
         marks = _Marks()
         job = self._start("teach", self._teach, program, settings, float(fps), int(seed), holes, int(supersample),
-                          marks)
+                          bool(every_pair), marks)
         self._marks = marks      # marks and process switches count from the moment the job exists
         return job
 
@@ -77,7 +80,7 @@ class Teaching:
         return name
 
     def _teach(self, job: Job, program, settings, fps: float, seed: int, holes: int | None, supersample: int,
-               marks: _Marks) -> dict:
+               every_pair: bool, marks: _Marks) -> dict:
         from ..handeye_files import load_handeye
         from ..kinematics import load_robot
         from ..sim.operator import hole_task
@@ -101,14 +104,14 @@ class Teaching:
         did = self.store.execute("INSERT INTO demonstrations (program_id, path, state, created_s) "
                                  "VALUES (?, ?, 'recording', ?)", (pid, self.store.rel(path), time.time()))
         job.result = {"program_id": pid, "demonstration_id": did}
-        drawer = PreviewWriter(self.store.path("programs", str(pid)), rig, tool)
+        drawer = PreviewWriter(self.store.path("programs", str(pid)), rig, tool, scale=LIVE_SCALE)
         live = LiveView(drawer.render)
         self.live = live
         self._teach_path = []
         tracker = Tracker(rig, tool)
         source = LiveFeed(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers,
-                                    executor=self.render_pool(), supersample=supersample), live, self._stop,
-                          every_pair=True)
+                                    executor=self.render_pool(), supersample=supersample, fast_noise=True), live,
+                          self._stop, every_pair=every_pair)
         seen: dict = {}
         path_batch: list[list[float]] = []
 
@@ -163,18 +166,22 @@ class Teaching:
                 "duration_s": result.duration_s, "stopped_by": stopped_by, "summary": result.summary()}
 
     def render_pool(self):
-        """The synthetic rig's render processes, started at the first recording and kept for
-        the next ones; None with ``sim_workers=0``.
+        """The synthetic rig's render processes, started once (``pbd-robot serve`` starts
+        them with the station, else the first recording does) and kept for the next
+        recordings; None with ``sim_workers=0``. Each imports the renderer at once, so the
+        first recording does not wait for a fresh interpreter's imports.
 
         Fresh interpreters, not forks: a forked worker inherits every socket the station
         has open at that moment, the page's idle keep-alive connections among them. When the
         server then closes such a connection (after 5 s idle) the worker still holds it
         open, so the browser sees no close, sends its next request on it, and nobody reads
         it: the page's requests hung until the recording ended and the workers with it."""
-        from ..sim.source import process_pool
+        from ..sim.source import process_pool, warm_up
         with self._lock:
             if self._render_pool is None:
                 self._render_pool = process_pool(self.sim_workers, inherit=False)
+                for _ in range(self.sim_workers):
+                    self._render_pool.submit(warm_up)
             return self._render_pool
 
     def _close_render_pool(self) -> None:
