@@ -82,3 +82,17 @@ def test_saturated_and_absent_markers(setup):
     fits = measure_markers(empty, lookup, P / np.linalg.norm(P, axis=1, keepdims=True),
                            np.arcsin(tool.radii_m / np.linalg.norm(P, axis=1)), estimate_noise(empty))
     assert all(f.circle is None for f in fits), [(f.snr, f.reason) for f in fits]
+
+
+@pytest.mark.parametrize("name, max_px, median_px", [("backlit", 0.3, 0.2), ("frontal_bright_background", 0.15, 0.1)])
+def test_centres_without_bias_from_the_light(setup, name, max_px, median_px):
+    """The terminator's light direction fitted (DetectorConfig.fit_light): mean centre error
+    per marker over three frames from the true outline. Measured: back light 0.04-0.25 px
+    (0.08-0.54 px with the direction from the linear terms alone), frontal light on a
+    bright background 0.04-0.12 px (0.04-0.18 px)."""
+    errs = []
+    for seed in range(3):
+        fits, uv_true, _ = _fit(setup, LIGHTING_CONDITIONS[name], seed=20 + seed, offset_px=0.0)
+        errs.append([f.circle.uv - uv if f.circle is not None else [np.nan, np.nan] for f, uv in zip(fits, uv_true)])
+    bias = np.hypot(*np.nanmean(np.array(errs), axis=0).T)
+    assert np.max(bias) < max_px and np.median(bias) < median_px, bias

@@ -79,6 +79,7 @@ class DetectorConfig:
     fit_iterations: int = 8           # passes at the sharp scale, at most
     fit_tol_px: float = 0.02          # converged when no step exceeds this [px]
     min_snr: float = 8.0              # a marker must explain the crop this much better than background [noise]
+    fit_light: bool = True            # the outline fit also fits the light's direction (vision.outline_fit; ~3x its CPU time)
     # the polar check of circle candidates (polar_circles)
     polar_min_f: float = 6.0          # coherent edge energy over the incoherent rest, per angular degree of freedom
     polar_max_circles: int = 24       # candidates located precisely, the most coherent first

@@ -22,7 +22,8 @@ fitted together, as flat arrays: no per-pixel Python.
 The terminator needs the light's direction. Taken from the linear terms of the fit, it
 can be 20-30 degrees off where little of the sphere is lit (back light) or the limb is
 as bright as the background, and the outline then moves up to 0.4 px to make up for it
-(a depth bias of 0.3-0.4 mm on the rig). So the fit runs twice from the same start:
+(a depth bias of 0.3-0.4 mm on the rig). So the fit runs twice from the same start
+(``DetectorConfig.fit_light``; about three times the CPU time of one fit):
 once so, once with the direction fitted by Gauss-Newton on the first passes (the
 outline held, :func:`_fit_light`); the second is kept where both converge within half a
 pixel of each other (further apart, the fitted direction took up an offset of the
@@ -268,9 +269,10 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
     # the same fit with the light's direction fitted (see _fit_light), kept where both
     # converge and end within a fraction of a pixel of each other: further apart, the
     # light took up an offset of the outline (a start a pixel or more off, texture)
-    lit, ok_l, uv_l = _fit(*args, fit_light=True)
-    agree = ok & ok_l & (np.hypot(*(uv_l - uv_a).T) < _LIGHT_AGREE_PX)
-    fits = [b if use else a for a, b, use in zip(fits, lit, agree)]
+    if config.fit_light:
+        lit, ok_l, uv_l = _fit(*args, fit_light=True)
+        agree = ok & ok_l & (np.hypot(*(uv_l - uv_a).T) < _LIGHT_AGREE_PX)
+        fits = [b if use else a for a, b, use in zip(fits, lit, agree)]
     out, i = [], 0
     for n in sizes:
         out.append(fits[i:i + n])
@@ -339,17 +341,22 @@ def _fit_light(A, C, q1, q2, nz, d, wts, coef, noise, steps=_LIGHT_STEPS):
     for _ in range(steps):
         g, Nreg = normal(lam)
         coef = np.linalg.solve(Nreg, b[..., None])[..., 0]
-        e = d - (coef.astype(np.float32)[:, None, :] @ A)[:, 0, :]
         f1, f2 = (x.astype(np.float32) for x in _tangent_basis(lam))
         lit = (coef[:, NB - 1:].astype(np.float32) * C) * (g < 0)
         J = np.stack([lit * (fi[:, :1] * q1 + fi[:, 1:2] * q2 + fi[:, 2:3] * nz) for fi in (f1, f2)], axis=1)
-        # variable projection, as for the outline
-        J = J - np.linalg.solve(Nreg, (A * wts[:, None, :]) @ J.transpose(0, 2, 1)).astype(np.float32).transpose(0, 2, 1) @ A
         Jw = J * wts[:, None, :]
-        NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) + np.eye(2) * (noise ** 2)[:, None, None]
-        step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
+        # variable projection, as for the outline, in the normal equations: with M = A W J',
+        # the projected J'WJ is J'WJ - M' N^-1 M, and J'We (e, the residual, is orthogonal
+        # to A) is J'Wd - M' coef
+        M = (A @ Jw.transpose(0, 2, 1)).astype(np.float64)                 # (K, 13, 2)
+        NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) - M.transpose(0, 2, 1) @ np.linalg.solve(Nreg, M)
+        NJ += np.eye(2) * (noise ** 2)[:, None, None]
+        rhs = (Jw @ d[..., None]).astype(np.float64)[..., 0] - (M.transpose(0, 2, 1) @ coef[..., None])[..., 0]
+        step = np.linalg.solve(NJ, rhs[..., None])[..., 0]
         step *= np.minimum(1.0, 0.25 / np.maximum(np.linalg.norm(step, axis=1), 1e-12))[:, None]
         lam = _unit(lam + step[:, :1] * f1 + step[:, 1:] * f2)
+        if np.abs(step).max() < 0.002:       # [rad]
+            break
     return lam.astype(np.float32)
 
 
