@@ -326,3 +326,17 @@ def test_bench_motion_cases_by_key_and_a_small_run_against_truth():
     assert res["live"]["poses"] == 4                 # the first two pairs seed the motion
     assert res["offline"]["poses"] == 6
     assert max(res["offline"]["position_rmse_mm"]) < 0.5
+
+
+def test_streaked_markers_at_20ms_exposure_are_found_and_kept():
+    """0.3 m/s with 20 ms of exposure (each marker a ~6 mm streak), the right camera 13 ms
+    late: the first pair is found by the widened seed search, every later pair is tracked
+    (the motion predicts the streaks, the fit models them), and offline every pair is
+    posed within the goal of 1 mm RMSE per axis (bench tracking --motion, case exposure20:
+    100 % posed. Measured here: 0.14 / 0.20 / 0.58 mm)."""
+    from pbd_robot.bench.tracking_motion import MotionCase, run_motion
+    case = MotionCase("exposure20-small", "0.3 m/s, phase 13 ms, exposure 20 ms", 0.3, 0.013, 0.020)
+    res = run_motion(8, 0, (case,), workers=0, show_progress=False)["cases"][case.name]
+    assert res["live"]["poses"] == 6                 # the first two pairs seed the motion
+    assert res["offline"]["poses"] == 8
+    assert max(res["offline"]["position_rmse_mm"]) <= 1.0
