@@ -7,12 +7,10 @@ then. When the server closed one, the browser saw no close, sent its next reques
 and nobody read it: the page's requests hung until the recording ended.
 """
 
-import json
 import os
 import socket
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -26,11 +24,7 @@ KEEPALIVE_TIMEOUT_S = 5.0          # uvicorn's default, which pbd-robot serve ke
 
 
 def _api(served, method, path, body=None, timeout=120):
-    req = urllib.request.Request(served.base + path, method=method,
-                                 data=None if body is None else json.dumps(body).encode(),
-                                 headers={"Authorization": f"Bearer {served.token}", "Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=timeout) as r:
-        return json.load(r)
+    return served.api(method, path, body, timeout)
 
 
 def _get_keep_alive(sock, served, path) -> bytes:

@@ -2,13 +2,11 @@
 sample being written, the database opens clean, the station restarts, marks the recording
 interrupted with the samples its file holds, and plans it."""
 
-import json
 import os
 import signal
 import sqlite3
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -21,11 +19,7 @@ from pbd_robot.station.browser import children  # noqa: E402
 
 
 def _api(served, method, path, body=None, timeout=120):
-    req = urllib.request.Request(served.base + path, method=method,
-                                 data=None if body is None else json.dumps(body).encode(),
-                                 headers={"Authorization": f"Bearer {served.token}", "Content-Type": "application/json"})
-    with urllib.request.urlopen(req, timeout=timeout) as r:
-        return json.load(r)
+    return served.api(method, path, body, timeout)
 
 
 def test_kill_9_during_a_recording(tmp_path):

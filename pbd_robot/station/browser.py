@@ -58,6 +58,16 @@ class Served:
         self.base = self.url.split("/?")[0]
         self.token = self.url.split("token=")[1]
 
+    def api(self, method: str, path: str, body=None, timeout: float = 120.0):
+        """One JSON API call as a script makes it (bearer token); the decoded answer."""
+        import json
+        import urllib.request
+        req = urllib.request.Request(self.base + path, method=method,
+                                     data=None if body is None else json.dumps(body).encode(),
+                                     headers={"Authorization": f"Bearer {self.token}", "Content-Type": "application/json"})
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return json.load(r)
+
     def stop(self, sig=signal.SIGINT, timeout=20) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
