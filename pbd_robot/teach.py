@@ -271,8 +271,9 @@ def predict_pose(history: list[tuple[float, np.ndarray]], t: float) -> np.ndarra
 
 #: light limits for the operator's warning: below this contrast (marker disc minus
 #: background, in noise sigmas) the tracker still finds the tool (down to 1.5) but its
-#: scatter grows past 0.3 mm; above this share of saturated disc pixels a highlight hides
-#: the shading the outline fit uses
+#: frame-to-frame scatter is 0.1-0.2 mm per axis and single frames are up to 1 mm off,
+#: against 0.01-0.02 mm in good light (bench tracking, lighting); above this share of
+#: saturated disc pixels a highlight hides the shading the outline fit uses
 DIM_CONTRAST = 3.0
 SATURATED_SHARE = 0.25
 
