@@ -393,6 +393,7 @@ class URRobot(RobotBase):
                 c.stopJ(self.settings.stop_deceleration * 2, False)
                 return ""
             if c.getAsyncOperationProgress() < 0:
+                self._await_readback(q)
                 return ""
             why = should_stop() if should_stop is not None else ""
             if why:
@@ -404,6 +405,17 @@ class URRobot(RobotBase):
                 self._lost = True
                 return ""
             c.waitPeriod(t0)
+
+    def _await_readback(self, q: np.ndarray, timeout_s: float = 2.0) -> None:
+        """After the control interface says a move is done, wait (at most ``timeout_s``)
+        until the receive interface, a second connection whose newest package can lag by
+        many periods on a loaded computer, shows the arm at ``q`` within 1e-4 rad: callers
+        check where the arm ended from that readback."""
+        deadline = self._clock() + timeout_s
+        while self._clock() < deadline and self.state() is RobotState.OK:
+            if np.abs(self.joint_positions() - q).max() <= 1e-4:
+                return
+            self._sleep(self.period_s)
 
     def servo(self, q) -> None:
         q = _joints(q)
