@@ -9,6 +9,11 @@ say so once when tracking is lost and once when it is found again (``on_message`
 every ``preview_every`` pairs rewrite the preview PNG (annotated left and right frames and
 the path so far) atomically.
 
+It runs as a pipeline: a live source captures and decodes in its own threads (one per
+camera, :mod:`~pbd_robot.vision.camera_source`), this loop tracks and records the newest
+pair, the preview is drawn and written in a thread of its own; a loop slower than the
+cameras never holds them back, it skips to their newest frames and counts the others.
+
 Triggers mark the current sample: in ``waypoints`` mode a trigger flags it as a waypoint,
 in ``continuous`` mode it records an event ``mark``. A trigger is Enter or space on the
 terminal (:class:`KeyTrigger`, when stdin is a TTY) or a dwell (the tool held within
