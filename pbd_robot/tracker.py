@@ -219,18 +219,15 @@ class Tracker:
         n_markers = len({k for _, k in keys})
         if n_markers < cfg.min_markers:
             return ToolPose(None, reason=f"{n_markers} markers measured where expected, {cfg.min_markers} needed")
-        # Refine; drop observations that stay off (a partly hidden outline), refine again.
-        T = T_init
-        for attempt in range(4):
-            observations = [(c, k, obs[(c, k)].axis, max(obs[(c, k)].sigma_px, cfg.min_sigma_px)) for c, k in keys]
-            T, res = refine_pose(T, observations, tool_P, self._T_cams_cam, self._f)
-            err = np.hypot(res[0::2], res[1::2])
-            worst = int(np.argmax(err))
-            if err[worst] <= cfg.max_reproj_px or len(keys) <= 2 * cfg.min_markers or attempt == 3:
-                break
-            keys.pop(worst)
+        T, keys, err, stereo = self._refine(T_init, obs, list(keys))
+        if len(stereo) < 3:
+            # A wrong outline seen in one image only (a marker half hidden) can pull the pose
+            # so that a right one is dropped: refine once more on the markers seen in both.
+            seen_both = {k for _, k in obs if (0, k) in obs and (1, k) in obs}
+            only_both = [key for key in sorted(obs) if key[1] in seen_both]
+            if len(seen_both) >= 3 and len(only_both) < len(obs):
+                T, keys, err, stereo = self._refine(T_init, obs, only_both)
         markers_used = sorted({k for _, k in keys})
-        stereo = [k for k in markers_used if (0, k) in keys and (1, k) in keys]
         # Markers seen in one image only help the fit, but the pose must rest on at least
         # three seen in both: two leave it free to turn about the line between them.
         if len(markers_used) < cfg.min_markers or len(stereo) < 3:
@@ -245,6 +242,24 @@ class Tracker:
             return ToolPose(None, reason=f"marker fit residual {residual*1e3:.2f} mm exceeds {max_residual*1e3:.2f} mm")
         ids = tuple(self.tool.markers[k].id for k in markers_used)
         return ToolPose(T, ids, residual, reproj)
+
+    def _refine(self, T_init: np.ndarray, obs: dict, keys: list) -> tuple:
+        """Refine the pose on the observations ``keys`` ((camera, marker) of ``obs``); drop
+        the one furthest off while any is more than max_reproj_px off (a partly hidden
+        outline) and more than two per needed marker are left, refine again. Returns (T,
+        the keys kept, their reprojection errors [px], the markers seen in both images)."""
+        cfg = self.config
+        T = T_init
+        for attempt in range(4):
+            observations = [(c, k, obs[(c, k)].axis, max(obs[(c, k)].sigma_px, cfg.min_sigma_px)) for c, k in keys]
+            T, res = refine_pose(T, observations, self.tool.P_tool, self._T_cams_cam, self._f)
+            err = np.hypot(res[0::2], res[1::2])
+            worst = int(np.argmax(err))
+            if err[worst] <= cfg.max_reproj_px or len(keys) <= 2 * cfg.min_markers or attempt == 3:
+                break
+            keys.pop(worst)
+        stereo = sorted(k for k in {k for _, k in keys} if (0, k) in keys and (1, k) in keys)
+        return T, keys, err, stereo
 
     def _coarse_circles(self, images, noise, thorough: bool) -> tuple[list[Circle], list[Circle]]:
         """Per image, circle candidates of the reduced image (Hough), each checked and
