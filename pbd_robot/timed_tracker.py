@@ -24,6 +24,9 @@ from .vision.time_offset import OffsetEstimate, estimate_time_offset
 from .vision.timing import (LEFT, RIGHT, CameraTiming, Motion, TimedRecord, fit_motion, observations_from,
                             refine_records, refine_timed)
 
+# a pose this recent [s] starts the search of a pair that has no motion within reach
+SEARCH_FROM_RECENT_S = 0.5
+
 
 class TimedTracker:
     """Poses at the left frames' times from two free-running cameras (module docstring).
@@ -117,6 +120,14 @@ class TimedTracker:
             self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma) if pose.valid else ())
             return pose
         motion = self._motion(t_L)
+        if motion is None and previous is None and self._history:
+            # no motion within reach (pairs far apart: a tracker behind its cameras), but
+            # recent poses, given or not: the search starts where they lead, not from
+            # scratch (which takes many times longer, and then the next pair is further away)
+            far = fit_motion(np.array([h[0] for h in self._history]), np.array([h[1] for h in self._history]),
+                             t_L, 0.5 * SEARCH_FROM_RECENT_S, causal=True)
+            if far is not None:
+                previous = ToolPose(far.T_at([0.0])[0])
         pose, tracker, dt_L = self._measure(pair, motion, previous)
         self.last_details = tracker.last_details
         if not pose.valid:
