@@ -9,6 +9,11 @@ say so once when tracking is lost and once when it is found again (``on_message`
 every ``preview_every`` pairs rewrite the preview PNG (annotated left and right frames and
 the path so far) atomically.
 
+It runs as a pipeline: a live source captures and decodes in its own threads (one per
+camera, :mod:`~pbd_robot.vision.camera_source`), this loop tracks and records the newest
+pair, the preview is drawn and written in a thread of its own; a loop slower than the
+cameras never holds them back, it skips to their newest frames and counts the others.
+
 Triggers mark the current sample: in ``waypoints`` mode a trigger flags it as a waypoint,
 in ``continuous`` mode it records an event ``mark``. A trigger is Enter or space on the
 terminal (:class:`KeyTrigger`, when stdin is a TTY) or a dwell (the tool held within
@@ -271,8 +276,9 @@ def predict_pose(history: list[tuple[float, np.ndarray]], t: float) -> np.ndarra
 
 #: light limits for the operator's warning: below this contrast (marker disc minus
 #: background, in noise sigmas) the tracker still finds the tool (down to 1.5) but its
-#: scatter grows past 0.3 mm; above this share of saturated disc pixels a highlight hides
-#: the shading the outline fit uses
+#: frame-to-frame scatter is 0.1-0.2 mm per axis and single frames are up to 1 mm off,
+#: against 0.01-0.02 mm in good light (bench tracking, lighting); above this share of
+#: saturated disc pixels a highlight hides the shading the outline fit uses
 DIM_CONTRAST = 3.0
 SATURATED_SHARE = 0.25
 
