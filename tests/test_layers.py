@@ -21,7 +21,7 @@ LAYERS: list[set[str]] = [
     # whole pipelines and tools on top of the stages ("station" is landing now)
     {"station", "standin_demo", "bench", "robots_gen"},
     # workflows that use several stages; testing: synthetic fixtures with ground truth
-    {"planning", "replay", "teach", "edit", "handeye_record", "handeye_tour", "testing"},
+    {"planning", "replay", "teach", "preview", "edit", "handeye_record", "handeye_tour", "testing"},
     # the stages that move things: tracking, planning the motion, the arm and its stand-ins
     {"tracker", "timed_tracker", "trajectory", "robot", "dryrun", "export", "report", "sim"},
     # models and estimators

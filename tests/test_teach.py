@@ -12,7 +12,8 @@ from pbd_robot.demonstration import read_demo
 from pbd_robot.errors import InputError
 from pbd_robot.sim.operator import SyntheticCell, Tremor, hole_task
 from pbd_robot.sim.stereo_rig import default_rig
-from pbd_robot.teach import PreviewWriter, TeachSettings, predict_pose, teach
+from pbd_robot.preview import PreviewWriter
+from pbd_robot.teach import TeachSettings, predict_pose, teach
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import Tracker
 from pbd_robot.vision.camera import Camera, StereoRig
@@ -147,7 +148,7 @@ def test_preview_worker_draws_the_newest_pair_beside_the_loop_and_reports_its_er
     import threading
     import time
 
-    from pbd_robot.teach import _LatestWorker
+    from pbd_robot.preview import _LatestWorker
     done, gate = [], threading.Event()
 
     def slow(i):

@@ -87,7 +87,8 @@ def _teach(args) -> int:
 
     from ..errors import InputError
     from ..resources import default_file
-    from ..teach import KeyTrigger, PreviewWriter, ReachCheck, TeachSettings, teach
+    from ..preview import PreviewWriter
+    from ..teach import KeyTrigger, ReachCheck, TeachSettings, teach
     from ..tool import load_tool
     from ..tracker import Tracker
     from ..vision.camera import load_stereo

@@ -104,7 +104,7 @@ def _shoulder_height(robot) -> float:
 class LiveView:
     """The newest frame pair and the newest tracking result. ``render(pair, pose, details,
     status_line)`` draws them (the teach preview's drawing,
-    :meth:`pbd_robot.teach.PreviewWriter.render`)."""
+    :meth:`pbd_robot.preview.PreviewWriter.render`)."""
 
     def __init__(self, render: Callable):
         self._render = render

@@ -84,7 +84,8 @@ class Teaching:
         from ..handeye_files import load_handeye
         from ..kinematics import load_robot
         from ..sim.operator import hole_task
-        from ..teach import PreviewWriter, teach
+        from ..preview import PreviewWriter
+        from ..teach import teach
         from ..tool import load_tool
         from ..vision.camera import load_stereo
         from ..sim.source import SimSource
