@@ -155,29 +155,24 @@ class Station(Teaching, Replaying, PageViews):
             raise InputError(f"program {pid} has no file {name!r}")
         return p
 
-    def demonstration(self, did: int) -> dict:
-        row = self.store.one("SELECT * FROM demonstrations WHERE id = ?", (int(did),))
+    def _row(self, table: str, what: str, rid: int) -> dict:
+        """The row ``rid`` of one of the station's own tables; InputError naming ``what``."""
+        row = self.store.one(f"SELECT * FROM {table} WHERE id = ?", (int(rid),))
         if row is None:
-            raise InputError(f"no demonstration {did}")
+            raise InputError(f"no {what} {rid}")
         return row
+
+    def demonstration(self, did: int) -> dict:
+        return self._row("demonstrations", "demonstration", did)
 
     def trajectory_row(self, tid: int) -> dict:
-        row = self.store.one("SELECT * FROM trajectories WHERE id = ?", (int(tid),))
-        if row is None:
-            raise InputError(f"no trajectory {tid}")
-        return row
+        return self._row("trajectories", "trajectory", tid)
 
     def dry_run_row(self, rid: int) -> dict:
-        row = self.store.one("SELECT * FROM dry_runs WHERE id = ?", (int(rid),))
-        if row is None:
-            raise InputError(f"no dry run {rid}")
-        return row
+        return self._row("dry_runs", "dry run", rid)
 
     def run_row(self, rid: int) -> dict:
-        row = self.store.one("SELECT * FROM runs WHERE id = ?", (int(rid),))
-        if row is None:
-            raise InputError(f"no run {rid}")
-        return row
+        return self._row("runs", "run", rid)
 
     # ------------------------------------------------------------------ jobs
     def _start(self, kind: str, work, *args) -> Job:
