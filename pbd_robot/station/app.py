@@ -264,6 +264,16 @@ def create_app(station: Station, token: str, allow_remote: bool = False):
     def run_view(rid: int) -> dict:
         return station.run_view(rid)
 
+    async def keepalives(ws: WebSocket) -> None:
+        """Read a socket's messages until it closes; each ``{"type": "keepalive"}`` is one."""
+        try:
+            while True:
+                msg = await ws.receive_json()
+                if isinstance(msg, dict) and msg.get("type") == "keepalive":
+                    station.keepalive()
+        except (WebSocketDisconnect, RuntimeError, ValueError):
+            pass
+
     @app.websocket("/api/events")
     async def events(ws: WebSocket):
         await ws.accept()
@@ -278,12 +288,7 @@ def create_app(station: Station, token: str, allow_remote: bool = False):
 
         sender = asyncio.create_task(pump())
         try:
-            while True:
-                msg = await ws.receive_json()
-                if isinstance(msg, dict) and msg.get("type") == "keepalive":
-                    station.keepalive()
-        except (WebSocketDisconnect, RuntimeError, ValueError):
-            pass
+            await keepalives(ws)
         finally:
             sender.cancel()
             station.hub.unsubscribe(queue)
@@ -297,12 +302,7 @@ def create_app(station: Station, token: str, allow_remote: bool = False):
         await ws.accept()
         station.keepalive()
         try:
-            while True:
-                msg = await ws.receive_json()
-                if isinstance(msg, dict) and msg.get("type") == "keepalive":
-                    station.keepalive()
-        except (WebSocketDisconnect, RuntimeError, ValueError):
-            pass
+            await keepalives(ws)
         finally:
             station.connection_lost()
 
