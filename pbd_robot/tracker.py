@@ -106,6 +106,7 @@ class Tracker:
         r_min_px = min(self._f) * tool.radii_m.min() / z1
         r_max_px = max(self._f) * tool.radii_m.max() / z0
         self._detector = replace(det, r_min_px=max(det.r_min_px, 0.8 * r_min_px), r_max_px=min(det.r_max_px, 1.2 * r_max_px))
+        self._detector_unlit = replace(self._detector, fit_light=False)     # the fit without the light's direction
         self._lookup = [RayLookup(rig.left), RayLookup(rig.right)]
         self._hub_tool = tool.sphere()[0]       # the centre of the sphere the rods point at (tool frame)
         self.last_details: TrackDetails | None = None
@@ -177,8 +178,11 @@ class Tracker:
                 raise TrackingError(f"{name} image is {img.shape[1]}x{img.shape[0]} but the calibration is for "
                                     f"{want[1]}x{want[0]}")
 
-    def _measure(self, images, noise, T_cam_tool, coarse: bool = False) -> dict[tuple[int, int], MarkerFit]:
-        """Every marker that T_cam_tool puts in view, fitted in both images (one batch)."""
+    def _measure(self, images, noise, T_cam_tool, coarse: bool = False, light: bool = True
+                 ) -> dict[tuple[int, int], MarkerFit]:
+        """Every marker that T_cam_tool puts in view, fitted in both images (one batch);
+        ``light`` False: without fitting the light's direction (``DetectorConfig.fit_light``,
+        a third of the time; up to 0.4 px off in back light)."""
         jobs, which = [], []
         hub_tool = self._hub_tool
         for c, (axes, alphas) in enumerate(self.expected_outlines(T_cam_tool)):
@@ -201,16 +205,17 @@ class Tracker:
                          None if self._turns is None else self._turns[c][seen]))
             which.append(seen)
         fits: dict[tuple[int, int], MarkerFit] = {}
-        for c, (seen, found) in enumerate(zip(which, measure_markers_many(jobs, self._detector, coarse=coarse))):
+        detector = self._detector if light else self._detector_unlit
+        for c, (seen, found) in enumerate(zip(which, measure_markers_many(jobs, detector, coarse=coarse))):
             for k, fit in zip(seen, found):
                 fits[(c, int(k))] = fit
         return fits
 
     def _track_from(self, images, noise, T_init: np.ndarray, local: bool, coarse: bool = True,
-                    matches: list[StereoPoint] | None = None, candidates=None) -> ToolPose:
+                    matches: list[StereoPoint] | None = None, candidates=None, light: bool = True) -> ToolPose:
         cfg = self.config
         tool_P = self.tool.P_tool
-        fits = self._measure(images, noise, T_init, coarse=coarse)
+        fits = self._measure(images, noise, T_init, coarse=coarse, light=light)
         obs = {key: f.circle for key, f in fits.items() if f.circle is not None}
         circles = tuple([obs[key] for key in sorted(obs) if key[0] == c] + list((candidates or ([], []))[c])
                         for c in range(2))
@@ -294,11 +299,35 @@ class Tracker:
         if not assignment:
             return ToolPose(None, reason="no set of spheres matches the tool's geometry")
         ks = sorted(assignment)
-        T0 = kabsch(tool_P[ks], P[[assignment[k] for k in ks]])
-        # fine, from the coarse pose: the wide fit (a narrow one from it was less accurate:
-        # tip RMSE 0.19 / 0.29 / 0.26 mm against 0.15 / 0.10 / 0.16 over 40 random poses)
-        pose = self._track_from(images, noise, T0, local=False, matches=matches, candidates=circles)
-        return self._again_if_moved(images, noise, T0, pose, local=False, matches=matches, candidates=circles)
+        T0 = self._coarse_pose(ks, [matches[assignment[k]] for k in ks], circles)
+        # fine, from the coarse pose (its outlines 1-3 px off): the wide fit without the
+        # light's direction first (a third of the cost; it moves the outlines most of the
+        # way), then the narrow one with it from there. 40 random poses: tip RMSE 0.09 /
+        # 0.08 / 0.12 mm in 48 ms, as the wide fit with the light from the coarse pose (77
+        # ms). The narrow fit without the light from the coarse pose was as accurate on
+        # most poses but locked on a dark limb beside its rod 2 px off (1.2 mm) on one of 60.
+        kw = dict(matches=matches, candidates=circles)
+        rough = self._track_from(images, noise, T0, local=False, coarse=True, light=False, **kw)
+        if not rough.valid:
+            return rough
+        details = self.last_details
+        fine = self._track_from(images, noise, rough.T_cam_tool, local=False, coarse=False, **kw)
+        pose = self._again_if_moved(images, noise, rough.T_cam_tool, fine, local=False, **kw)
+        if not pose.valid:          # (rare) the fit with the light lost markers the one without kept
+            self.last_details = details
+            return rough
+        return pose
+
+    def _coarse_pose(self, ks: list[int], matches: list[StereoPoint], circles) -> np.ndarray:
+        """T_cam_tool (4, 4) of the identified markers ``ks`` from their coarse outlines
+        ``matches`` (one per marker): Kabsch on the triangulated centres, then refined on
+        the outlines' centre rays in both images (the depth of a triangulated point is 3-4
+        times less certain than its place across; the reprojection weighs that)."""
+        tool_P = self.tool.P_tool
+        T0 = kabsch(tool_P[ks], np.array([m.p_cam for m in matches]))
+        obs = [(c, k, circles[c][i].axis, max(circles[c][i].sigma_px, self.config.min_sigma_px))
+               for k, m in zip(ks, matches) for c, i in ((0, m.left), (1, m.right))]
+        return refine_pose(T0, obs, tool_P, self._T_cams_cam, self._f)[0]
 
     #: a pose found further than this from where its measurement started (the largest
     #: shift of a marker's image) is measured once more from itself [px]
