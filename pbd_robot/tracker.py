@@ -240,9 +240,20 @@ class Tracker:
         if local and len(markers_used) < min(4, len(tool_P)):
             return ToolPose(None, reason="local search found too few markers")
         residual, P_tri = self._fit_residual(T, obs, stereo)
+        max_residual = cfg.max_residual_m if len(stereo) > 3 else 0.6 * cfg.max_residual_m   # 3 points: stricter
+        while residual > max_residual and len(stereo) > 3:
+            # one marker fitted wrong in both images alike (an outline overlapping another
+            # sphere's), so its observations agree with a wrong point: leave out the marker
+            # furthest from the tool model and fit the rest again
+            worst = stereo[int(np.argmax(np.linalg.norm(transform_points(T, tool_P[stereo]) - P_tri, axis=1)))]
+            T, keys, err, stereo = self._refine(T, obs, [key for key in keys if key[1] != worst])
+            markers_used = sorted({k for _, k in keys})
+            if len(stereo) < 3 or (local and len(markers_used) < min(4, len(tool_P))):
+                return ToolPose(None, reason=f"marker fit residual {residual*1e3:.2f} mm exceeds {max_residual*1e3:.2f} mm")
+            residual, P_tri = self._fit_residual(T, obs, stereo)
+            max_residual = cfg.max_residual_m if len(stereo) > 3 else 0.6 * cfg.max_residual_m
         reproj = float(np.sqrt(np.mean(err ** 2)))
         self.last_details = TrackDetails(circles, matches or [], keys, local, dict(zip(stereo, P_tri)), fits, noise)
-        max_residual = cfg.max_residual_m if len(stereo) > 3 else 0.6 * cfg.max_residual_m   # 3 points: stricter
         if residual > max_residual:
             return ToolPose(None, reason=f"marker fit residual {residual*1e3:.2f} mm exceeds {max_residual*1e3:.2f} mm")
         ids = tuple(self.tool.markers[k].id for k in markers_used)
@@ -300,12 +311,13 @@ class Tracker:
             return ToolPose(None, reason="no set of spheres matches the tool's geometry")
         ks = sorted(assignment)
         T0 = self._coarse_pose(ks, [matches[assignment[k]] for k in ks], circles)
-        # fine, from the coarse pose (its outlines 1-3 px off): the wide fit without the
-        # light's direction first (a third of the cost; it moves the outlines most of the
-        # way), then the narrow one with it from there. 40 random poses: tip RMSE 0.09 /
-        # 0.08 / 0.12 mm in 48 ms, as the wide fit with the light from the coarse pose (77
-        # ms). The narrow fit without the light from the coarse pose was as accurate on
-        # most poses but locked on a dark limb beside its rod 2 px off (1.2 mm) on one of 60.
+        # fine, from the coarse pose (its outlines ~0.5 px off, some 1-2 px): the wide fit
+        # without the light's direction first (a third of the cost of the fit with it),
+        # then the narrow one with it from there. 60 random poses: 59 posed, tip RMSE 0.09
+        # / 0.06 / 0.14 mm, against 56 and 0.08 / 0.07 / 0.12 mm for the wide fit with
+        # the light from a Kabsch pose, at 0.6 of the cost. (The narrow fit without the
+        # light from the coarse pose, cheaper still, locked 2 px off beside a rod from
+        # starts 1.5 px off: 1.2 mm wrong poses, 2 in 120.)
         kw = dict(matches=matches, candidates=circles)
         rough = self._track_from(images, noise, T0, local=False, coarse=True, light=False, **kw)
         if not rough.valid:

@@ -63,11 +63,11 @@ def test_outlines_from_candidates_a_few_pixels_off(setup, name):
                 radius_err.append(found[j].radius_px - t[2])
     centre_err, radius_err = np.array(centre_err), np.array(radius_err)
     assert len(centre_err) >= 0.7 * n_markers, (len(centre_err), n_markers)
-    # measured (these 3 scenes: median 1.6 px in office light, 0.3-0.7 in the others; 8
-    # scenes each: median 0.25-0.7 px, worst 1.1-4.2 px, radius -2.4..+2.9 px): on a sphere
-    # lit from one side whose shaded limb is about as bright as the background, the
-    # shaded half of the outline is taken at the shading's edge inside it (a circle up to
-    # 2.5 px smaller, shifted towards the light), not the ~0.1-0.5 px of a clear outline
+    # measured (these 3 scenes: median 0.1-0.7 px, office 1.2 px: a start 2 px off beside
+    # a rod and a neighbour; from the Hough candidates of 15 random poses, markers fully
+    # seen: median 0.31 px, 90th percentile 1.2 px, against 0.50 / 2.3 px with the
+    # steepest difference alone, which a steep shading inside the limb pulls inwards by
+    # up to 1.5 px, so the last pass places each edge by the model of a sphere's limb)
     assert np.median(centre_err) < 2.0, centre_err
     assert centre_err.max() < 5.0, centre_err
     assert np.abs(radius_err).max() < 3.5, radius_err

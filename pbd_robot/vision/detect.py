@@ -16,10 +16,12 @@ The tracker's measurement of an expected marker, the model fit of its image, is 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+from scipy.special import ndtr
 
 from .camera import Camera
 
@@ -398,12 +400,13 @@ def merge_duplicates(circles: list[Circle]) -> list[Circle]:
 
 # ------------------------------------------------------------ the polar check of candidates
 def _polar_edges(image: np.ndarray, u: np.ndarray, v: np.ndarray, s: np.ndarray, n_angles: int, order: int,
-                 span: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 span: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Radial profiles of the image around each centre (u, v) (M,) at distances s (M, J)
     [px] along ``n_angles`` directions, their outward differences over +-``span`` samples
     (M, A, J - 2 span), those differences kept to angular orders <= ``order`` (the coherent
     part of an outline: its contrast and its distance vary smoothly around it, whatever
-    the light), and the noise variance of a difference (M, J - 2 span) from the orders above."""
+    the light), the noise variance of a difference (M, J - 2 span) from the orders above,
+    and the profiles themselves (M, A, J)."""
     M, J = s.shape
     theta = np.linspace(0.0, 2 * np.pi, n_angles, endpoint=False)
     cos, sin = np.cos(theta)[None, :, None], np.sin(theta)[None, :, None]
@@ -415,16 +418,19 @@ def _polar_edges(image: np.ndarray, u: np.ndarray, v: np.ndarray, s: np.ndarray,
     B = _angular_basis(n_angles, order)                       # (A, 2 order + 1), orthonormal columns
     low = B @ (B.T @ diff)
     high = ((diff - low) ** 2).sum(axis=1) / max(n_angles - B.shape[1], 1)
-    return low, high, theta
+    return low, high, theta, prof
 
 
+@functools.cache
 def _angular_basis(n_angles: int, order: int) -> np.ndarray:
-    """Orthonormal Fourier basis (A, 2 order + 1) of the angular orders <= order."""
+    """Orthonormal Fourier basis (A, 2 order + 1) of the angular orders <= order (cached: read only)."""
     theta = np.linspace(0.0, 2 * np.pi, n_angles, endpoint=False)
     cols = [np.full(n_angles, 1.0 / np.sqrt(n_angles))]
     for k in range(1, order + 1):
         cols += [np.cos(k * theta) * np.sqrt(2.0 / n_angles), np.sin(k * theta) * np.sqrt(2.0 / n_angles)]
-    return np.stack(cols, axis=1).astype(np.float32)
+    basis = np.stack(cols, axis=1).astype(np.float32)
+    basis.flags.writeable = False
+    return basis
 
 
 def _edge_radii(low: np.ndarray, s: np.ndarray, j0: np.ndarray | None, window: int
@@ -454,6 +460,77 @@ def _edge_radii(low: np.ndarray, s: np.ndarray, j0: np.ndarray | None, window: i
     delta = np.clip(np.where(den < 0, 0.5 * (g0 - g2) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
     step = s[:, 1:2] - s[:, :1]
     return np.take_along_axis(s, jp, axis=1) + delta * step, np.maximum(g1, 0.0)
+
+
+#: a linear interpolation's footprint (cv2.remap) as a Gaussian [px], and a pixel's area
+_REMAP_SIGMA = float(np.hypot(0.41, 0.29))
+
+
+@functools.cache
+def _blurred_root(step: float = 0.02, reach: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """h(t) = sqrt(-t)+ blurred by a unit Gaussian, tabulated on t in [-reach, reach]
+    (grid (T,), values (T,)): the rise of a sphere's surface normal towards the viewer
+    just inside its limb (sqrt of the depth inside the outline), as the optics blur it."""
+    z = np.arange(-6.0, 6.0 + step / 2, step)
+    kernel = np.exp(-0.5 * z * z)
+    kernel /= kernel.sum()
+    t = np.arange(-reach, reach + step / 2, step)
+    y = np.arange(-reach - 6.0, reach + 6.0 + step / 2, step)
+    h = np.convolve(np.sqrt(np.maximum(-y, 0.0)), kernel, mode="same")
+    return t, np.interp(t, y, h)
+
+
+@functools.cache
+def _limb_basis(offsets: tuple, sigma: float, grid_step: float, n_angles: int, order: int):
+    """For :func:`_limb_edges` (cached, read only): the edge places g (G,) [px], per model
+    term an orthonormal basis of the models with the edge at each place (4, J, G), one
+    of the smooth profiles without an edge (J, 3), and the angular low pass (A, A) of
+    the orders <= order."""
+    offsets = np.asarray(offsets)
+    half = 0.5 * (offsets[-1] - offsets[0])
+    g = np.arange(-0.5 * half, 0.5 * half + grid_step / 2, grid_step)          # (G,) edge places
+    tt, hh = _blurred_root()
+    t = (offsets[None, :] - g[:, None]) / sigma                                # (G, J)
+    inside = ndtr(-t)
+    root = np.sqrt(sigma) * np.interp(-t, -tt[::-1], hh[::-1])
+    cols = np.stack([inside, root, 1.0 - inside], axis=2)                     # (G, J, 3)
+    Q = np.ascontiguousarray(np.linalg.qr(cols)[0].transpose(2, 1, 0)).astype(np.float32)           # (4, J, G)
+    smooth = np.linalg.qr(np.stack([np.ones_like(offsets), offsets, offsets ** 2], axis=1))[0].astype(np.float32)
+    B = _angular_basis(n_angles, order)
+    low_pass = (B @ B.T).astype(np.float32)
+    for a in (g, Q, smooth, low_pass):
+        a.flags.writeable = False
+    return g, Q, smooth, low_pass
+
+
+def _limb_edges(prof: np.ndarray, offsets: np.ndarray, sigma: float, order: int,
+                grid_step: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate and direction the outline's place in the radial profiles ``prof``
+    (M, A, J), sampled at ``offsets`` (J,) [px] from the current outline, by the model of
+    a sphere's image across its limb: inside, a level, a slope and the blurred square-root
+    rise of the surface normal; outside, the background's level; a blurred step between
+    (all four free in sign: any light). The profiles are first kept to the angular
+    orders <= ``order`` (the outline is coherent around the circle, the noise is
+    not); the edge is where the model explains the most of a profile, over a grid of
+    places ``grid_step`` apart within half the window, to a fraction of the grid by a
+    parabola. Returns the edges (M, A) [px, from the current outline] and their weights
+    (M, A): what the edge explains beyond a smooth profile (its contrast, as the
+    root of that energy)."""
+    M, A, J = prof.shape
+    p = prof - prof.mean(axis=2, keepdims=True)
+    g, Q, smooth, low_pass = _limb_basis(tuple(np.round(offsets, 6)), round(sigma, 3), grid_step, A, order)
+    p = (low_pass @ p).reshape(M * A, J)
+    energy = np.zeros((M * A, len(g)), np.float32)                             # (M A, G)
+    for k in range(Q.shape[0]):
+        part = p @ Q[k]
+        energy += part * part
+    e_smooth = ((p @ smooth) ** 2).sum(axis=1)
+    best = np.clip(np.argmax(energy, axis=1), 1, len(g) - 2)
+    e0, e1, e2 = (np.take_along_axis(energy, (best + d)[:, None], axis=1)[:, 0] for d in (-1, 0, 1))
+    den = e0 - 2 * e1 + e2
+    delta = np.clip(np.where(den < 0, 0.5 * (e0 - e2) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
+    edge = g[best] + delta * grid_step
+    return edge.reshape(M, A), np.sqrt(np.maximum(e1 - e_smooth, 0.0)).reshape(M, A)
 
 
 def _fit_outline(radius: np.ndarray, w: np.ndarray, theta: np.ndarray
@@ -495,7 +572,7 @@ def polar_circles(image: np.ndarray, camera, candidates: np.ndarray, config: Det
     t = np.linspace(0.4, 1.6, 36)
     for it in range(2):
         s = r[:, None] * t[None, :]
-        low, high, theta = _polar_edges(image, u, v, s, 32, 3, 1)
+        low, high, theta, _ = _polar_edges(image, u, v, s, 32, 3, 1)
         if it == 0:
             # only the most coherent candidates go on (most of Hough's are texture)
             F = ((low ** 2).mean(axis=1) / np.maximum(high, 1e-6)).max(axis=1)
@@ -514,22 +591,35 @@ def polar_circles(image: np.ndarray, camera, candidates: np.ndarray, config: Det
     if len(u) == 0:
         return []
     # narrow, twice: +-3 px about the fitted outline, 0.5 px apart, differences over +-1 px
+    # (the steepest difference, which a steep shading inside the limb can pull inwards by
+    # up to 1.5 px); then once by the model of a sphere's limb (_limb_edges), +-4 px
     n_angles = 64
-    for _ in range(2):
-        s = r[:, None] + np.arange(-3.0, 3.01, 0.5)[None, :]
-        low, high, theta = _polar_edges(image, u, v, s, n_angles, 4, 2)
+    for it in range(3):
+        offsets = np.arange(-4.0, 4.01, 0.5) if it == 2 else np.arange(-3.0, 3.01, 0.5)
+        s = r[:, None] + offsets[None, :]
+        low, high, theta, prof = _polar_edges(image, u, v, s, n_angles, 4, 2)
         s_d = s[:, 2:-2]
-        radius, w = _edge_radii(low, s_d, None, 0)
+        if it < 2:
+            radius, w = _edge_radii(low, s_d, None, 0)
+            u_near, v_near, r_near = u, v, r
+        else:
+            edge, w = _limb_edges(prof, offsets, float(np.hypot(config.blur_px, _REMAP_SIGMA)), 6)
+            radius = r[:, None] + edge
         fit, rms, share = _fit_outline(radius, w, theta)
         u, v, r = u + fit[:, 0], v + fit[:, 1], np.maximum(fit[:, 2], 1.0)
-    j = np.clip(np.round((r[:, None] - s_d[:, :1]) / 0.5).astype(int), 0, s_d.shape[1] - 1)
-    F = np.take_along_axis((low ** 2).mean(axis=1) / np.maximum(high, 1e-6), j, axis=1)[:, 0]
+    # the limb model moves an outline a pixel or two at most: further, it took something else
+    near = (np.hypot(u - u_near, v - v_near) < 0.15 * r_near + 1.0) & (np.abs(r - r_near) < 0.1 * r_near + 1.0)
+    # the coherence of the steepest differences at the outline or up to 1 px inside it
+    # (shading steepens just inside a limb)
+    j = np.round((r[:, None] - s_d[:, :1]) / 0.5).astype(int) + np.arange(-2, 1)[None, :]
+    F = np.take_along_axis((low ** 2).mean(axis=1) / np.maximum(high, 1e-6), np.clip(j, 0, s_d.shape[1] - 1),
+                           axis=1).max(axis=1)
     out = []
     f_px = camera.f_px
     for i in np.argsort(-F)[: config.polar_max_circles]:
         uv = np.array([u[i], v[i]])
         radius_px = float(r[i])
-        if not (F[i] >= config.polar_min_f and config.r_min_px * 0.7 <= radius_px <= config.r_max_px * 1.3
+        if not (near[i] and F[i] >= config.polar_min_f and config.r_min_px * 0.7 <= radius_px <= config.r_max_px * 1.3
                 and share[i] >= config.min_coverage):
             continue
         n_edges = int(round(share[i] * n_angles))
