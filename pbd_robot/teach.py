@@ -97,6 +97,9 @@ class FrameStatus:
     reachable : None (no robot selected), True, or False with ``reach_reason``
     samples : samples recorded so far; waypoints, events : so far; lost_s : time since
     tracking was lost [s] (0 while tracking)
+    acquiring : not valid because the tool was found but its pose cannot be timed yet
+        (the motion between the two cameras' views is not known well enough: the first
+        pairs after the tool is found, or pairs far apart); samples start when it is
     """
 
     index: int
@@ -114,12 +117,15 @@ class FrameStatus:
     events: int
     lost_s: float
     p_cam: np.ndarray | None = None     # (3,) tool tip in the left camera frame [m]
+    acquiring: bool = False
 
     def line(self) -> str:
         """One line of plain text (the CLI colours it)."""
         head = f"t {self.t_s:6.2f} s  {self.fps:4.1f} fps  samples {self.samples}"
         if self.valid:
             body = f"markers {self.markers}  residual {self.residual_m * 1e3:.2f} mm  reproj {self.reproj_px:.2f} px"
+        elif self.acquiring:
+            body = f"ACQUIRING {self.lost_s:.1f} s: {self.reason}"
         else:
             body = f"TRACKING LOST {self.lost_s:.1f} s: {self.reason}"
         reach = "" if self.reachable is None else ("  reachable" if self.reachable else f"  UNREACHABLE: {self.reach_reason}")
@@ -144,8 +150,9 @@ class TeachResult:
     time_offset_s : the clock offset used at the end [s]; offset_how : where it came from
     late_frames : frames live cameras delivered that were pushed out unread (the
         tracker fell behind; 0 for files and the synthetic rig)
-    latency_ms : (median, 95th percentile) from a live frame's arrival to its recorded
+    latency_ms : (median, 95th percentile) from a live frame's time to its recorded
         sample [ms] (None for sources without a live clock)
+    track_ms : (median, 95th percentile) wall time the tracker took per pair [ms]
     """
 
     path: Path
@@ -163,6 +170,7 @@ class TeachResult:
     wall_s: float
     late_frames: int = 0
     latency_ms: tuple[float, float] | None = None
+    track_ms: tuple[float, float] | None = None
     skew_s: tuple[float, float] = (0.0, 0.0)
     time_offset_s: float = 0.0
     offset_how: str = ""
@@ -174,6 +182,8 @@ class TeachResult:
             s += f", {self.dropped_pairs} frames dropped unpaired"
         if self.late_frames:
             s += f", {self.late_frames} frames dropped because tracking fell behind"
+            if self.track_ms:
+                s += f" (tracking took {self.track_ms[0]:.0f} ms per pair, median)"
         s += ")"
         if self.waypoints or self.events:
             s += f", {self.waypoints} waypoints, {self.events} events"
@@ -303,6 +313,11 @@ def light_warnings(details) -> list[str]:
     return out
 
 
+def _p50_p95_ms(x: list[float]) -> tuple[float, float] | None:
+    """(median, 95th percentile) of durations x [s] in [ms]; None for none."""
+    return (float(np.percentile(x, 50) * 1e3), float(np.percentile(x, 95) * 1e3)) if x else None
+
+
 class _DwellDetector:
     """Fires once when the tip has stayed within ``tol_m`` of the dwell's start for ``dwell_s``."""
 
@@ -370,10 +385,13 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     lost_spans: list[list] = []
     stopped_by, fault = "end of source", False
     history: list[tuple[float, np.ndarray]] = []     # the last tracked poses, for the local search
-    lost_since: float | None = None
+    lost_since: float | None = None      # since when no sample was recorded (lost or acquiring)
+    lost_said: float | None = None       # ... of which since when the tool was lost, not found
+    acquiring = False                    # the last pair's pose was found but withheld (not timed yet)
     last_reason = ""
     t_first = t_last = None
     latencies: list[float] = []
+    track_s: list[float] = []            # the tracker's wall time per pair [s]
     wall0 = time.perf_counter()
     recent: list[float] = []
     # the pipeline: the source's threads capture and decode, this loop tracks and records,
@@ -402,10 +420,12 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     t_last = pair.t_s
                     T_pred = predict_pose(history, pair.t_s)
                     previous = None if T_pred is None else ToolPose(T_pred)
+                    t_track = time.perf_counter()
                     try:
                         pose = timed.track(pair, previous)
                     except TrackingError as e:   # frames the tracker cannot use at all
                         raise InputError(f"{source.name}, frame {pair.index}: {e}") from None
+                    track_s.append(time.perf_counter() - t_track)
                     skews.append(abs(pair.skew_s - timed.timing.time_offset_s))
                     if frames == 1:
                         how = getattr(source, "timing", "")
@@ -440,9 +460,13 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                         del history[:-2]
                         p_cam = pose.T_cam_tool[:3, 3].copy()
                         if lost_since is not None:
-                            say(f"tracking found again at t = {pair.t_s:.2f} s after {pair.t_s - lost_since:.2f} s")
+                            if lost_said is not None:
+                                say(f"tracking found again at t = {pair.t_s:.2f} s after {pair.t_s - lost_since:.2f} s")
+                            else:
+                                say(f"tracking at t = {pair.t_s:.2f} s ({pair.t_s - lost_since:.2f} s to acquire)")
                             lost_spans[-1][1] = pair.t_s
-                            lost_since = None
+                            lost_since = lost_said = None
+                        acquiring = False
                         if reach is not None:
                             reachable, reach_reason = reach(pose.T_cam_tool)
                             unreachable += not reachable
@@ -491,13 +515,20 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                         if lost_since is None:
                             lost_since = pair.t_s
                             lost_spans.append([pair.t_s, None])
+                        if timed.withheld and not acquiring:
+                            # found, not lost: say what is happening, not "bring the tool back"
+                            say(f"ACQUIRING at t = {pair.t_s:.2f} s (frame {pair.index}): the tool is in view; "
+                                f"samples start once its motion between the cameras' views is known ({pose.reason})")
+                        elif not timed.withheld and (acquiring or lost_said is None):
                             say(f"TRACKING LOST at t = {pair.t_s:.2f} s (frame {pair.index}): {pose.reason}; "
                                 "bring the tool back into both cameras' view")
+                            lost_said = pair.t_s
+                        acquiring = timed.withheld
                         last_reason = pose.reason
                     status = FrameStatus(pair.index, pair.t_s, fps, pose.valid, len(pose.markers), pose.residual_m,
                                          pose.reproj_px, pose.reason or last_reason, reachable, reach_reason, samples,
                                          waypoints, events, 0.0 if lost_since is None else pair.t_s - lost_since,
-                                         p_cam)
+                                         p_cam, acquiring=not pose.valid and timed.withheld)
                     if on_status is not None:
                         on_status(status)
                     if previews is not None and (frames - 1) % settings.preview_every == 0:
@@ -513,11 +544,11 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     if preview_error is not None:
         say(f"the preview could not be written: {preview_error}")
     if lost_since is not None:
-        say(f"tracking still lost at the end (since t = {lost_since:.2f} s)")
-    latency = (float(np.percentile(latencies, 50) * 1e3), float(np.percentile(latencies, 95) * 1e3)) if latencies else None
+        say(f"tracking still lost at the end (since t = {lost_since:.2f} s)" if lost_said is not None else
+            f"still acquiring at the end (since t = {lost_since:.2f} s): the tool's pose could not be timed")
     return TeachResult(Path(out_path), frames, samples, lost_frames, source.dropped_pairs, waypoints, events,
                        0.0 if t_first is None else float(t_last - t_first), stopped_by, fault, unreachable,
                        tuple((a, b) for a, b in lost_spans), time.perf_counter() - wall0,
-                       int(getattr(source, "overruns", 0)), latency,
+                       int(getattr(source, "overruns", 0)), _p50_p95_ms(latencies), _p50_p95_ms(track_s),
                        (float(np.median(skews)), float(np.max(skews))) if skews else (0.0, 0.0),
                        timed.timing.time_offset_s, offset_how)

@@ -24,8 +24,15 @@ from .vision.time_offset import OffsetEstimate, estimate_time_offset
 from .vision.timing import (LEFT, RIGHT, CameraTiming, Motion, TimedRecord, fit_motion, observations_from,
                             refine_records, refine_timed)
 
-# a pose this recent [s] starts the search of a pair that has no motion within reach
-SEARCH_FROM_RECENT_S = 0.5
+#: the motion is fitted to the poses within ``half_window_s`` of a pair; when fewer than
+#: two earlier ones are (a tracker behind its cameras takes its pairs further apart), to
+#: the nearest three within this reach [s]; none within it: the pose cannot be timed
+REACH_S = 0.5
+#: a pose is given when timing it (bringing the right camera's outlines to the left
+#: frame's time) is uncertain by at most this much at the tip [m]; else it is withheld
+MAX_TIMING_ERROR_M = 0.3e-3
+#: with no earlier pose within reach, the motion is bounded by what a hand can do [m/s]
+HAND_SPEED_M_S = 0.5
 
 
 class TimedTracker:
@@ -52,6 +59,8 @@ class TimedTracker:
         self._T_cams_cam = [np.eye(4), tracker.rig.T_cam2_cam]
         self._f = [tracker.rig.left.f_px, tracker.rig.right.f_px]
         self._min_sigma = float(getattr(tracker.config, "min_sigma_px", 0.0))
+        self.withheld = False              # the last pose was found but not given (it cannot be timed yet)
+        self.timing_error_m = float("nan")   # the last pose's timing uncertainty at the tip [m]
 
     @property
     def rig(self):
@@ -63,12 +72,30 @@ class TimedTracker:
         self._seeds.clear()
         self.records.clear()
 
-    def _motion(self, t_s: float, extra: tuple[float, np.ndarray] | None = None) -> Motion | None:
-        hist = [h[:2] for h in self._history] + ([extra] if extra is not None else [])
+    def _motion(self, t_s: float, extra: tuple[float, np.ndarray] | None = None, causal: bool = True,
+                history: list | None = None) -> Motion | None:
+        """The motion near ``t_s`` through the kept poses (``history``, default all) and
+        ``extra`` (t, T): those within the model's reach (``causal``: only earlier ones),
+        or, when fewer than two others are, the nearest three within REACH_S (with the
+        pose at ``t_s``, a quadratic: a line through poses far apart would be off by the
+        acceleration times their spacing)."""
+        hist = [h[:2] for h in (self._history if history is None else history)] + ([extra] if extra else [])
         if not hist:
             return None
-        return fit_motion(np.array([h[0] for h in hist]), np.array([h[1] for h in hist]), t_s, self.half_window_s,
-                          causal=True)
+        times = np.array([h[0] for h in hist])
+        d = t_s - times if causal else np.abs(times - t_s)
+        inside = (d >= -1e-9) & (d <= (2.0 if causal else 1.0) * self.half_window_s + 1e-9)
+        other = d > 1e-9                   # the poses other than one at t_s itself
+        if np.count_nonzero(inside & other) < 2:
+            reach = np.nonzero(other & (d <= REACH_S))[0]
+            inside = ~other & (d >= -1e-9)
+            inside[reach[np.argsort(d[reach])][:3]] = True
+        idx = np.nonzero(inside)[0]
+        if len(idx) == 0:
+            return None
+        span = float(d[idx].max()) + 1e-6
+        return fit_motion(times[idx], np.array([hist[i][1] for i in idx]), t_s, span / 2 if causal else span,
+                          causal=causal)
 
     def _row(self, camera: int, T_cam_tool: np.ndarray) -> float:
         """Row [px] of the tool's markers' centroid in a camera's image."""
@@ -111,28 +138,31 @@ class TimedTracker:
 
     def track(self, pair, previous=None):
         """The tool's pose at ``pair.t_s`` (a ToolPose). ``previous``: a pose to search
-        from when this tracker has no motion of its own yet (e.g. the caller's prediction)."""
+        from when this tracker has no motion of its own yet (e.g. the caller's prediction).
+
+        A pose found is given only when it can be timed: when the right camera's outlines
+        can be brought to the left frame's time within MAX_TIMING_ERROR_M at the tip
+        (:meth:`_timing_error`); otherwise it is withheld (``withheld`` True, the reason
+        starting with "acquiring"), kept to seed the motion and measured again once the
+        motion is known. ``timing_error_m`` is the last pose's estimate."""
         t_L = float(pair.t_s)
         t_R_stamp = float(pair.t_right_s)
+        self.withheld, self.timing_error_m = False, float("nan")
         if not self.compensate:
             pose = self.tracker.track(pair.left, pair.right, previous)
             self.last_details = self.tracker.last_details
             self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma) if pose.valid else ())
             return pose
+        # the motion through the poses so far (also older ones, when the pairs come far
+        # apart): the search starts where it leads, with the right camera's view moved to
+        # the left frame's time
         motion = self._motion(t_L)
-        if motion is None and previous is None and self._history:
-            # no motion within reach (pairs far apart: a tracker behind its cameras), but
-            # recent poses, given or not: the search starts where they lead, not from
-            # scratch (which takes many times longer, and then the next pair is further away)
-            far = fit_motion(np.array([h[0] for h in self._history]), np.array([h[1] for h in self._history]),
-                             t_L, 0.5 * SEARCH_FROM_RECENT_S, causal=True)
-            if far is not None:
-                previous = ToolPose(far.T_at([0.0])[0])
         pose, tracker, dt_L = self._measure(pair, motion, previous)
         self.last_details = tracker.last_details
         if not pose.valid:
             self._keep(pair, t_L, pose, ())
             return pose
+        wide = tracker is self._wide_tracker and tracker is not self.tracker
         obs = observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma)
         # first guess at t_L: the pose found (it is at the left camera's view time)
         T0 = pose.T_cam_tool
@@ -143,28 +173,52 @@ class TimedTracker:
         for _ in range(2):
             m = self._motion(t_L, (t_L, T))
             T, res = refine_timed(T, obs, self.timing, t_L, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
-        earlier = sum(1 for h in self._history if t_L - 2 * self.half_window_s <= h[0] < t_L)
         self._history.append((t_L, T, obs))
         del self._history[:-8]
-        seed = earlier < 2 and self._seen_apart(obs) > 1e-3
-        if seed:
-            self._seeds.append(pair)
-        elif self._seeds:
+        if self._seeds:
             self._measure_seeds()
         if self._rerefine():
             # the earlier poses are better now: the motion through them, and this pose again
             m = self._motion(t_L)
             T, res = refine_timed(T, obs, self.timing, t_L, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
             self._history[-1] = (t_L, T, obs)
+        error, basis = self._timing_error(t_L, T, obs)
+        self.timing_error_m = error
         pose = replace(pose, T_cam_tool=T, reproj_px=float(np.sqrt(np.mean(res ** 2))))
-        self._keep(pair, t_L, pose, obs)
-        if seed:
-            # the first two poses after (re)acquisition: their frames were seen apart in
-            # time and the motion in between is not known well enough yet. They seed the
-            # motion, they are not given (offline, refine_records gives them).
-            return ToolPose(None, reason=f"first frame pairs after acquisition: the cameras saw the tool "
-                                         f"{self._seen_apart(obs) * 1e3:.1f} ms apart and its motion is not known yet")
+        self._keep(pair, t_L, pose, obs, error)
+        if wide or error > MAX_TIMING_ERROR_M:
+            # kept to seed the motion, measured again when it is known (offline,
+            # refine_records gives it), not given
+            self._seeds.append(pair)
+            self.withheld = True
+            apart = self._seen_apart(obs) * 1e3
+            why = ("found with the search widened for the unknown motion" if wide else
+                   f"timing it is uncertain by {error * 1e3:.1f} mm at the tip (the motion {basis})")
+            return ToolPose(None, reason=f"acquiring: the cameras saw the tool {apart:.1f} ms apart and {why}")
         return pose
+
+    def _timing_error(self, t_L: float, T: np.ndarray, obs) -> tuple[float, str]:
+        """How far [m] the tip of the pose ``T`` at ``t_L`` may be off because its outlines,
+        seen at other times, were brought to ``t_L`` with a motion not known exactly; and
+        what that motion rests on (words).
+
+        The motion through the earlier poses and this one, against that through the
+        earlier poses alone, extrapolated to this pair: the pose refined with each, the
+        distance between their tips (how much this pair's own view of the motion moved the
+        pose). With one earlier pose the second motion is a still tool: the whole
+        correction is the uncertainty. With none within REACH_S the motion is bounded
+        by a hand's speed (HAND_SPEED_M_S) only, turned into depth by the rig's depth
+        over baseline."""
+        earlier = self._history[:-1]
+        prev = self._motion(t_L, history=earlier)
+        if prev is None:
+            gain = float(T[2, 3]) / float(np.linalg.norm(self.rig.T_cam2_cam[:3, 3]))
+            return gain * HAND_SPEED_M_S * self._seen_apart(obs), f"unknown: no earlier pose within {REACH_S:g} s"
+        T_prev, _ = refine_timed(T, obs, self.timing, t_L, prev, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
+        gaps = [t_L - h[0] for h in earlier if h[0] < t_L]
+        n = sum(1 for g in gaps if g <= REACH_S)
+        return (float(np.linalg.norm(T_prev[:3, 3] - T[:3, 3])),
+                f"from {'one earlier pose' if n == 1 else f'{n} earlier poses'}, the newest {min(gaps) * 1e3:.0f} ms before")
 
     def _measure_seeds(self) -> None:
         """The pairs that seeded the motion measured again, now that it is known: found
@@ -180,7 +234,7 @@ class TimedTracker:
             k = int(np.argmin(np.abs(times - t)))
             if abs(times[k] - t) > 1e-9:
                 continue                                   # no longer in the history
-            m = fit_motion(times, Ts, t, self.half_window_s)
+            m = self._motion(t, causal=False)
             pose, tracker, dt_L = self._measure(pair, m, ToolPose(Ts[k]))
             if not pose.valid:
                 continue
@@ -221,11 +275,10 @@ class TimedTracker:
         sides of them, now that a newer pose is known (what is given is not changed)."""
         if len(self._history) < 2:
             return False
-        times = np.array([h[0] for h in self._history])
-        Ts = np.array([h[1] for h in self._history])
+        before = list(self._history)
         for i in range(len(self._history) - 1):
             t, T, obs = self._history[i]
-            m = fit_motion(times, Ts, t, self.half_window_s)
+            m = self._motion(t, causal=False, history=before)
             T2, _ = refine_timed(T, obs, self.timing, t, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
             self._history[i] = (t, T2, obs)
         return True
@@ -244,8 +297,8 @@ class TimedTracker:
         self._wide_tracker = t
         return t
 
-    def _keep(self, pair, t_L, pose, obs) -> None:
-        self.records.append(TimedRecord(int(pair.index), t_L, pose, obs))
+    def _keep(self, pair, t_L, pose, obs, timing_error_m: float = float("nan")) -> None:
+        self.records.append(TimedRecord(int(pair.index), t_L, pose, obs, timing_error_m))
 
 
 # ------------------------------------------------------------------------ recordings

@@ -82,6 +82,22 @@ def test_teach_keeps_every_sample_when_the_tool_leaves_the_view(tmp_path, tracke
     assert (tmp_path / "preview" / "preview.png").stat().st_size > 1000
 
 
+def test_pairs_not_timed_yet_are_acquiring_not_lost(tmp_path, tracker):
+    """Free-running cameras (11 ms apart): the first pair, found with no motion known, is
+    withheld and the operator is told the tool is being acquired, not that it is lost."""
+    from pbd_robot.sim.filming import WEBCAMS
+    src = SimSource(hole_task(holes=1, seed=5), fps=30.0, seed=5, workers=2, duration_s=0.2, filming=WEBCAMS)
+    messages, lines = [], []
+    with src:
+        result = teach(src, tracker, tmp_path / "demo.jsonl", TeachSettings(trigger="none"),
+                       on_message=messages.append, on_status=lambda s: lines.append(s.line()))
+    assert result.samples >= 1 and result.lost_frames >= 1
+    assert result.samples + result.lost_frames == result.frames
+    assert not any("TRACKING LOST" in m or "bring the tool back" in m for m in messages + lines), messages
+    assert any(m.startswith("ACQUIRING at t = 0.00 s") for m in messages), messages
+    assert "ACQUIRING" in lines[0] and any("to acquire)" in m for m in messages), messages
+
+
 def test_a_camera_that_stops_ends_the_recording_with_the_file_complete(tmp_path, tracker):
     script = hole_task(holes=1, seed=4)
     src = SimSource(script, fps=5.0, seed=4, workers=2, faults=CameraFaults(camera_stops=(1, 1.0)))

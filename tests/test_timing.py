@@ -178,10 +178,12 @@ def test_batched_offset_costs_are_refine_timed(rig_tool):
         assert costs(offset) == pytest.approx(want, rel=1e-9)
 
 
-def _render_moving(rig, tool, sweep, n, filming, seed=0):
-    t_left, t_right, stamps = frame_times(n, 30.0, filming)
+def _render_moving(rig, tool, sweep, n, filming, seed=0, step=1):
+    """n pairs of the sweep filmed at 30 fps, every ``step``-th pair (a tracker that
+    takes only every step-th)."""
+    t_left, t_right, stamps = frame_times(n * step, 30.0, filming)
     pairs = []
-    for k in range(n):
+    for k in range(0, n * step, step):
         rng = np.random.default_rng([seed, k])
         scene = Scene(np.eye(4), tool)
         left = render_view_moving(rig, scene, 0, rng, sweep.T_cam_tool, t_left[k], filming, 2)
@@ -198,7 +200,7 @@ def test_rendered_skewed_pairs_are_tracked_at_the_left_time(rig_tool):
     pairs = _render_moving(rig, tool, Sweep(0.2), 10, Filming(phase_s=0.0167, exposure_s=0.008))
     tt = TimedTracker(Tracker(rig, tool))
     live = [tt.track(p) for p in pairs]
-    assert not live[0].valid and "first frame pairs after acquisition" in live[0].reason
+    assert not live[0].valid and live[0].reason.startswith("acquiring: the cameras saw the tool 16.6 ms apart")
     poses = refine_records(tt.records, tt.tracker, tt.timing)
     err = np.array([p.T_cam_tool[:3, 3] - q.truth[:3, 3] for p, q in zip(poses, pairs) if p.valid])
     assert len(err) == len(pairs)
@@ -207,6 +209,39 @@ def test_rendered_skewed_pairs_are_tracked_at_the_left_time(rig_tool):
     old = [plain.track(p.left, p.right) for p in pairs[4:7]]
     old_err = [abs(o.T_cam_tool[2, 3] - p.truth[2, 3]) for o, p in zip(old, pairs[4:7]) if o.valid]
     assert len(old_err) < 3 or max(old_err) > 2e-3
+
+
+@pytest.mark.parametrize("speed, step, n", [(0.05, 6, 4), (0.2, 4, 6)])
+def test_pairs_far_apart_are_timed_from_older_poses_or_withheld(rig_tool, speed, step, n):
+    """A tracker behind its cameras takes every 4th or 6th pair (133 / 200 ms apart), the
+    right camera 16.7 ms late. The right camera's view is brought to the left frame's
+    time with the motion through the older poses: at 0.05 m/s every pair from the third
+    on is given; at 0.2 m/s along the figure of eight the motion turns between pairs and
+    some cannot be timed within MAX_TIMING_ERROR_M: those are withheld, saying so, never
+    given off in time. Every pose given is within 0.5 mm of the truth at its time, and
+    its stated timing uncertainty within the bound."""
+    from pbd_robot.timed_tracker import MAX_TIMING_ERROR_M
+    rig, tool = rig_tool
+    pairs = _render_moving(rig, tool, Sweep(speed), n, Filming(phase_s=0.0167, exposure_s=0.008), step=step)
+    given_from = 2                   # no motion known yet, then only a still tool's
+    tt = TimedTracker(Tracker(rig, tool))
+    given, withheld = [], []
+    for p in pairs:
+        pose = tt.track(p)
+        if pose.valid:
+            assert tt.timing_error_m <= MAX_TIMING_ERROR_M and not tt.withheld
+            given.append(np.linalg.norm(pose.T_cam_tool[:3, 3] - p.truth[:3, 3]))
+        else:
+            assert tt.withheld and pose.reason.startswith("acquiring: "), pose.reason
+            withheld.append((p.index, pose.reason, np.linalg.norm(tt.records[-1].pose.T_cam_tool[:3, 3] -
+                                                                  p.truth[:3, 3])))
+    assert [w[0] for w in withheld[:given_from]] == [pairs[i].index for i in range(given_from)]
+    assert given and max(given) < 0.5e-3, given
+    if speed < 0.1:
+        assert len(given) == len(pairs) - given_from
+    else:                       # not timed, and rightly: the poses kept were off by more
+        late = [w for w in withheld[given_from:] if "timing it is uncertain by" in w[1]]
+        assert late and max(w[2] for w in late) > MAX_TIMING_ERROR_M, withheld
 
 
 def test_motion_blur_modelled_in_the_outline_fit(rig_tool):

@@ -322,9 +322,10 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
     :class:`~pbd_robot.vision.camera_source.CameraSource`, the same code path as webcams
     (capture and JPEG decoding in its threads), looped for ``seconds``. Reports the
     share of the cameras' frames that became samples, frames dropped (unpaired, and
-    pushed out because tracking fell behind), latency from a frame's arrival to its
-    sample, the process's CPU use and the machine's load, and what decoding a frame
-    costs alone (:func:`decode_cost`, before the run)."""
+    pushed out because tracking fell behind), latency from a frame's time (the
+    stand-in's driver stamp, as V4L2 gives) to its sample, the tracker's time per pair
+    in the same run, the process's CPU use and the machine's load, and what decoding a
+    frame costs alone (:func:`decode_cost`, before the run)."""
     import tempfile
     from pathlib import Path
 
@@ -366,9 +367,12 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
         def on_pose(pair, pose):
             if not pose.valid:          # why, without the figures that vary (first words)
                 why = " ".join(pose.reason.split(":")[0].split()[:8])
+                if why == "acquiring":   # withheld: why it could not be timed
+                    why += ": " + ("search widened" if "widened" in pose.reason else
+                                   "no earlier pose" if "no earlier pose" in pose.reason else "timing uncertain")
                 reasons[why] = reasons.get(why, 0) + 1
-            if pose.valid:        # which frame of the clip: from its arrival time on the stand-in's clock
-                k = int(np.floor((source.t0_s + pair.t_s - factory.start_s) * fps)) % n
+            if pose.valid:        # which frame of the clip: from its time (the stand-in's driver stamp)
+                k = int(np.round((source.t0_s + pair.t_s - factory.start_s) * fps)) % n
                 errors.append(float(np.linalg.norm(pose.T_cam_tool[:3, 3] - poses[k][:3, 3])) * 1e3)
 
         source = CameraSource(["0", "1"], CameraSettings(pair_tolerance_s=0.010), capture_factory=factory)
@@ -386,6 +390,11 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
             "dropped_behind": result.late_frames, "rate_pairs_per_s": result.samples / max(result.duration_s, 1e-9),
             "latency_p50_ms": result.latency_ms[0] if result.latency_ms else np.nan,
             "latency_p95_ms": result.latency_ms[1] if result.latency_ms else np.nan,
+            "track_p50_ms": result.track_ms[0] if result.track_ms else np.nan,
+            "track_p95_ms": result.track_ms[1] if result.track_ms else np.nan,
+            # a pipeline that drops nothing but what the tracker cannot take: the share of
+            # the cameras' pairs a tracker of this speed can take at all
+            "tracker_bound_share": min(1.0, 1e3 / fps / result.track_ms[0]) if result.track_ms else np.nan,
             "cpu_cores_used": cpu / wall, "load_average_1min": [load0, load1], "cores": os.cpu_count(),
             "grey_mjpg": list(source.grey_mjpg), **decode,
             "no_pose_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
@@ -427,8 +436,11 @@ def _report_live(v: dict) -> str:
         ["frames tracked (samples / frames delivered)", f"{v['tracked_share']*100:.1f} % ({v['samples']} of "
                                                         f"{v['frames_delivered_per_camera']})"],
         ["sample rate", f"{v['rate_pairs_per_s']:.1f} /s"],
-        ["latency, frame arrival -> recorded sample, p50 / p95", f"{v['latency_p50_ms']:.0f} / {v['latency_p95_ms']:.0f} ms"],
+        ["latency, frame time -> recorded sample, p50 / p95", f"{v['latency_p50_ms']:.0f} / {v['latency_p95_ms']:.0f} ms"],
         ["dropped: unpaired / tracking behind", f"{v['dropped_unpaired']} / {v['dropped_behind']}"],
+        ["tracker per pair, p50 / p95 (the cameras deliver a pair every "
+         f"{1e3 / v['camera_fps']:.1f} ms)", f"{v['track_p50_ms']:.0f} / {v['track_p95_ms']:.0f} ms: at that speed at "
+                                             f"most {v['tracker_bound_share'] * 100:.0f} % of the pairs"],
         ["pairs without a pose", f"{v['lost_frames']}" + "".join(
             f"; {n}x {why}" for why, n in list(v.get("no_pose_reasons", {}).items())[:2])],
         ["CPU used by the process", f"{v['cpu_cores_used']:.2f} cores"],

@@ -5,6 +5,9 @@ uses for a real camera. Two of them opened with one ``start_s`` are a synchronis
 stereo pair. A file cannot take camera settings: ``set`` answers False, as a driver
 does for a property it does not support; what the file's decoder does take (its raw
 MJPG frames, ``CAP_PROP_FORMAT`` -1, as a webcam's MJPG stream gives them) is passed on.
+Each frame is stamped as a V4L2 driver stamps its buffers: ``get(CAP_PROP_POS_MSEC)`` is
+the time it was due on the monotonic clock [ms] (when it was "exposed"), so that a
+reader held up by a busy machine still gets the frame's own time, not its late arrival.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ class PacedVideoCapture:
         self._clock = clock
         self._start = clock() if start_s is None else float(start_s)
         self._n = 0
+        self._due = float("nan")          # the last frame read was due then [s]
         self.loop = loop
         self._decoder: dict = {}          # the decoder's properties set, again on each loop
 
@@ -48,6 +52,7 @@ class PacedVideoCapture:
                 self._cap.set(prop, value)
             ok, frame = self._cap.read()
         self._n += 1
+        self._due = due
         return ok, frame
 
     def set(self, prop, value) -> bool:
@@ -57,6 +62,8 @@ class PacedVideoCapture:
         return False
 
     def get(self, prop) -> float:
+        if prop == cv2.CAP_PROP_POS_MSEC:     # the driver's timestamp of the last frame read
+            return self._due * 1e3
         return self._cap.get(prop)
 
     def release(self) -> None:

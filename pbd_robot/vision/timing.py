@@ -166,13 +166,15 @@ class Observation:
 @dataclass(frozen=True)
 class TimedRecord:
     """What :class:`~pbd_robot.timed_tracker.TimedTracker` kept of one pair: the pose time
-    (the left frame's) [s], the pose found (also when it was not given: the first pair
-    after acquisition) and the outlines it rests on (empty when no pose was found)."""
+    (the left frame's) [s], the pose found (also when it was not given: a pair that could
+    not be timed yet, after acquisition), the outlines it rests on (empty when no pose was
+    found) and how far timing them may have moved the tip [m] (NaN: not estimated)."""
 
     index: int
     t_s: float
     pose: object                 # ToolPose
     observations: tuple[Observation, ...]
+    timing_error_m: float = float("nan")
 
 
 def observations_from(details, t_left_s: float, t_right_s: float, min_sigma_px: float = 0.0) -> tuple[Observation, ...]:
@@ -232,7 +234,7 @@ def refine_records(records, tracker, timing: CameraTiming, half_window_s: float 
     """Every pose of ``records`` again at its left frame's time, with the motion fitted to
     the poses on both sides (offline; better than live where the tool accelerates).
     The poses and the motion through them are refined in turn until no tip moves by more
-    than ``tol_m`` [m] (at most ``iterations`` rounds: the first pairs after acquisition,
+    than ``tol_m`` [m] (at most ``iterations`` rounds: the first pairs after an acquisition,
     found without a motion, need four or five). Returns one ToolPose per record (invalid
     ones as they were)."""
     Ts = [r.pose.T_cam_tool if r.observations else None for r in records]
