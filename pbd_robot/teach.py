@@ -46,7 +46,7 @@ from .errors import InputError, PbdError, TrackingError, UnreachableError
 from .preview import PreviewWriter, _LatestWorker
 from .tracker import Tracker, ToolPose
 from .vision.sources import FramePair, SourceFault, StereoSource, check_size
-from .timed_tracker import TimedTracker
+from .timed_tracker import MeasureWorkers, TimedTracker
 from .vision.time_offset import estimate_time_offset
 from .vision.timing import CameraTiming
 
@@ -59,6 +59,8 @@ class TeachSettings:
     """mode : "continuous" or "waypoints"; trigger : "key", "dwell" or "none"
     dwell_s, dwell_m : a dwell is the tool held within dwell_m [m] for dwell_s [s]
     preview_every : rewrite the preview every this many pairs
+    track_workers : pairs tracked at once, each in a thread of its own (OpenCV and numpy
+        release the GIL: two use both cores of a small machine); recorded in order
     max_duration_s : stop after this much source time [s] (None: until the source ends)
     trigger_events : continuous mode: the event names a trigger records in turn (default
         ``("mark",)``; a foot pedal switching a process: ``("process_on", "process_off")``)
@@ -71,6 +73,7 @@ class TeachSettings:
     preview_every: int = 10
     max_duration_s: float | None = None
     trigger_events: tuple[str, ...] = ("mark",)
+    track_workers: int = 1
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -85,6 +88,8 @@ class TeachSettings:
             raise InputError(f"trigger events must be names (letters, digits, _), got {self.trigger_events!r}")
         if int(self.preview_every) != self.preview_every or self.preview_every < 1:
             raise InputError(f"preview interval must be a positive number of frames, got {self.preview_every}")
+        if int(self.track_workers) != self.track_workers or not 1 <= self.track_workers <= 8:
+            raise InputError(f"tracking workers must be a whole number from 1 to 8, got {self.track_workers}")
 
 
 @dataclass(frozen=True)
@@ -397,37 +402,45 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     # the pipeline: the source's threads capture and decode, this loop tracks and records,
     # the preview is drawn and written in a thread of its own
     previews = _LatestWorker(preview.write) if preview is not None else None
+    ended = False
     try:
-        with DemoRecorder(out_path, meta, overwrite=overwrite) as rec:
+        with DemoRecorder(out_path, meta, overwrite=overwrite) as rec, \
+                MeasureWorkers(timed, settings.track_workers) as workers:
             try:
                 while True:
+                    # keep every worker busy with the newest pairs; record them in order
+                    while not ended and workers.free():
+                        try:
+                            pair = source.read()
+                        except SourceFault as e:
+                            stopped_by, fault, ended = str(e), True, True
+                            say(f"camera fault: {e}")
+                            break
+                        if pair is None:
+                            ended = True
+                            break
+                        if frames == 0 or pair.sizes != ((width, height), (width, height)):
+                            check_size(pair, width, height, source.name)
+                        if settings.max_duration_s is not None and t_first is not None \
+                                and pair.t_s - t_first > settings.max_duration_s:
+                            stopped_by, ended = "time limit", True
+                            break
+                        frames += 1
+                        t_first = pair.t_s if t_first is None else t_first
+                        t_last = pair.t_s
+                        T_pred = predict_pose(history, pair.t_s)
+                        workers.submit(pair, None if T_pred is None else ToolPose(T_pred))
+                    if not workers.in_flight:
+                        break
+                    pair = workers.oldest()
                     try:
-                        pair = source.read()
-                    except SourceFault as e:
-                        stopped_by, fault = str(e), True
-                        say(f"camera fault: {e}")
-                        break
-                    if pair is None:
-                        break
-                    if frames == 0 or pair.sizes != ((width, height), (width, height)):
-                        check_size(pair, width, height, source.name)
-                    if settings.max_duration_s is not None and t_first is not None \
-                            and pair.t_s - t_first > settings.max_duration_s:
-                        stopped_by = "time limit"
-                        break
-                    frames += 1
-                    t_first = pair.t_s if t_first is None else t_first
-                    t_last = pair.t_s
-                    T_pred = predict_pose(history, pair.t_s)
-                    previous = None if T_pred is None else ToolPose(T_pred)
-                    t_track = time.perf_counter()
-                    try:
-                        pose = timed.track(pair, previous)
+                        measured, seconds = workers.next()
+                        pose = timed.commit(measured)
                     except TrackingError as e:   # frames the tracker cannot use at all
                         raise InputError(f"{source.name}, frame {pair.index}: {e}") from None
-                    track_s.append(time.perf_counter() - t_track)
+                    track_s.append(seconds)
                     skews.append(abs(pair.skew_s - timed.timing.time_offset_s))
-                    if frames == 1:
+                    if len(track_s) == 1:
                         how = getattr(source, "timing", "")
                         say(f"{how + '; ' if how else ''}the right frame {pair.skew_s * 1e3:+.1f} ms after the left; "
                             f"clock offset {timed.timing.time_offset_s * 1e3:+.2f} ms "

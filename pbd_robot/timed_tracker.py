@@ -11,7 +11,11 @@ every pose with the motion on both sides.
 
 from __future__ import annotations
 
+import collections
 import copy
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -35,6 +39,21 @@ MAX_TIMING_ERROR_M = 0.3e-3
 HAND_SPEED_M_S = 0.5
 
 
+@dataclass(frozen=True, eq=False)
+class Measured:
+    """A pair measured by :meth:`TimedTracker.measure`, to be committed: the pose found
+    (at the left camera's view time), the tracker that found it (its ``last_details``),
+    dt_L (when the left camera saw the tool's rows after the frame's time [s]), whether
+    the gates were widened, and the motion it was measured with (None: none known)."""
+
+    pair: object
+    pose: ToolPose
+    tracker: object
+    dt_L: float
+    wide: bool
+    motion: Motion | None
+
+
 class TimedTracker:
     """Poses at the left frames' times from two free-running cameras (module docstring).
 
@@ -55,7 +74,7 @@ class TimedTracker:
         self.last_details = None
         self._history: list[tuple[float, np.ndarray, tuple]] = []     # (t [s], T_cam_tool, observations)
         self._seeds: list = []             # the pairs that seeded the motion, to be measured again
-        self._wide_tracker = tracker
+        self._lock = threading.RLock()     # the history, while measure reads it and commit writes it
         self._T_cams_cam = [np.eye(4), tracker.rig.T_cam2_cam]
         self._f = [tracker.rig.left.f_px, tracker.rig.right.f_px]
         self._min_sigma = float(getattr(tracker.config, "min_sigma_px", 0.0))
@@ -106,10 +125,12 @@ class TimedTracker:
     def _measure(self, pair, motion: Motion | None, start):
         """Track ``pair`` with the right camera's pose corrected for ``motion`` (and the
         streaks of the exposure modelled) when one is known, else from ``start``, widened
-        when no motion is known. Returns (pose, the tracker used, dt_L: when the left
-        camera saw the tool's rows after the left frame's time [s])."""
+        when no motion is known. Returns (pose, the tracker used (its ``last_details``
+        are this pair's), dt_L: when the left camera saw the tool's rows after the left
+        frame's time [s], whether the gates were widened). Writes nothing of this
+        object's: pairs may be measured in several threads at once (:meth:`measure`)."""
         t_L = float(pair.t_s)
-        tracker = self.tracker
+        tracker = copy.copy(self.tracker)          # its own last_details
         dt_L = 0.0
         if motion is not None:
             T_pred = motion.T_at([t_L - motion.t_s])[0]
@@ -128,13 +149,14 @@ class TimedTracker:
                                                                (dt_L, dt_R)))
             start = ToolPose(T_at_L)
         pose = tracker.track(pair.left, pair.right, start)
+        wide = False
         if not pose.valid and (motion is None or motion.p_coef.shape[1] < 2) \
                 and abs(pair.skew_s - self.timing.time_offset_s) > 1e-3:
             # no motion known yet: the right frame may show the tool several pixels off
             # its epipolar line; look again with the line widened by what a hand can move
-            pose = self._wide(abs(pair.skew_s - self.timing.time_offset_s)).track(pair.left, pair.right, start)
-            tracker = self._wide_tracker
-        return pose, tracker, dt_L
+            tracker = self._wide(abs(pair.skew_s - self.timing.time_offset_s))
+            pose, wide = tracker.track(pair.left, pair.right, start), True
+        return pose, tracker, dt_L, wide
 
     def track(self, pair, previous=None):
         """The tool's pose at ``pair.t_s`` (a ToolPose). ``previous``: a pose to search
@@ -144,25 +166,47 @@ class TimedTracker:
         can be brought to the left frame's time within MAX_TIMING_ERROR_M at the tip
         (:meth:`_timing_error`); otherwise it is withheld (``withheld`` True, the reason
         starting with "acquiring"), kept to seed the motion and measured again once the
-        motion is known. ``timing_error_m`` is the last pose's estimate."""
+        motion is known. ``timing_error_m`` is the last pose's estimate.
+
+        ``track`` is :meth:`measure` then :meth:`commit`."""
+        return self.commit(self.measure(pair, previous))
+
+    def measure(self, pair, previous=None) -> "Measured":
+        """The costly half of :meth:`track`: the pair's markers found and measured, with
+        the right camera's view moved by the motion through the poses committed so far.
+        Safe to call from several threads at once (each pair measured from the poses
+        committed when it starts); the results must be committed in the pairs' order."""
+        t_L = float(pair.t_s)
+        if not self.compensate:
+            tracker = copy.copy(self.tracker)
+            return Measured(pair, tracker.track(pair.left, pair.right, previous), tracker, 0.0, False, None)
+        with self._lock:
+            # the motion through the poses so far (also older ones, when the pairs come far
+            # apart): the search starts where it leads, with the right camera's view moved
+            # to the left frame's time
+            motion = self._motion(t_L)
+        pose, tracker, dt_L, wide = self._measure(pair, motion, previous)
+        return Measured(pair, pose, tracker, dt_L, wide, motion)
+
+    def commit(self, measured: "Measured"):
+        """The pose of a measured pair at its left frame's time (see :meth:`track`); the
+        pairs in their order."""
+        with self._lock:
+            return self._commit(measured)
+
+    def _commit(self, measured: "Measured"):
+        pair, pose, tracker, dt_L, wide, motion = (measured.pair, measured.pose, measured.tracker, measured.dt_L,
+                                                   measured.wide, measured.motion)
         t_L = float(pair.t_s)
         t_R_stamp = float(pair.t_right_s)
         self.withheld, self.timing_error_m = False, float("nan")
+        self.last_details = tracker.last_details
         if not self.compensate:
-            pose = self.tracker.track(pair.left, pair.right, previous)
-            self.last_details = self.tracker.last_details
             self._keep(pair, t_L, pose, observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma) if pose.valid else ())
             return pose
-        # the motion through the poses so far (also older ones, when the pairs come far
-        # apart): the search starts where it leads, with the right camera's view moved to
-        # the left frame's time
-        motion = self._motion(t_L)
-        pose, tracker, dt_L = self._measure(pair, motion, previous)
-        self.last_details = tracker.last_details
         if not pose.valid:
             self._keep(pair, t_L, pose, ())
             return pose
-        wide = tracker is self._wide_tracker and tracker is not self.tracker
         obs = observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma)
         # first guess at t_L: the pose found (it is at the left camera's view time)
         T0 = pose.T_cam_tool
@@ -235,7 +279,7 @@ class TimedTracker:
             if abs(times[k] - t) > 1e-9:
                 continue                                   # no longer in the history
             m = self._motion(t, causal=False)
-            pose, tracker, dt_L = self._measure(pair, m, ToolPose(Ts[k]))
+            pose, tracker, dt_L, _ = self._measure(pair, m, ToolPose(Ts[k]))
             if not pose.valid:
                 continue
             obs = observations_from(tracker.last_details, t, float(pair.t_right_s), self._min_sigma)
@@ -294,7 +338,6 @@ class TimedTracker:
         t.config = replace(cfg, match=replace(cfg.match, epipolar_tol_px=tol),
                            max_reproj_px=cfg.max_reproj_px + f * 0.5 * skew_s,
                            max_residual_m=cfg.max_residual_m + 0.3 * skew_s)
-        self._wide_tracker = t
         return t
 
     def _keep(self, pair, t_L, pose, obs, timing_error_m: float = float("nan")) -> None:
@@ -371,3 +414,55 @@ def track_recording(source, tracker, timing: CameraTiming = CameraTiming(), *, e
             offset, note = None, str(e)
     poses = refine_records(tt.records, tracker, timing) if compensate else [r.pose for r in tt.records]
     return OfflineTrack(tt.records, poses, timing, offset, note)
+
+
+# ------------------------------------------------------------------------ live pipeline
+
+class MeasureWorkers:
+    """Pairs measured by ``workers`` threads at once (:meth:`TimedTracker.measure`: its
+    image work is OpenCV's and numpy's, which release the GIL, so a second thread uses
+    the second core), handed back in the order they were submitted, for
+    :meth:`TimedTracker.commit`. With one worker each pair is measured when it is asked
+    for, in the caller's thread (no thread at all). Use it in a with-block."""
+
+    def __init__(self, timed: TimedTracker, workers: int = 1):
+        if int(workers) != workers or workers < 1:
+            raise InputError(f"tracking workers must be a positive whole number, got {workers!r}")
+        self.timed = timed
+        self.workers = int(workers)
+        self._pending: collections.deque = collections.deque()
+        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="track") if self.workers > 1 else None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._pending)
+
+    def free(self) -> bool:
+        """True when a worker could take another pair now."""
+        return len(self._pending) < self.workers
+
+    def submit(self, pair, previous=None) -> None:
+        job = None if self._pool is None else self._pool.submit(self._timed_measure, pair, previous)
+        self._pending.append((pair, previous, job))
+
+    def oldest(self):
+        """The pair :meth:`next` hands back next."""
+        return self._pending[0][0]
+
+    def next(self) -> tuple[Measured, float]:
+        """The oldest pair submitted, measured (waits for it), and the wall time its
+        measurement took [s]. Raises what the measurement raised."""
+        pair, previous, job = self._pending.popleft()
+        return self._timed_measure(pair, previous) if job is None else job.result()
+
+    def _timed_measure(self, pair, previous):
+        t0 = time.perf_counter()
+        m = self.timed.measure(pair, previous)
+        return m, time.perf_counter() - t0

@@ -82,17 +82,27 @@ def test_teach_keeps_every_sample_when_the_tool_leaves_the_view(tmp_path, tracke
     assert (tmp_path / "preview" / "preview.png").stat().st_size > 1000
 
 
-def test_pairs_not_timed_yet_are_acquiring_not_lost(tmp_path, tracker):
+@pytest.mark.parametrize("track_workers", [1, 2])
+def test_pairs_not_timed_yet_are_acquiring_not_lost(tmp_path, tracker, track_workers):
     """Free-running cameras (11 ms apart): the first pair, found with no motion known, is
-    withheld and the operator is told the tool is being acquired, not that it is lost."""
+    withheld and the operator is told the tool is being acquired, not that it is lost.
+    With two tracking workers the samples are recorded in order, near the truth."""
     from pbd_robot.sim.filming import WEBCAMS
     src = SimSource(hole_task(holes=1, seed=5), fps=30.0, seed=5, workers=2, duration_s=0.2, filming=WEBCAMS)
-    messages, lines = [], []
+    messages, lines, errors = [], [], []
+
+    def on_pose(pair, pose):
+        if pose.valid:
+            errors.append(np.linalg.norm(pose.T_cam_tool[:3, 3] - pair.truth[:3, 3]))
+
+    out = tmp_path / "demo.jsonl"
     with src:
-        result = teach(src, tracker, tmp_path / "demo.jsonl", TeachSettings(trigger="none"),
-                       on_message=messages.append, on_status=lambda s: lines.append(s.line()))
+        result = teach(src, tracker, out, TeachSettings(trigger="none", track_workers=track_workers),
+                       on_message=messages.append, on_status=lambda s: lines.append(s.line()), on_pose=on_pose)
     assert result.samples >= 1 and result.lost_frames >= 1
-    assert result.samples + result.lost_frames == result.frames
+    assert result.samples + result.lost_frames == result.frames == 7
+    t = read_demo(out).demo.times
+    assert len(t) == result.samples and np.all(np.diff(t) > 0) and max(errors) < 0.6e-3, (t, errors)
     assert not any("TRACKING LOST" in m or "bring the tool back" in m for m in messages + lines), messages
     assert any(m.startswith("ACQUIRING at t = 0.00 s") for m in messages), messages
     assert "ACQUIRING" in lines[0] and any("to acquire)" in m for m in messages), messages

@@ -244,6 +244,57 @@ def test_pairs_far_apart_are_timed_from_older_poses_or_withheld(rig_tool, speed,
         assert late and max(w[2] for w in late) > MAX_TIMING_ERROR_M, withheld
 
 
+def test_measure_workers_measure_pairs_at_once_and_hand_them_back_in_order(rig_tool):
+    """Two workers: two pairs are measured at the same time (a barrier only both together
+    pass), the results come back in the order submitted, and what the measurement
+    raised is raised by next(); the real tracker through them poses rendered skewed
+    pairs as well as one at a time."""
+    import threading
+    from pbd_robot.errors import TrackingError
+    from pbd_robot.timed_tracker import MeasureWorkers
+
+    class Fake:
+        def __init__(self):
+            self.barrier = threading.Barrier(2, timeout=10.0)
+
+        def measure(self, pair, previous):
+            self.barrier.wait()              # breaks (and raises) unless two run at once
+            if pair == "bad":
+                raise TrackingError("bad pair")
+            return pair
+
+    with MeasureWorkers(Fake(), 2) as w:
+        got = []
+        for batch in (("a", "b"), ("c", "d")):
+            for p in batch:
+                assert w.free()
+                w.submit(p)
+            assert not w.free() and w.oldest() == batch[0]
+            got += [w.next()[0], w.next()[0]]
+        assert got == ["a", "b", "c", "d"]
+        w.submit("bad")
+        w.submit("e")
+        with pytest.raises(TrackingError, match="bad pair"):
+            w.next()
+        assert w.next()[0] == "e"
+    with pytest.raises(InputError, match="tracking workers"):
+        MeasureWorkers(Fake(), 0)
+    rig, tool = rig_tool
+    pairs = _render_moving(rig, tool, Sweep(0.1), 6, Filming(phase_s=0.011, exposure_s=0.008))
+    tt = TimedTracker(Tracker(rig, tool))
+    poses = []
+    with MeasureWorkers(tt, 2) as w:
+        for p in pairs:
+            if not w.free():
+                poses.append(tt.commit(w.next()[0]))
+            w.submit(p)
+        while w.in_flight:
+            poses.append(tt.commit(w.next()[0]))
+    assert [r.index for r in tt.records] == [p.index for p in pairs]
+    err = [np.linalg.norm(q.T_cam_tool[:3, 3] - p.truth[:3, 3]) for q, p in zip(poses, pairs) if q.valid]
+    assert len(err) >= 3 and max(err) < 0.5e-3, err
+
+
 def test_motion_blur_modelled_in_the_outline_fit(rig_tool):
     """0.3 m/s, 8 ms exposure: each marker a 3-4 px streak. Told how far each centre ray
     turns over the exposure, the fit's centres are nearer the truth along the motion

@@ -39,6 +39,7 @@ class Sizes:
     occlusion_frames: int = 100
     speed_frames: int = 40
     live_seconds: float = 60.0
+    live_workers: int = 1
 
 
 QUICK = Sizes(poses=40, boards=15, lighting_frames=6, ghost_frames=20, occlusion_frames=20, speed_frames=10,
@@ -189,7 +190,7 @@ def run(sizes: Sizes = Sizes(), seed: int = 0, show_progress: bool = True, only:
     if "speed" in want:
         results["speed"] = speed_test(rig, tool, tracker, sizes.speed_frames, seed, rng)
     if "live" in want:
-        results["live"] = live_test(rig, tool, sizes.live_seconds, seed=seed)
+        results["live"] = live_test(rig, tool, sizes.live_seconds, seed=seed, track_workers=sizes.live_workers)
     return results
 
 
@@ -315,7 +316,7 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
 
 
 def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float = 30.0, seed: int = 0,
-              workers: int = 2) -> dict:
+              workers: int = 2, track_workers: int = 1) -> dict:
     """``teach`` from two 1080p cameras at real rate: a clip of the synthetic rig (the
     tool circling 15 mm in ``clip_s``, a closed loop) rendered to two MJPG videos and
     served by :class:`~pbd_robot.sim.camera_standin.PacedVideoCapture` through
@@ -325,7 +326,8 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
     pushed out because tracking fell behind), latency from a frame's time (the
     stand-in's driver stamp, as V4L2 gives) to its sample, the tracker's time per pair
     in the same run, the process's CPU use and the machine's load, and what decoding a
-    frame costs alone (:func:`decode_cost`, before the run)."""
+    frame costs alone (:func:`decode_cost`, before the run). ``workers``: processes
+    rendering the clip; ``track_workers``: teach's tracking threads."""
     import tempfile
     from pathlib import Path
 
@@ -379,12 +381,14 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
         load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
         cpu0, wall0 = time.process_time(), time.perf_counter()
         with source:
-            result = teach(source, tracker, Path(tmp) / "live.jsonl", TeachSettings(trigger="none", max_duration_s=seconds),
+            result = teach(source, tracker, Path(tmp) / "live.jsonl", TeachSettings(trigger="none", max_duration_s=seconds,
+                                                                                   track_workers=track_workers),
                            on_pose=on_pose)
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
     delivered = int(round(result.duration_s * fps)) + 1
     return {"seconds": result.duration_s, "camera_fps": fps, "frames_delivered_per_camera": delivered,
+            "track_workers": track_workers,
             "pairs_tracked": result.frames, "samples": result.samples, "lost_frames": result.lost_frames,
             "tracked_share": result.samples / delivered, "dropped_unpaired": result.dropped_pairs,
             "dropped_behind": result.late_frames, "rate_pairs_per_s": result.samples / max(result.duration_s, 1e-9),
@@ -429,7 +433,8 @@ def decode_cost(path: str, frames: int = 30) -> dict:
 
 
 def _report_live(v: dict) -> str:
-    return format_table(f"Live: teach from two 1080p cameras at {v['camera_fps']:g} fps for {v['seconds']:.0f} s "
+    return format_table(f"Live: teach from two 1080p cameras at {v['camera_fps']:g} fps for {v['seconds']:.0f} s, "
+                        f"{v.get('track_workers', 1)} tracking worker(s) "
                         f"(camera stand-in: MJPG video served at real rate through CameraSource; load average "
                         f"{v['load_average_1min'][0]:.1f} -> {v['load_average_1min'][1]:.1f} on {v['cores']} cores)",
                         ["figure", "value"], [
@@ -517,7 +522,7 @@ def _report_speed(sp: dict) -> str:
 
 def main(quick: bool = False, seed: int = 0, out: str | None = None, poses: int | None = None,
          only: tuple[str, ...] | None = None, lighting_frames: int | None = None,
-         live_seconds: float | None = None) -> int:
+         live_seconds: float | None = None, live_workers: int | None = None) -> int:
     sizes = QUICK if quick else Sizes()
     if poses:
         sizes = Sizes(**{**sizes.__dict__, "poses": poses})
@@ -525,6 +530,8 @@ def main(quick: bool = False, seed: int = 0, out: str | None = None, poses: int 
         sizes = Sizes(**{**sizes.__dict__, "lighting_frames": lighting_frames})
     if live_seconds:
         sizes = Sizes(**{**sizes.__dict__, "live_seconds": live_seconds})
+    if live_workers:
+        sizes = Sizes(**{**sizes.__dict__, "live_workers": live_workers})
     results = run(sizes, seed, only=only)
     print(report(results))
     path = write_results("tracking", results, out)

@@ -42,6 +42,9 @@ def register(commands, groups) -> None:
     p.add_argument("--time-offset-ms", type=float,
                    help="the right camera's clock minus the left one's [ms] (default: stereo.yaml's time_offset_s, "
                         "else estimated from the moving tool while teaching)")
+    p.add_argument("--track-workers", type=int, default=1, metavar="N",
+                   help="pairs tracked at once, each in a thread of its own, recorded in order (default 1; 2 uses "
+                        "both cores of a small machine where the tracker is slower than the cameras)")
     p.add_argument("--max-duration-s", type=float, help="stop after this long [s]")
     p.add_argument("--seed", type=int, default=0, help="sim: seed of the operator's tremor and the sensor noise")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
@@ -106,6 +109,7 @@ def _teach(args) -> int:
     settings = TeachSettings(mode=args.mode, trigger=trigger,
                              dwell_s=args.dwell_s, dwell_m=args.dwell_tolerance_mm * 1e-3,
                              preview_every=args.preview_every, max_duration_s=args.max_duration_s,
+                             track_workers=args.track_workers,
                              trigger_events=tuple(n.strip() for n in args.trigger_events.split(",") if n.strip()))
     reach = None
     from ..handeye_files import load_handeye

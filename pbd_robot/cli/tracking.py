@@ -73,6 +73,7 @@ def register(commands, groups) -> None:
     p.add_argument("--only", help="comma-separated sections: accuracy, lighting, ghosts, occlusion, speed, live "
                                   "(default all)")
     p.add_argument("--live-seconds", type=float, help="length of the live test [s] (default 60)")
+    p.add_argument("--live-workers", type=int, help="the live test's tracking workers (teach --track-workers; default 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="JSON file (default bench_results/tracking.json)")
     p.add_argument("--motion", action="store_true",
@@ -100,7 +101,8 @@ def _bench_tracking(args) -> int:
         if unknown:
             raise InputError(f"--only {args.only!r}: unknown section {unknown[0]!r}; sections are "
                              f"{', '.join(tracking.SECTIONS)}")
-    return tracking.main(args.quick, args.seed, args.out, args.poses, only, args.lighting_frames, args.live_seconds)
+    return tracking.main(args.quick, args.seed, args.out, args.poses, only, args.lighting_frames, args.live_seconds,
+                         args.live_workers)
 
 
 def _bench_switch(args) -> int:
