@@ -403,6 +403,7 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
     # the preview is drawn and written in a thread of its own
     previews = _LatestWorker(preview.write) if preview is not None else None
     ended = False
+    read_up_to = getattr(source, "read_up_to", None)
     try:
         with DemoRecorder(out_path, meta, overwrite=overwrite) as rec, \
                 MeasureWorkers(timed, settings.track_workers) as workers:
@@ -411,7 +412,10 @@ def teach(source: StereoSource, tracker: Tracker, out_path: str | os.PathLike, s
                     # keep every worker busy with the newest pairs; record them in order
                     while not ended and workers.free():
                         try:
-                            pair = source.read()
+                            # a live source that keeps its frames: the newest pair the motion
+                            # so far predicts for the local search (timed.follows_until)
+                            until = timed.follows_until() if read_up_to is not None else None
+                            pair = source.read() if until is None else read_up_to(until)
                         except SourceFault as e:
                             stopped_by, fault, ended = str(e), True, True
                             say(f"camera fault: {e}")

@@ -37,6 +37,9 @@ REACH_S = 0.5
 MAX_TIMING_ERROR_M = 0.3e-3
 #: with no earlier pose within reach, the motion is bounded by what a hand can do [m/s]
 HAND_SPEED_M_S = 0.5
+#: with one pose known, the next pair to follow it comes within this [s] (a 30 fps
+#: camera's next frame, with some jitter; see TimedTracker.follows_until)
+NEXT_PAIR_S = 0.045
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,6 +244,21 @@ class TimedTracker:
             return ToolPose(None, reason=f"acquiring: the cameras saw the tool {apart:.1f} ms apart and {why}")
         return pose
 
+    def follows_until(self) -> float | None:
+        """The latest pair time [s] the motion through the poses so far predicts well
+        enough for the tracker's local search: one frame after the newest pose when it
+        is the only one within reach (a still tool is all that is known), the motion's
+        window after it when more are; None when the last pair had no pose (lost: the
+        newest pair is searched). A live source that keeps its frames serves
+        the newest pair up to then (``CameraSource.read_up_to``): a tracker behind its
+        cameras then catches up through pairs it can follow instead of losing the tool."""
+        with self._lock:
+            if not self._history or not self.records or not self.records[-1].observations:
+                return None                # lost (the last pair had no pose): the newest pair
+            t_new = self._history[-1][0]
+            near = sum(1 for h in self._history if t_new - h[0] <= REACH_S)
+            return t_new + (NEXT_PAIR_S if near < 2 else 2.0 * self.half_window_s)
+
     def _timing_error(self, t_L: float, T: np.ndarray, obs) -> tuple[float, str]:
         """How far [m] the tip of the pose ``T`` at ``t_L`` may be off because its outlines,
         seen at other times, were brought to ``t_L`` with a motion not known exactly; and
@@ -316,11 +334,14 @@ class TimedTracker:
 
     def _rerefine(self) -> bool:
         """The poses kept for the motion model refined again with the motion fitted on both
-        sides of them, now that a newer pose is known (what is given is not changed)."""
+        sides of them, now that a newer pose is known (what is given is not changed): the
+        three before the newest."""
         if len(self._history) < 2:
             return False
         before = list(self._history)
-        for i in range(len(self._history) - 1):
+        # the newest pose is in the motion of the three before it at most (the window,
+        # or the nearest three when the pairs are far apart); older ones keep theirs
+        for i in range(max(0, len(self._history) - 4), len(self._history) - 1):
             t, T, obs = self._history[i]
             m = self._motion(t, causal=False, history=before)
             T2, _ = refine_timed(T, obs, self.timing, t, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)

@@ -151,6 +151,25 @@ def test_gain_refused_by_the_driver_is_reported_and_a_slow_reader_skips_to_the_n
     assert src.overruns >= 15
 
 
+def test_read_up_to_serves_the_newest_pair_up_to_a_time_from_the_frames_kept():
+    """A tracker behind its cameras asks for the newest pair up to a time (what its motion
+    can follow): it gets one from the frames kept, not the newest; the frames before it
+    are counted as dropped; a time before every frame kept gives the oldest one."""
+    caps = {0: FakeCapture(0.01), 1: FakeCapture(0.01)}
+    src = CameraSource(["0", "1"], CameraSettings(pair_tolerance_s=0.004), capture_factory=lambda d: caps[d])
+    with src:
+        first = src.read()
+        time.sleep(0.3)                                  # 30 frames come meanwhile
+        before = src.overruns
+        pair = src.read_up_to(first.t_s + 0.055)
+        assert first.t_s + 0.04 <= pair.t_s <= first.t_s + 0.055 + 1e-9, (first.t_s, pair.t_s)
+        assert src.overruns - before >= 4                # the left frames in between (and the rights)
+        older = src.read_up_to(first.t_s)                # all later: the next one kept
+        assert 0.005 <= older.t_s - pair.t_s <= 0.015
+        newest = src.read()
+        assert time.monotonic() - (src.t0_s + newest.t_s) < 0.03
+
+
 def test_paced_video_capture_serves_a_file_at_its_frame_rate(tmp_path):
     from pbd_robot.sim.camera_standin import paced_stereo_factory
     paths = []

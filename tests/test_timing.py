@@ -251,7 +251,7 @@ def test_measure_workers_measure_pairs_at_once_and_hand_them_back_in_order(rig_t
     pairs as well as one at a time."""
     import threading
     from pbd_robot.errors import TrackingError
-    from pbd_robot.timed_tracker import MeasureWorkers
+    from pbd_robot.timed_tracker import NEXT_PAIR_S, MeasureWorkers
 
     class Fake:
         def __init__(self):
@@ -282,6 +282,10 @@ def test_measure_workers_measure_pairs_at_once_and_hand_them_back_in_order(rig_t
     rig, tool = rig_tool
     pairs = _render_moving(rig, tool, Sweep(0.1), 6, Filming(phase_s=0.011, exposure_s=0.008))
     tt = TimedTracker(Tracker(rig, tool))
+    assert tt.follows_until() is None                  # nothing known: any pair
+    tt.track(pairs[0])
+    assert tt.follows_until() == pytest.approx(pairs[0].t_s + NEXT_PAIR_S)    # one pose: the next frame
+    tt.reset()
     poses = []
     with MeasureWorkers(tt, 2) as w:
         for p in pairs:
@@ -293,6 +297,9 @@ def test_measure_workers_measure_pairs_at_once_and_hand_them_back_in_order(rig_t
     assert [r.index for r in tt.records] == [p.index for p in pairs]
     err = [np.linalg.norm(q.T_cam_tool[:3, 3] - p.truth[:3, 3]) for q, p in zip(poses, pairs) if q.valid]
     assert len(err) >= 3 and max(err) < 0.5e-3, err
+    assert tt.follows_until() == pytest.approx(pairs[-1].t_s + 2 * tt.half_window_s)   # its motion's window
+    blank = FramePair(99, pairs[-1].t_s + 0.033, np.zeros_like(pairs[0].left), np.zeros_like(pairs[0].right))
+    assert not tt.track(blank).valid and tt.follows_until() is None                  # lost: the newest pair
 
 
 def test_motion_blur_modelled_in_the_outline_fit(rig_tool):

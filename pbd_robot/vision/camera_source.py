@@ -109,7 +109,7 @@ class _Grabber(threading.Thread):
     """Reads one capture as fast as it delivers; keeps the newest frames with their
     arrival time (monotonic clock [s])."""
 
-    def __init__(self, cap, what: str, keep: int = 8):
+    def __init__(self, cap, what: str, keep: int = 32):
         super().__init__(daemon=True, name=f"grab {what}")
         self.cap, self.what = cap, what
         self.frames: collections.deque = collections.deque(maxlen=keep)
@@ -169,6 +169,14 @@ class _Grabber(threading.Thread):
                 self.frames.popleft()
                 self.overruns += 1
 
+    def skip_to(self, t_s: float) -> None:
+        """Drop the frames before the newest one at or before ``t_s`` (counted as
+        overruns); all are kept when none is that old."""
+        with self.lock:
+            while len(self.frames) > 1 and self.frames[1][0] <= t_s:
+                self.frames.popleft()
+                self.overruns += 1
+
     def take_oldest(self):
         with self.lock:
             return self.frames[0] if self.frames else None
@@ -182,8 +190,10 @@ class _Grabber(threading.Thread):
             return list(self.frames)
 
     def drop_through(self, k: int) -> None:
-        """Drop the k + 1 oldest frames."""
+        """Drop the k + 1 oldest frames: the k-th is used, those before it were not read
+        (counted as overruns)."""
         with self.lock:
+            self.overruns += min(k, len(self.frames))
             for _ in range(min(k + 1, len(self.frames))):
                 self.frames.popleft()
 
@@ -273,12 +283,26 @@ class CameraSource:
         self._grabbers = []
 
     def read(self) -> FramePair | None:
+        """The newest pair (``settings.newest``; else the oldest not read yet)."""
+        return self._read(None)
+
+    def read_up_to(self, t_s: float) -> FramePair | None:
+        """The newest pair whose left frame's time is at most ``t_s`` (the pairs' clock
+        [s]); the oldest not read yet when they are all later. For a tracker whose motion
+        model predicts only so far ahead: it takes the pairs it can follow and catches up
+        through the frames kept (about a second), rather than jumping to the newest and
+        searching from scratch."""
+        return self._read(t_s)
+
+    def _read(self, up_to_s: float | None) -> FramePair | None:
         if not self._grabbers:
             raise InputError(f"{self.name}: not open (use it in a with-block)")
         tol = self.settings.pair_tolerance_s
         while True:
             now = time.monotonic()
-            if self.settings.newest:
+            if up_to_s is not None and self._t0 is not None:
+                self._grabbers[0].skip_to(up_to_s + self._t0)
+            elif self.settings.newest:
                 # the newest left frame, and the right ones that can still be its partner
                 self._grabbers[0].skip_to_newest(1)
                 self._grabbers[1].skip_to_newest(2)
