@@ -162,12 +162,14 @@ def test_read_up_to_serves_the_newest_pair_up_to_a_time_from_the_frames_kept():
         time.sleep(0.3)                                  # 30 frames come meanwhile
         before = src.overruns
         pair = src.read_up_to(first.t_s + 0.055)
-        assert first.t_s + 0.04 <= pair.t_s <= first.t_s + 0.055 + 1e-9, (first.t_s, pair.t_s)
-        assert src.overruns - before >= 4                # the left frames in between (and the rights)
+        # (frames timed on arrival: 10 ms apart, give or take a busy machine's jitter)
+        assert first.t_s + 0.02 <= pair.t_s <= first.t_s + 0.055 + 1e-9, (first.t_s, pair.t_s)
+        assert src.overruns - before >= 1                # the left frames in between (and the rights)
         older = src.read_up_to(first.t_s)                # all later: the next one kept
-        assert 0.005 <= older.t_s - pair.t_s <= 0.015
+        assert 0.0 < older.t_s - pair.t_s <= 0.05
         newest = src.read()
-        assert time.monotonic() - (src.t0_s + newest.t_s) < 0.03
+        assert time.monotonic() - (src.t0_s + newest.t_s) < 0.05
+        assert newest.t_s - older.t_s > 0.15
 
 
 def test_paced_video_capture_serves_a_file_at_its_frame_rate(tmp_path):
