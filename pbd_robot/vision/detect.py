@@ -601,14 +601,22 @@ def polar_circles(image: np.ndarray, camera, candidates: np.ndarray, config: Det
         s_d = s[:, 2:-2]
         if it < 2:
             radius, w = _edge_radii(low, s_d, None, 0)
-            u_near, v_near, r_near = u, v, r
         else:
             edge, w = _limb_edges(prof, offsets, float(np.hypot(config.blur_px, _REMAP_SIGMA)), 6)
             radius = r[:, None] + edge
         fit, rms, share = _fit_outline(radius, w, theta)
-        u, v, r = u + fit[:, 0], v + fit[:, 1], np.maximum(fit[:, 2], 1.0)
-    # the limb model moves an outline a pixel or two at most: further, it took something else
-    near = (np.hypot(u - u_near, v - v_near) < 0.15 * r_near + 1.0) & (np.abs(r - r_near) < 0.1 * r_near + 1.0)
+        if it < 2:
+            u_near, v_near, r_near, rms_near, share_near = u + fit[:, 0], v + fit[:, 1], np.maximum(fit[:, 2], 1.0), rms, share
+            u, v, r = u_near, v_near, r_near
+        else:
+            # the limb model moves an outline a pixel or two at most: further, it is not a
+            # sphere's limb (a streak of motion blur, a neighbour): the steepest difference stays
+            u, v, r = u + fit[:, 0], v + fit[:, 1], np.maximum(fit[:, 2], 1.0)
+            near = (np.hypot(u - u_near, v - v_near) < 0.15 * r_near + 1.0) & (np.abs(r - r_near) < 0.1 * r_near + 1.0)
+            u, v, r = np.where(near, u, u_near), np.where(near, v, v_near), np.where(near, r, r_near)
+            # the support of the outline as the steepest differences found it (the limb
+            # model's weights, squared contrasts, vary more around an outline)
+            rms, share = np.where(near, rms, rms_near), share_near
     # the coherence of the steepest differences at the outline or up to 1 px inside it
     # (shading steepens just inside a limb)
     j = np.round((r[:, None] - s_d[:, :1]) / 0.5).astype(int) + np.arange(-2, 1)[None, :]
@@ -619,7 +627,7 @@ def polar_circles(image: np.ndarray, camera, candidates: np.ndarray, config: Det
     for i in np.argsort(-F)[: config.polar_max_circles]:
         uv = np.array([u[i], v[i]])
         radius_px = float(r[i])
-        if not (near[i] and F[i] >= config.polar_min_f and config.r_min_px * 0.7 <= radius_px <= config.r_max_px * 1.3
+        if not (F[i] >= config.polar_min_f and config.r_min_px * 0.7 <= radius_px <= config.r_max_px * 1.3
                 and share[i] >= config.min_coverage):
             continue
         n_edges = int(round(share[i] * n_angles))
