@@ -18,6 +18,7 @@ measurement and refinement as above from it.
 from __future__ import annotations
 
 import copy
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -241,14 +242,16 @@ class Tracker:
             return ToolPose(None, reason="local search found too few markers")
         residual, P_tri = self._fit_residual(T, obs, stereo)
         max_residual = cfg.max_residual_m if len(stereo) > 3 else 0.6 * cfg.max_residual_m   # 3 points: stricter
-        while residual > max_residual and len(stereo) > 3:
-            # one marker fitted wrong in both images alike (an outline overlapping another
-            # sphere's), so its observations agree with a wrong point: leave out the marker
-            # furthest from the tool model and fit the rest again
+        while residual > max_residual and len(stereo) > 3 and not local:
+            # from scratch, one marker fitted wrong in both images alike (an outline
+            # overlapping another sphere's), so its observations agree with a wrong point:
+            # leave out the marker furthest from the tool model and fit the rest again.
+            # (Not from the previous pose: there such a pair is left to the next one; in
+            # `demo` the poses so kept put 2.2 mm kinks into the demonstration.)
             worst = stereo[int(np.argmax(np.linalg.norm(transform_points(T, tool_P[stereo]) - P_tri, axis=1)))]
             T, keys, err, stereo = self._refine(T, obs, [key for key in keys if key[1] != worst])
             markers_used = sorted({k for _, k in keys})
-            if len(stereo) < 3 or (local and len(markers_used) < min(4, len(tool_P))):
+            if len(stereo) < 3:
                 return ToolPose(None, reason=f"marker fit residual {residual*1e3:.2f} mm exceeds {max_residual*1e3:.2f} mm")
             residual, P_tri = self._fit_residual(T, obs, stereo)
             max_residual = cfg.max_residual_m if len(stereo) > 3 else 0.6 * cfg.max_residual_m
@@ -280,14 +283,18 @@ class Tracker:
     def _coarse_circles(self, images, noise, thorough: bool) -> tuple[list[Circle], list[Circle]]:
         """Per image, circle candidates of the reduced image (Hough), each checked and
         located by its coherent edge (:func:`~pbd_robot.vision.detect.polar_circles`, all
-        at once) or, ``thorough``, refined from its edge one by one (RANSAC over edge points)."""
-        out = []
-        for c, img in enumerate(images):
+        at once) or, ``thorough``, refined from its edge one by one (RANSAC over edge points).
+        The right image in a second thread while this one does the left (OpenCV and the
+        large array operations release the GIL)."""
+        def one(c: int) -> list[Circle]:
             cfg = adapted_to_noise(self._detector, noise[c])
-            candidates = hough_candidates(img, cfg if thorough else replace(cfg, hough_param2=cfg.polar_hough_param2))
-            out.append(refine_circles(img, self._lookup[c], candidates, cfg) if thorough
-                       else polar_circles(img, self._lookup[c], candidates, cfg))
-        return tuple(out)
+            candidates = hough_candidates(images[c], cfg if thorough else replace(cfg, hough_param2=cfg.polar_hough_param2))
+            return (refine_circles(images[c], self._lookup[c], candidates, cfg) if thorough
+                    else polar_circles(images[c], self._lookup[c], candidates, cfg))
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            right = pool.submit(one, 1)
+            left = one(0)
+            return left, right.result()
 
     def _track_from_scratch(self, images, noise) -> ToolPose:
         """Coarse to fine: the fast check of the circle candidates first, the thorough
