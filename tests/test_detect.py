@@ -96,3 +96,25 @@ def test_centres_without_bias_from_the_light(setup, name, max_px, median_px):
         errs.append([f.circle.uv - uv if f.circle is not None else [np.nan, np.nan] for f, uv in zip(fits, uv_true)])
     bias = np.hypot(*np.nanmean(np.array(errs), axis=0).T)
     assert np.max(bias) < max_px and np.median(bias) < median_px, bias
+
+
+@pytest.mark.parametrize("name, max_px, max_deg", [("office", 0.15, 5.0), ("backlit", 0.4, 15.0)])
+def test_light_carried_from_fit_to_fit(setup, name, max_px, max_deg):
+    """A fit given the light a previous fit of the marker found (``MarkerFit.light``, as
+    the tracker passes it on from frame to frame) fits the outline once with it and
+    returns it a step further: frame by frame it stays near the renderer's light and the
+    centres stay unbiased. Measured over frames 2-4: office, light 0.7-2 deg off, mean
+    centre error per marker <= 0.11 px; back light 3-9.5 deg, <= 0.31 px (the fit that
+    finds the light anew, from the true outline: <= 0.25 px)."""
+    light_cam = LIGHTING_CONDITIONS[name].direction_cam
+    lights, errs = None, []
+    for seed in range(4):
+        fits, uv_true, _ = _fit(setup, LIGHTING_CONDITIONS[name], seed=30 + seed, offset_px=0.3, lights=lights)
+        assert all(f.light is not None and abs(np.linalg.norm(f.light) - 1) < 1e-6 for f in fits)
+        if seed:
+            angle = np.degrees(np.arccos(np.clip([f.light @ light_cam for f in fits], -1, 1)))
+            assert np.all(angle < max_deg), angle
+            errs.append([f.circle.uv - uv if f.circle is not None else [np.nan, np.nan] for f, uv in zip(fits, uv_true)])
+        lights = np.array([f.light for f in fits])
+    bias = np.hypot(*np.nanmean(np.array(errs), axis=0).T)
+    assert np.all(np.isfinite(bias)) and np.max(bias) < max_px, bias

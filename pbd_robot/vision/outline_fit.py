@@ -38,6 +38,7 @@ the centre along the motion by up to a fifth of the streak.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -47,6 +48,7 @@ from scipy.special import ndtr
 from .detect import Circle, DetectorConfig
 
 _N_SHADE, _N_BG = 9, 3
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
 _PIXEL_SIGMA = 0.29    # a pixel's area as a Gaussian footprint (a 1-px box has sigma 0.29) [px]
 #: means of the shading basis (1, q1, q2, nz, rho^2, q1^2 - q2^2, q1 q2, q1 nz, q2 nz) over
 #: the disc and around the limb (rho = 0.9): contrast figures from the coefficients
@@ -82,20 +84,25 @@ def _limb_table() -> tuple[np.ndarray, np.ndarray]:
 
 _LIMB_H, _LIMB_DH = (x.astype(np.float32) for x in _limb_table())
 _LIMB_H_STEP, _LIMB_DH_STEP = np.diff(_LIMB_H, append=_LIMB_H[-1]), np.diff(_LIMB_DH, append=_LIMB_DH[-1])
+#: the blurred silhouette Phi(-t) on the same grid (interpolated to ~3e-6; 1 and 0 beyond its ends)
+_EDGE = ndtr(-(_LIMB_T0 + _LIMB_DT * np.arange(_LIMB_N))).astype(np.float32)
+_EDGE_STEP = np.diff(_EDGE, append=_EDGE[-1])
 
 
-def _limb(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(h(t), h'(t)): the blurred sqrt(-t)+ and its slope; asymptotic below the table."""
+def _limb(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Phi(-t), h(t), h'(t)): the blurred silhouette, the blurred sqrt(-t)+ and its
+    slope, interpolated in their tables (one index for the three); h asymptotic below."""
     x = (t - _LIMB_T0) * (1.0 / _LIMB_DT)
     np.clip(x, 0.0, _LIMB_N - 1.0001, out=x)
-    i = x.astype(np.intp)
-    w = x - i
+    w, i = np.modf(x)
+    i = i.astype(np.intp)
+    C = _EDGE[i] + w * _EDGE_STEP[i]
     h = _LIMB_H[i] + w * _LIMB_H_STEP[i]
     dh = _LIMB_DH[i] + w * _LIMB_DH_STEP[i]
     if t.min() < _LIMB_T0:
         far = t < _LIMB_T0
         h[far], dh[far] = _limb_far(-t[far])
-    return h, dh
+    return C, h, dh
 
 
 @dataclass(frozen=True)
@@ -108,6 +115,9 @@ class MarkerFit:
     contrast : mean of the disc minus the background [noise sigmas], signed
     limb_contrast : the disc near its limb (rho = 0.9) minus the background [noise sigmas]
     saturated : share of the disc's pixels at 255
+    light : (3,) unit direction towards the light at this marker (camera frame) for the
+        terminator of the next fit of it: a fit given it holds it and returns it updated
+        by one Gauss-Newton step (see :func:`measure_markers_many`); None when unknown
     """
 
     circle: Circle | None
@@ -116,6 +126,7 @@ class MarkerFit:
     limb_contrast: float
     saturated: float
     reason: str = ""
+    light: np.ndarray | None = None
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -130,6 +141,17 @@ def _tangent_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     e1 = _unit(np.where((np.abs(x) < 0.9)[:, None], np.stack([o, z, -y], axis=1), np.stack([-z, o, x], axis=1)))
     u, v, w = e1[:, 0], e1[:, 1], e1[:, 2]
     return e1, np.stack([y * w - z * v, z * u - x * w, x * v - y * u], axis=1)
+
+
+def _light_in_camera(lam: np.ndarray, e1: np.ndarray, e2: np.ndarray, ax: np.ndarray) -> np.ndarray:
+    """A light direction (K, 3) from the basis of (q1, q2, nz) (the surface normal's
+    components along e1, e2 and towards the camera, -ax) into the camera frame."""
+    return lam[:, :1] * e1 + lam[:, 1:2] * e2 - lam[:, 2:3] * ax
+
+
+def _light_in_basis(light: np.ndarray, e1: np.ndarray, e2: np.ndarray, ax: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`_light_in_camera`."""
+    return np.stack([(light * e1).sum(axis=1), (light * e2).sum(axis=1), -(light * ax).sum(axis=1)], axis=1)
 
 
 class _Crops:
@@ -173,8 +195,9 @@ class _Crops:
         xy = np.zeros((len(kk), 2))
         for j, job in enumerate(jobs):
             at = jk == j
-            vals[at] = job[0][yy[at], xx[at]]
-            xy[at] = job[1][yy[at], xx[at]]
+            flat = yy[at] * job[0].shape[1] + xx[at]
+            vals[at] = job[0].reshape(-1)[flat]
+            xy[at] = job[1].reshape(-1, 2)[flat]
         blurred = None
         if extra_blur > 0:
             blurred = np.zeros(len(kk), np.float32)
@@ -197,16 +220,28 @@ class _Crops:
         self.present[kk, col] = True
         self.d = padded(vals, np.float32)
         self.d_blurred = padded(blurred, np.float32) if extra_blur > 0 else self.d
-        self.x, self.y = padded(xx.astype(np.float64), np.float64), padded(yy.astype(np.float64), np.float64)
-        self.U = _unit(np.concatenate([padded(xy, np.float64), np.ones((K, n, 1))], axis=2)).astype(np.float32)   # (0, 0, 1) where padded
+        self.x, self.y = padded(xx, np.float32), padded(yy, np.float32)
+        self.U = np.zeros((K, n, 3), np.float32)
+        self.U[..., 2] = 1.0                                                   # (0, 0, 1) where padded
+        self.U[kk, col] = _unit(np.column_stack([xy, np.ones(len(kk))]))
         self.saturated = self.present & (self.d >= 254.5)
         kept = padded(keep, bool)
         self.valid = (kept & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
 
+    def take(self, rows: np.ndarray) -> "_Crops":
+        """These crops' rows ``rows`` only (their columns trimmed to the longest)."""
+        out = object.__new__(_Crops)
+        out.count = self.count[rows]
+        n = max(int(out.count.max()) if len(rows) else 0, 1)
+        for name in ("present", "d", "d_blurred", "x", "y", "U", "saturated", "valid"):
+            setattr(out, name, getattr(self, name)[rows, :n])
+        return out
+
 
 def measure_markers(image: np.ndarray, camera, axes: np.ndarray, alphas: np.ndarray, noise: float,
                     config: DetectorConfig = DetectorConfig(), fit_size: bool = False, coarse: bool = False,
-                    gate_px: float | None = None, strips: np.ndarray | None = None) -> list[MarkerFit]:
+                    gate_px: float | None = None, strips: np.ndarray | None = None,
+                    lights: np.ndarray | None = None) -> list[MarkerFit]:
     """Fit the outline model (see above) to each expected marker of a grey uint8 image:
     the per-image measurement of the tracker, from expected outlines to measured ones.
 
@@ -222,19 +257,30 @@ def measure_markers(image: np.ndarray, camera, axes: np.ndarray, alphas: np.ndar
     strips : (K, 3) optional per marker (unit image direction dx, dy, half-width [px]):
         pixels from the centre along that direction within the half-width are left out
         (the rod that carries the sphere; half-width 0: none)
+    lights : (K, 3) optional per marker the light's direction of a previous fit of it
+        (``MarkerFit.light``; NaN rows: unknown): held, the outline fitted once
     camera : a :class:`~pbd_robot.vision.camera.RayLookup` (``f_px``, ``project``, ``grid()``)
     Only the pixels within a ring around each expected outline are read.
     """
-    return measure_markers_many([(image, camera, axes, alphas, noise, strips)], config, fit_size, coarse, gate_px)[0]
+    return measure_markers_many([(image, camera, axes, alphas, noise, strips, None, lights)], config, fit_size, coarse,
+                                gate_px)[0]
 
 
 def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), fit_size: bool = False,
                          coarse: bool = False, gate_px: float | None = None) -> list[list[MarkerFit]]:
     """:func:`measure_markers` of several images at once (one set of array operations for
-    all their markers): ``jobs`` = [(image, camera, axes, alphas, noise[, strips[, turns]]), ...]
+    all their markers): ``jobs`` = [(image, camera, axes, alphas, noise[, strips[, turns[, lights]]]), ...]
     with ``turns`` (K, 3) how far each centre ray turns over the exposure (the unit ray's
-    change, camera frame; zeros: no motion blur); a list of fits per job."""
-    prepared, f_all, ax_all, al_all, uv_all, noise_all, sizes, turns_all = [], [], [], [], [], [], [], []
+    change, camera frame; zeros: no motion blur) and ``lights`` (K, 3) each marker's
+    light direction from its previous fit (``MarkerFit.light``, camera frame; NaN rows:
+    unknown); a list of fits per job.
+
+    A marker whose light is given is fitted once, the terminator held at that light, and
+    its fit returns the light one Gauss-Newton step further (the outline held where this
+    fit put it): the light does not change between frames, so frame by frame the two
+    settle together, as the outline and the light do over the passes of the fit that
+    finds both. The others are fitted twice (``DetectorConfig.fit_light``, see above)."""
+    prepared, f_all, ax_all, al_all, uv_all, noise_all, sizes, turns_all, light_all = [], [], [], [], [], [], [], [], []
     widen = 2.0 if coarse else 1.0
     for job in jobs:
         image, camera, axes, alphas, noise = job[:5]
@@ -252,6 +298,8 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
         ax_all.append(axes)
         turns_all.append(np.zeros((len(axes), 3)) if len(job) < 7 or job[6] is None
                          else np.asarray(job[6], np.float64).reshape(-1, 3))
+        light_all.append(np.full((len(axes), 3), np.nan) if len(job) < 8 or job[7] is None
+                         else np.asarray(job[7], np.float64).reshape(-1, 3))
         al_all.append(alphas)
         uv_all.append(uv)
         noise_all.append(np.full(len(axes), max(float(noise), 0.3)))
@@ -260,19 +308,33 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
     if K == 0:
         return [[] for _ in jobs]
     crops = _Crops(prepared, config.fit_coarse_blur_px if coarse else 0.0)
-    f = np.concatenate(f_all)
-    cam_of = np.repeat(np.arange(len(jobs)), sizes)
-    cameras, uv0, noise, turns = [j[1] for j in jobs], np.concatenate(uv_all), np.concatenate(noise_all), np.concatenate(turns_all)
-    args = (crops, cameras, cam_of, np.concatenate(ax_all), np.concatenate(al_all), uv0, f, noise, config, fit_size,
-            coarse, gate_px, widen, turns)
-    fits, ok, uv_a = _fit(*args)
-    # the same fit with the light's direction fitted (see _fit_light), kept where both
-    # converge and end within a fraction of a pixel of each other: further apart, the
-    # light took up an offset of the outline (a start a pixel or more off, texture)
-    if config.fit_light:
-        lit, ok_l, uv_l = _fit(*args, fit_light=True)
-        agree = ok & ok_l & (np.hypot(*(uv_l - uv_a).T) < _LIGHT_AGREE_PX)
-        fits = [b if use else a for a, b, use in zip(fits, lit, agree)]
+    cameras = [j[1] for j in jobs]
+    per_marker = (np.repeat(np.arange(len(jobs)), sizes), np.concatenate(ax_all), np.concatenate(al_all),
+                  np.concatenate(uv_all), np.concatenate(f_all), np.concatenate(noise_all), np.concatenate(turns_all))
+    lights = np.concatenate(light_all)
+    held = np.all(np.isfinite(lights), axis=1)
+    fits: list = [None] * K
+
+    def fit(rows, **kw):
+        cam_of, axes, alphas, uv0, f, noise, turns = (x[rows] for x in per_marker)
+        return _fit(crops.take(rows) if len(rows) < K else crops, cameras, cam_of, axes, alphas, uv0, f, noise,
+                    config, fit_size, coarse, gate_px, widen, turns, **kw)
+    rows = np.nonzero(held)[0]
+    if len(rows):
+        for k, a in zip(rows, fit(rows, light=lights[rows])[0]):
+            fits[k] = a
+    rows = np.nonzero(~held)[0]
+    if len(rows):
+        plain, ok, uv_a = fit(rows)
+        # the same fit with the light's direction fitted (see _fit_light), kept where both
+        # converge and end within a fraction of a pixel of each other: further apart, the
+        # light took up an offset of the outline (a start a pixel or more off, texture)
+        if config.fit_light:
+            lit, ok_l, uv_l = fit(rows, fit_light=True)
+            agree = ok & ok_l & (np.hypot(*(uv_l - uv_a).T) < _LIGHT_AGREE_PX)
+            plain = [b if use else a for a, b, use in zip(plain, lit, agree)]
+        for k, a in zip(rows, plain):
+            fits[k] = a
     out, i = [], 0
     for n in sizes:
         out.append(fits[i:i + n])
@@ -360,8 +422,25 @@ def _fit_light(A, C, q1, q2, nz, d, wts, coef, noise, steps=_LIGHT_STEPS):
     return lam.astype(np.float32)
 
 
+def _light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise):
+    """One Gauss-Newton step of the light's direction ``lam`` (K, 3) (basis of (q1, q2,
+    nz)) on the residual ``e`` of a pass of :func:`_fit`, the outline held: the step of
+    :func:`_fit_light` from the model that pass built (Aw: its columns weighted, Nm: its
+    normal matrix, c: its coefficients, g: n.l). Returns the new direction (K, 3)."""
+    f1, f2 = (x.astype(np.float32) for x in _tangent_basis(lam.astype(np.float64)))
+    lit = (c[:, _N_SHADE + _N_BG:] * C) * (g < 0)
+    J = np.stack([lit * (fi[:, :1] * q1 + fi[:, 1:2] * q2 + fi[:, 2:3] * nz) for fi in (f1, f2)], axis=1)
+    Jw = J * wts[:, None, :]
+    M = (Aw @ J.transpose(0, 2, 1)).astype(np.float64)                     # (K, 13, 2)
+    NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) - M.transpose(0, 2, 1) @ np.linalg.solve(Nm, M)
+    NJ += np.eye(2) * (noise ** 2)[:, None, None]
+    step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
+    step *= np.minimum(1.0, 0.25 / np.maximum(np.linalg.norm(step, axis=1), 1e-12))[:, None]
+    return _unit(lam + step[:, :1] * f1 + step[:, 1:] * f2)
+
+
 def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen, turns=None,
-         fit_light=False):
+         fit_light=False, light=None):
     K, n_all = crops.d.shape
     axes, alphas = axes.copy(), alphas.copy()
     r_all = alphas * f
@@ -376,13 +455,14 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
     NJ_all = np.tile(np.eye(nparam), (K, 1, 1))
     coef_all = np.zeros((K, NB))
     lam_all = np.zeros((K, 3))
+    light_all = np.full((K, 3), np.nan)         # the light for the next fit (camera frame)
     scale_all = noise.copy()
     sig0 = float(np.hypot(config.blur_px, _PIXEL_SIGMA))
     extra = config.fit_coarse_blur_px if coarse else 0.0
     passes = ([extra] if extra > 0 else []) + [0.0] * config.fit_iterations
     reweight = {0, 1} if extra <= 0 else {0, 1, 2}
     e_all = np.zeros((K, n_all), np.float32)
-    s_all = np.zeros((K, n_all))
+    s_all = np.zeros((K, n_all), np.float32)
     step_all = np.zeros((K, nparam))
     damp = np.ones(K)
     eye_nb = np.eye(NB)
@@ -403,7 +483,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         fk = f[ia, None].astype(np.float32)
         p = U @ np.stack([e1, e2, ax], axis=2).astype(np.float32)   # (K, n, 3)
         p1, p2, p3 = p[..., 0], p[..., 1], p[..., 2]
-        sin_t = np.hypot(p1, p2)
+        sin_t = np.sqrt(p1 * p1 + p2 * p2)
         theta = np.arctan2(sin_t, p3)
         sig = sigma
         if blurred_motion:
@@ -416,8 +496,8 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         rk = r[:, None].astype(np.float32)
         s = (theta - al) * fk                                       # signed distance to the outline [px]
         t = s / sig
-        C = ndtr(-t)
-        dC = np.exp(-0.5 * t * t) * (-1.0 / (np.sqrt(2 * np.pi) * sig))
+        C, h, dh = _limb(t)
+        dC = np.exp(-0.5 * t * t) * (-1.0 / (_SQRT_2PI * sig))
         sa = np.sin(al)
         dx, dy = p1 / sa, p2 / sa                # the background plane's coordinates (outline radii)
         rho_raw = sin_t / sa
@@ -425,7 +505,6 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         rho = np.minimum(rho_raw, 1.0)
         inv = 1.0 / np.maximum(rho_raw, 1.0)     # outside the outline q is held at its value on the outline
         q1, q2 = dx * inv, dy * inv
-        h, dh = _limb(t)
         rootr = np.sqrt(sig / rk)
         root1 = np.sqrt(1.0 + rho)
         nz = rootr * root1 * h
@@ -442,7 +521,9 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         # direction l from the linear terms of the previous pass or (fit_light) fitted,
         # the outline held (see _fit_light), on the first passes; then held like the
         # weights: the model must stay put to converge
-        if it <= max(reweight):
+        if light is not None:
+            lam = _light_in_basis(light[ia], e1, e2, ax).astype(np.float32)
+        elif it <= max(reweight):
             if fit_light:
                 lam = _fit_light(A, C, q1, q2, nz, d, wts, coef, noise_a)
             else:
@@ -456,6 +537,10 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         coef = np.linalg.solve(Nm, (Aw @ d[..., None]).astype(np.float64))[..., 0]
         c = coef.astype(np.float32)
         e = d - (c[:, None, :] @ A)[:, 0, :]
+        if light is None:
+            light_all[ia] = _light_in_camera(lam, e1, e2, ax)
+        elif blur_extra <= 0:
+            light_all[ia] = _light_in_camera(_light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise_a), e1, e2, ax)
         # d(model)/d(parameter) per pixel: the chain through s, q1, q2 and rho for a tangent
         # turn of the axis by delta_1, delta_2 (and alpha, when free)
         cc = [c[:, j:j + 1] for j in range(NB)]
@@ -523,12 +608,14 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
     converged = (done | (np.abs(step).max(axis=1) * f < 5 * config.fit_tol_px)) & (crops.count >= 12)
     # the background alone (a plane over the crop), against the sphere model: the signal
     d = crops.d
-    dx, dy = (crops.x - uv[:, :1]) / r[:, None], (crops.y - uv[:, 1:]) / r[:, None]
+    inv_r = (1.0 / r[:, None]).astype(np.float32)
+    dx, dy = (crops.x - uv[:, :1].astype(np.float32)) * inv_r, (crops.y - uv[:, 1:].astype(np.float32)) * inv_r
     ssr_model = (wts * e * e).sum(axis=1)
-    P = np.stack([np.ones_like(dx), dx, dy], axis=2)
-    Pw = P * wts[..., None]
-    cb = np.linalg.solve(Pw.transpose(0, 2, 1) @ P + 1e-9 * np.eye(3), Pw.transpose(0, 2, 1) @ d[..., None].astype(np.float64))
-    eb = d - (P @ cb)[..., 0]
+    P = np.stack([np.ones_like(dx), dx, dy], axis=1)                     # (K, 3, n)
+    Pw = P * wts[:, None, :]
+    cb = np.linalg.solve((Pw @ P.transpose(0, 2, 1)).astype(np.float64) + 1e-9 * np.eye(3),
+                         (Pw @ d[..., None]).astype(np.float64)).astype(np.float32)
+    eb = d - (cb.transpose(0, 2, 1) @ P)[:, 0, :]
     ssr_bg = (wts * eb * eb).sum(axis=1)
     snr = np.sqrt(np.maximum(ssr_bg - ssr_model, 0.0)) / np.maximum(scale, 1e-6)
     contrast = (coef[:, :_N_SHADE] @ _DISC_MEAN - coef[:, 9]) / noise
@@ -561,5 +648,6 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
                             sigma_px=float(sigma_px[k]), rms_px=float(scale[k] / noise[k]), coverage=float(coverage[k]),
                             n_edges=int(band[k].sum()), snr=float(snr[k]), contrast=float(contrast[k]),
                             limb_contrast=float(limb[k]), saturated=float(saturated[k]))
-        out.append(MarkerFit(circle, float(snr[k]), float(contrast[k]), float(limb[k]), float(saturated[k]), reason))
+        out.append(MarkerFit(circle, float(snr[k]), float(contrast[k]), float(limb[k]), float(saturated[k]), reason,
+                             _unit(light_all[k]) if np.linalg.norm(light_all[k]) > 0.5 else None))
     return out, converged, uv
