@@ -43,6 +43,11 @@ class ToolPose:
     residual_m : RMS distance between the triangulated marker centres and the tool
         model at the pose [m]
     reproj_px : RMS reprojection error of the marker centres in both images [px]
+    light : per camera, (markers, 3) the direction towards the light at each marker in
+        that camera's frame as the outline fit found it (NaN rows: not measured), or
+        None. A pose given as ``previous`` passes it to the next measurement, which then
+        fits each outline once with it (a prediction from this pose keeps it:
+        ``ToolPose(T_pred, light=pose.light)``); without it the light is fitted anew.
     """
 
     T_cam_tool: np.ndarray | None
@@ -50,6 +55,7 @@ class ToolPose:
     residual_m: float = float("nan")
     reproj_px: float = float("nan")
     reason: str = ""
+    light: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def valid(self) -> bool:
@@ -140,7 +146,8 @@ class Tracker:
         if previous is not None and previous.valid:
             # near the prediction; then wider around it (a fast move, a poor prediction)
             for coarse in (False, True):
-                pose = self._track_from(images, noise, previous.T_cam_tool, local=True, coarse=coarse)
+                pose = self._track_from(images, noise, previous.T_cam_tool, local=True, coarse=coarse,
+                                        light=previous.light)
                 if pose.valid:
                     return self._again_if_moved(images, noise, previous.T_cam_tool, pose, local=True)
         return self._track_from_scratch(images, noise)
@@ -177,8 +184,9 @@ class Tracker:
                 raise TrackingError(f"{name} image is {img.shape[1]}x{img.shape[0]} but the calibration is for "
                                     f"{want[1]}x{want[0]}")
 
-    def _measure(self, images, noise, T_cam_tool, coarse: bool = False) -> dict[tuple[int, int], MarkerFit]:
-        """Every marker that T_cam_tool puts in view, fitted in both images (one batch)."""
+    def _measure(self, images, noise, T_cam_tool, coarse: bool = False, light=None) -> dict[tuple[int, int], MarkerFit]:
+        """Every marker that T_cam_tool puts in view, fitted in both images (one batch);
+        ``light``: ToolPose.light of the previous measurement, or None."""
         jobs, which = [], []
         hub_tool = self._hub_tool
         for c, (axes, alphas) in enumerate(self.expected_outlines(T_cam_tool)):
@@ -198,7 +206,8 @@ class Tracker:
                     strips = np.column_stack([towards / np.maximum(dist, 1e-9)[:, None],
                                               np.where(dist > 1.0, self._f[c] * self.config.rod_strip_m / depth, 0.0)])
             jobs.append((images[c], self._lookup[c], axes[seen], alphas[seen], noise[c], strips[seen],
-                         None if self._turns is None else self._turns[c][seen]))
+                         None if self._turns is None else self._turns[c][seen],
+                         None if light is None else light[c][seen]))
             which.append(seen)
         fits: dict[tuple[int, int], MarkerFit] = {}
         for c, (seen, found) in enumerate(zip(which, measure_markers_many(jobs, self._detector, coarse=coarse))):
@@ -207,10 +216,10 @@ class Tracker:
         return fits
 
     def _track_from(self, images, noise, T_init: np.ndarray, local: bool, coarse: bool = True,
-                    matches: list[StereoPoint] | None = None, candidates=None) -> ToolPose:
+                    matches: list[StereoPoint] | None = None, candidates=None, light=None) -> ToolPose:
         cfg = self.config
         tool_P = self.tool.P_tool
-        fits = self._measure(images, noise, T_init, coarse=coarse)
+        fits = self._measure(images, noise, T_init, coarse=coarse, light=light)
         obs = {key: f.circle for key, f in fits.items() if f.circle is not None}
         circles = tuple([obs[key] for key in sorted(obs) if key[0] == c] + list((candidates or ([], []))[c])
                         for c in range(2))
@@ -241,7 +250,11 @@ class Tracker:
         if residual > max_residual:
             return ToolPose(None, reason=f"marker fit residual {residual*1e3:.2f} mm exceeds {max_residual*1e3:.2f} mm")
         ids = tuple(self.tool.markers[k].id for k in markers_used)
-        return ToolPose(T, ids, residual, reproj)
+        lights = tuple(np.full((len(tool_P), 3), np.nan) for _ in range(2))
+        for (c, k), f in fits.items():
+            if f.circle is not None and f.light is not None:
+                lights[c][k] = f.light
+        return ToolPose(T, ids, residual, reproj, light=lights)
 
     def _refine(self, T_init: np.ndarray, obs: dict, keys: list) -> tuple:
         """Refine the pose on the observations ``keys`` ((camera, marker) of ``obs``); drop
@@ -311,7 +324,8 @@ class Tracker:
         ``T_start`` in either image, measure once more, narrow, from it."""
         if not pose.valid or self._shift_px(T_start, pose.T_cam_tool) <= self.AGAIN_PX:
             return pose
-        again = self._track_from(images, noise, pose.T_cam_tool, local=local, coarse=False, **kw)
+        again = self._track_from(images, noise, pose.T_cam_tool, local=local, coarse=False,
+                                 light=pose.light if local else None, **kw)
         return again if again.valid else pose
 
     def _shift_px(self, T_a: np.ndarray, T_b: np.ndarray) -> float:

@@ -51,6 +51,10 @@ def test_local_search_from_previous_pose_agrees(setup):
     for T, (left, right) in _frames(rig, tool, rng, 4):
         cold = tracker.track(left, right)
         assert cold.valid, cold.reason
+        # the light each marker's fit found, passed on to the next measurement
+        for light in cold.light:
+            found = np.all(np.isfinite(light), axis=1)
+            assert found.sum() >= 3 and np.allclose(np.linalg.norm(light[found], axis=1), 1.0)
         warm = tracker.track(left, right, previous=cold)
         assert warm.valid, warm.reason
         assert tracker.last_details.local
