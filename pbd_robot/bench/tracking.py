@@ -258,8 +258,9 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
     """Per 1080p pair, median over ``frames`` pairs of a moving tool (0.1 m/s and
     10 deg/s, as a hand at 30 fps): the yardstick (plain HoughCircles on both full
     images), the tracker from scratch, and the tracker from the pose predicted as
-    ``teach`` predicts it (constant velocity from the last two), all in the same loop
-    (wall clock, and this process's CPU time: the machine may be shared)."""
+    ``teach`` predicts it (constant velocity from the last two) with the last pose's
+    light (``ToolPose.light``), all in the same loop (wall clock, and this process's
+    CPU time: the machine may be shared)."""
     from scipy.spatial.transform import Rotation
 
     from ..teach import predict_pose
@@ -272,6 +273,7 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
     w = rng.normal(size=3)
     w *= np.deg2rad(10.0) / np.linalg.norm(w)
     history: list = []
+    light = None            # ToolPose.light of the last pose, passed on with the prediction
     local_ok = 0
     for i in range(frames):
         t = i / 30.0
@@ -292,14 +294,15 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
         pose = cold
         if T_pred is not None:
             w0, c0 = time.perf_counter(), time.process_time()
-            pose = tracker.track(left, right, ToolPose(T_pred))
+            pose = tracker.track(left, right, ToolPose(T_pred, light=light))
             wall["local"].append(time.perf_counter() - w0)
             cpu["local"].append(time.process_time() - c0)
             local_ok += bool(pose.valid and tracker.last_details.local)
         if pose.valid:
             history = (history + [(t, pose.T_cam_tool)])[-2:]
+            light = pose.light
         else:
-            history = []
+            history, light = [], None
     med = {k: float(np.median(x)) if x else np.nan for k, x in wall.items()}
     med_cpu = {k: float(np.median(x)) if x else np.nan for k, x in cpu.items()}
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
