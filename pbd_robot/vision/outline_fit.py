@@ -221,9 +221,9 @@ class _Crops:
         self.d = padded(vals, np.float32)
         self.d_blurred = padded(blurred, np.float32) if extra_blur > 0 else self.d
         self.x, self.y = padded(xx, np.float32), padded(yy, np.float32)
-        self.U = np.zeros((K, n, 3), np.float32)
-        self.U[..., 2] = 1.0                                                   # (0, 0, 1) where padded
-        self.U[kk, col] = _unit(np.column_stack([xy, np.ones(len(kk))]))
+        self.U = np.zeros((K, 3, n), np.float32)                              # the unit rays, (x, y, z) rows
+        self.U[:, 2] = 1.0                                                     # (0, 0, 1) where padded
+        self.U[kk, :, col] = _unit(np.column_stack([xy, np.ones(len(kk))]))
         self.saturated = self.present & (self.d >= 254.5)
         kept = padded(keep, bool)
         self.valid = (kept & (self.d < 254.5) & (self.d > 0.5)).astype(np.float32)
@@ -233,8 +233,9 @@ class _Crops:
         out = object.__new__(_Crops)
         out.count = self.count[rows]
         n = max(int(out.count.max()) if len(rows) else 0, 1)
-        for name in ("present", "d", "d_blurred", "x", "y", "U", "saturated", "valid"):
+        for name in ("present", "d", "d_blurred", "x", "y", "saturated", "valid"):
             setattr(out, name, getattr(self, name)[rows, :n])
+        out.U = self.U[rows, :, :n]
         return out
 
 
@@ -472,7 +473,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         if len(ia) == 0:
             break
         n = int(crops.count[ia].max())
-        U = crops.U[ia, :n]
+        U = crops.U[ia, :, :n]
         d = (crops.d_blurred if blur_extra > 0 else crops.d)[ia, :n]
         valid, wts, coef, lam = crops.valid[ia, :n], wts_all[ia, :n], coef_all[ia], lam_all[ia]
         noise_a = noise[ia]
@@ -481,8 +482,8 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         e1, e2 = _tangent_basis(ax)
         # the per-pixel work in single precision (a pixel's place to ~1e-4 px)
         fk = f[ia, None].astype(np.float32)
-        p = U @ np.stack([e1, e2, ax], axis=2).astype(np.float32)   # (K, n, 3)
-        p1, p2, p3 = p[..., 0], p[..., 1], p[..., 2]
+        p = np.stack([e1, e2, ax], axis=1).astype(np.float32) @ U   # (K, 3, n)
+        p1, p2, p3 = p[:, 0], p[:, 1], p[:, 2]
         sin_t = np.sqrt(p1 * p1 + p2 * p2)
         theta = np.arctan2(sin_t, p3)
         sig = sigma
@@ -499,24 +500,34 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         C, h, dh = _limb(t)
         dC = np.exp(-0.5 * t * t) * (-1.0 / (_SQRT_2PI * sig))
         sa = np.sin(al)
-        dx, dy = p1 / sa, p2 / sa                # the background plane's coordinates (outline radii)
-        rho_raw = sin_t / sa
+        inv_sa = 1.0 / sa
+        dxy = p[:, :2] * inv_sa[:, :, None]       # the background plane's coordinates (outline radii)
+        rho_raw = sin_t * inv_sa
         inside = rho_raw < 1.0
         rho = np.minimum(rho_raw, 1.0)
         inv = 1.0 / np.maximum(rho_raw, 1.0)     # outside the outline q is held at its value on the outline
-        q1, q2 = dx * inv, dy * inv
+        # the model's functions of the place: (1, q1, q2, rho^2, q1^2 - q2^2, q1 q2, the
+        # terminator's min(0, n.l)) inside, times the silhouette; (1, dx, dy) outside
+        basis = np.empty((len(ia), 10, n), np.float32)
+        basis[:, 0] = 1.0
+        basis[:, 7] = 1.0
+        q = np.multiply(dxy, inv[:, None], out=basis[:, 1:3])
+        q1, q2 = q[:, 0], q[:, 1]
+        np.multiply(rho, rho, out=basis[:, 3])
+        np.subtract(q1 * q1, q2 * q2, out=basis[:, 4])
+        np.multiply(q1, q2, out=basis[:, 5])
+        basis[:, 8:10] = dxy
         rootr = np.sqrt(sig / rk)
         root1 = np.sqrt(1.0 + rho)
         nz = rootr * root1 * h
         out = 1.0 - C
-        rho2, q11, q12 = rho * rho, q1 * q1 - q2 * q2, q1 * q2
+        # A's columns: C (1, q1, q2), nz, C (rho^2, q1^2 - q2^2, q1 q2), nz (q1, q2), (1 - C) (1, dx, dy), C min(0, n.l)
         A = np.empty((len(ia), NB, n), np.float32)                  # (K, 13, n)
-        for j, (x, y) in enumerate(((C, None), (C, q1), (C, q2), (nz, None), (C, rho2), (C, q11), (C, q12),
-                                    (nz, q1), (nz, q2), (out, None), (out, dx), (out, dy))):
-            if y is None:
-                A[:, j] = x
-            else:
-                np.multiply(x, y, out=A[:, j])
+        np.multiply(C[:, None], basis[:, 0:3], out=A[:, 0:3])
+        A[:, 3] = nz
+        np.multiply(C[:, None], basis[:, 3:6], out=A[:, 4:7])
+        np.multiply(nz[:, None], q, out=A[:, 7:9])
+        np.multiply(out[:, None], basis[:, 7:10], out=A[:, 9:12])
         # the terminator: Lambert's clamp max(0, n.l) = n.l - min(0, n.l), the light's
         # direction l from the linear terms of the previous pass or (fit_light) fitted,
         # the outline held (see _fit_light), on the first passes; then held like the
@@ -528,8 +539,8 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
                 lam = _fit_light(A, C, q1, q2, nz, d, wts, coef, noise_a)
             else:
                 lam = (coef[:, 1:4] / np.maximum(np.linalg.norm(coef[:, 1:4], axis=1, keepdims=True), 1e-9)).astype(np.float32)
-        g = lam[:, :1] * q1 + lam[:, 1:2] * q2 + lam[:, 2:3] * nz
-        shadow = np.minimum(g, 0.0)
+        g = (lam[:, None, :2] @ q)[:, 0] + lam[:, 2:3] * nz
+        shadow = np.minimum(g, 0.0, out=basis[:, 6])
         np.multiply(C, shadow, out=A[:, 12])
         Aw = A * wts[:, None, :]
         Nm = (Aw @ A.transpose(0, 2, 1)).astype(np.float64)
@@ -542,12 +553,11 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         elif blur_extra <= 0:
             light_all[ia] = _light_in_camera(_light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise_a), e1, e2, ax)
         # d(model)/d(parameter) per pixel: the chain through s, q1, q2 and rho for a tangent
-        # turn of the axis by delta_1, delta_2 (and alpha, when free)
-        cc = [c[:, j:j + 1] for j in range(NB)]
-        cs = cc[0] + cc[1] * q1 + cc[2] * q2 + cc[4] * rho2 + cc[5] * q11 + cc[6] * q12 \
-            - cc[9] - cc[10] * dx - cc[11] * dy + cc[12] * shadow     # times dC
-        in_shadow = (g < 0) * cc[12] * C                                # times dg
-        cn = cc[3] + cc[7] * q1 + cc[8] * q2                          # times d nz
+        # turn of the axis by delta_1, delta_2 (and alpha, when free): the model's jump
+        # across the outline (inside minus outside, times dC), its slope in nz and in q
+        cs = (np.concatenate([c[:, [0, 1, 2, 4, 5, 6, 12]], -c[:, 9:12]], axis=1)[:, None, :] @ basis)[:, 0]
+        in_shadow = (g < 0) * (c[:, 12:13] * C)                         # times dg
+        cn = (c[:, None, [3, 7, 8]] @ basis[:, 0:3])[:, 0]              # times d nz
         sin_safe = np.maximum(sin_t, 1e-9)
         dnz_ds = rootr * root1 * dh / sig
         dnz_drho = rootr * h * 0.5 / root1
@@ -556,23 +566,26 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         # ds = -f u_i (u: the unit direction of the pixel from the centre), its rho by
         # -u_i w and its q_i by -w (w = p3 / sin(alpha) inside the outline, 0 outside);
         # the derivative of the model is then -(u_i B + w S_i), B and S_i gathered below.
-        w = p3 / sa * mask
+        w = p3 * inv_sa * mask
         dnz = dnz_ds * fk + dnz_drho * w                             # -d nz / (u_i d delta_i)
-        B = cs * dC * fk + (cn + in_shadow * lam[:, 2:3]) * dnz + C * cc[4] * 2 * rho * w
-        S1 = C * (cc[1] + 2 * cc[5] * q1 + cc[6] * q2) + nz * cc[7] + in_shadow * lam[:, :1]
-        S2 = C * (cc[2] - 2 * cc[5] * q2 + cc[6] * q1) + nz * cc[8] + in_shadow * lam[:, 1:2]
-        cols = [-(p1 / sin_safe * B + w * S1), -(p2 / sin_safe * B + w * S2)]
+        B = cs * dC * fk + (cn + in_shadow * lam[:, 2:3]) * dnz + C * (2 * c[:, 4:5]) * rho * w
+        # S_i = d(model)/d q_i: C (c1 + 2 c5 q1 + c6 q2, c2 + c6 q1 - 2 c5 q2) + nz (c7, c8) + in_shadow l_i
+        dq = np.stack([c[:, [1, 5, 6]] * np.float32([1, 2, 1]), c[:, [2, 6, 5]] * np.float32([1, 1, -2])], axis=1)
+        S = C[:, None] * (dq @ basis[:, 0:3]) + nz[:, None] * c[:, 7:9, None] + in_shadow[:, None] * lam[:, :2, None]
+        J = -(p[:, :2] / sin_safe[:, None] * B[:, None] + w[:, None] * S)
         if fit_size:
+            cc = [c[:, j:j + 1] for j in range(NB)]
             ca = np.cos(al)
             dq1, dq2 = -q1 * ca / sa * mask, -q2 * ca / sa * mask
             drho = -rho * ca / sa * mask
             dnz_a = -dnz_ds * fk + dnz_drho * drho - 0.5 * nz / al
-            cols.append(-cs * dC * fk + cn * dnz_a
-                        + C * (cc[1] * dq1 + cc[2] * dq2 + cc[4] * 2 * rho * drho
-                               + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
-                        + nz * (cc[7] * dq1 + cc[8] * dq2)
-                        + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_a))
-        J = np.stack(cols, axis=1).astype(np.float32)               # (K, nparam, n)
+            size = (-cs * dC * fk + cn * dnz_a
+                    + C * (cc[1] * dq1 + cc[2] * dq2 + cc[4] * 2 * rho * drho
+                           + cc[5] * 2 * (q1 * dq1 - q2 * dq2) + cc[6] * (dq1 * q2 + q1 * dq2))
+                    + nz * (cc[7] * dq1 + cc[8] * dq2)
+                    + in_shadow * (lam[:, :1] * dq1 + lam[:, 1:2] * dq2 + lam[:, 2:3] * dnz_a))
+            J = np.concatenate([J, size[:, None]], axis=1)
+        J = J.astype(np.float32, copy=False)                        # (K, nparam, n)
         # variable projection: only what the intensity coefficients cannot absorb moves the outline
         J = J - np.linalg.solve(Nm, (Aw @ J.transpose(0, 2, 1)).astype(np.float64)).astype(np.float32).transpose(0, 2, 1) @ A
         Jw = J * wts[:, None, :]
