@@ -550,8 +550,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         e = d - (c[:, None, :] @ A)[:, 0, :]
         if light is None:
             light_all[ia] = _light_in_camera(lam, e1, e2, ax)
-        elif blur_extra <= 0:
-            light_all[ia] = _light_in_camera(_light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise_a), e1, e2, ax)
+        wts_pass, ax_pass = wts, ax
         # d(model)/d(parameter) per pixel: the chain through s, q1, q2 and rho for a tangent
         # turn of the axis by delta_1, delta_2 (and alpha, when free): the model's jump
         # across the outline (inside minus outside, times dC), its slope in nz and in q
@@ -614,6 +613,12 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         wts_all[ia, :n], e_all[ia, :n], s_all[ia, :n] = wts, e, s
         if blur_extra <= 0 and it >= max(reweight):
             done[ia] |= np.abs(step).max(axis=1) * fk[:, 0] < config.fit_tol_px
+        if light is not None and blur_extra <= 0:
+            # the held light one step further, from the marker's last pass
+            j = np.nonzero(done[ia] | (it == len(passes) - 1))[0]
+            if len(j):
+                new = _light_step(Aw[j], Nm[j], c[j], C[j], q1[j], q2[j], nz[j], g[j], e[j], wts_pass[j], lam[j], noise_a[j])
+                light_all[ia[j]] = _light_in_camera(new, e1[j], e2[j], ax_pass[j])
     # a fit still creeping by less than a few tolerances at the end is kept (noise can
     # keep a pass's step above the tolerance, not the outline's place)
     step, wts, e, s, coef, scale, NJ, r = step_all, wts_all, e_all, s_all, coef_all, scale_all, NJ_all, r_all
