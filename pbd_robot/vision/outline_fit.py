@@ -29,6 +29,13 @@ outline held, :func:`_fit_light`); the second is kept where both converge within
 pixel of each other (further apart, the fitted direction took up an offset of the
 outline instead: a start a pixel or more off, background texture).
 
+The light does not change between frames. A fit returns each marker's light (camera
+frame, ``MarkerFit.light``) when it determines it to within 2.5 degrees, and the next
+fit of that marker given it (the tracker passes it on with the previous pose) runs
+once, the terminator held at it, and returns it one Gauss-Newton step further from its
+converged outline; frame by frame the two settle together. Where the light is less
+certain (dim light, noise) it is not passed on and the marker is fitted twice again.
+
 A marker moving during the exposure is a streak: when the job gives how far its centre
 ray turns over the exposure, the blur across the outline at each pixel widens by that
 streak's component along the pixel's direction from the centre (a box of length L as a
@@ -117,7 +124,8 @@ class MarkerFit:
     saturated : share of the disc's pixels at 255
     light : (3,) unit direction towards the light at this marker (camera frame) for the
         terminator of the next fit of it: a fit given it holds it and returns it updated
-        by one Gauss-Newton step (see :func:`measure_markers_many`); None when unknown
+        by one Gauss-Newton step (see :func:`measure_markers_many`); None when this fit
+        did not determine it to within 2.5 degrees
     """
 
     circle: Circle | None
@@ -353,6 +361,11 @@ def _project_all(cameras, cam_of, axes):
 
 
 _LIGHT_STEPS = 7          # Gauss-Newton steps of the light's direction per pass that fits it
+#: a fit's light is passed on to the next fit of the marker (MarkerFit.light) only when
+#: the fit determines it this well (the larger axis of its uncertainty [rad]): in dim
+#: light (2-12 degrees) a light held from frame to frame keeps its error and biased the
+#: tool's depth by up to 0.15 mm more than fitting it anew (twice) in every frame
+_LIGHT_CARRY_RAD = np.deg2rad(2.5)
 _LIGHT_AGREE_PX = 0.5     # the fit with the light fitted is kept when it ends this close to the other [px]
 
 
@@ -423,11 +436,13 @@ def _fit_light(A, C, q1, q2, nz, d, wts, coef, noise, steps=_LIGHT_STEPS):
     return lam.astype(np.float32)
 
 
-def _light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise):
+def _light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise, scale):
     """One Gauss-Newton step of the light's direction ``lam`` (K, 3) (basis of (q1, q2,
     nz)) on the residual ``e`` of a pass of :func:`_fit`, the outline held: the step of
     :func:`_fit_light` from the model that pass built (Aw: its columns weighted, Nm: its
-    normal matrix, c: its coefficients, g: n.l). Returns the new direction (K, 3)."""
+    normal matrix, c: its coefficients, g: n.l; scale: the residual's sigma). Returns
+    the new direction (K, 3) and the direction's uncertainty (K,) [rad] (the larger
+    axis of its covariance)."""
     f1, f2 = (x.astype(np.float32) for x in _tangent_basis(lam.astype(np.float64)))
     lit = (c[:, _N_SHADE + _N_BG:] * C) * (g < 0)
     J = np.stack([lit * (fi[:, :1] * q1 + fi[:, 1:2] * q2 + fi[:, 2:3] * nz) for fi in (f1, f2)], axis=1)
@@ -437,7 +452,8 @@ def _light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise):
     NJ += np.eye(2) * (noise ** 2)[:, None, None]
     step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
     step *= np.minimum(1.0, 0.25 / np.maximum(np.linalg.norm(step, axis=1), 1e-12))[:, None]
-    return _unit(lam + step[:, :1] * f1 + step[:, 1:] * f2)
+    sigma = scale / np.sqrt(np.maximum(np.linalg.eigvalsh(NJ)[:, 0], 1e-30))
+    return _unit(lam + step[:, :1] * f1 + step[:, 1:] * f2), sigma
 
 
 def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, coarse, gate_px, widen, turns=None,
@@ -457,6 +473,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
     coef_all = np.zeros((K, NB))
     lam_all = np.zeros((K, 3))
     light_all = np.full((K, 3), np.nan)         # the light for the next fit (camera frame)
+    light_sigma = np.full(K, np.inf)            # its uncertainty [rad]
     scale_all = noise.copy()
     sig0 = float(np.hypot(config.blur_px, _PIXEL_SIGMA))
     extra = config.fit_coarse_blur_px if coarse else 0.0
@@ -592,6 +609,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
         scale = np.sqrt((wts * e * e).sum(axis=1) / np.maximum(wts.sum(axis=1), 1.0))
         scale = np.maximum(scale, 0.5 * noise_a * (sig0 / sigma))
+        scale_pass = scale
         if it in reweight:      # Tukey weights; reweighting on every pass would make the centre oscillate
             tukey = 4.685 * scale[:, None]
             wts = valid * np.where(np.abs(e) < tukey, (1.0 - (e / tukey) ** 2) ** 2, 0.0).astype(np.float32)
@@ -613,12 +631,14 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         wts_all[ia, :n], e_all[ia, :n], s_all[ia, :n] = wts, e, s
         if blur_extra <= 0 and it >= max(reweight):
             done[ia] |= np.abs(step).max(axis=1) * fk[:, 0] < config.fit_tol_px
-        if light is not None and blur_extra <= 0:
-            # the held light one step further, from the marker's last pass
+        if blur_extra <= 0:
+            # on each marker's last pass: how well the light is known; a held light one step further
             j = np.nonzero(done[ia] | (it == len(passes) - 1))[0]
             if len(j):
-                new = _light_step(Aw[j], Nm[j], c[j], C[j], q1[j], q2[j], nz[j], g[j], e[j], wts_pass[j], lam[j], noise_a[j])
-                light_all[ia[j]] = _light_in_camera(new, e1[j], e2[j], ax_pass[j])
+                new, light_sigma[ia[j]] = _light_step(Aw[j], Nm[j], c[j], C[j], q1[j], q2[j], nz[j], g[j], e[j],
+                                                      wts_pass[j], lam[j], noise_a[j], scale_pass[j])
+                if light is not None:
+                    light_all[ia[j]] = _light_in_camera(new, e1[j], e2[j], ax_pass[j])
     # a fit still creeping by less than a few tolerances at the end is kept (noise can
     # keep a pass's step above the tolerance, not the outline's place)
     step, wts, e, s, coef, scale, NJ, r = step_all, wts_all, e_all, s_all, coef_all, scale_all, NJ_all, r_all
@@ -667,5 +687,5 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
                             n_edges=int(band[k].sum()), snr=float(snr[k]), contrast=float(contrast[k]),
                             limb_contrast=float(limb[k]), saturated=float(saturated[k]))
         out.append(MarkerFit(circle, float(snr[k]), float(contrast[k]), float(limb[k]), float(saturated[k]), reason,
-                             _unit(light_all[k]) if np.linalg.norm(light_all[k]) > 0.5 else None))
+                             _unit(light_all[k]) if np.linalg.norm(light_all[k]) > 0.5 and light_sigma[k] < _LIGHT_CARRY_RAD else None))
     return out, converged, uv
