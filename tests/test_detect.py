@@ -123,8 +123,9 @@ def test_light_carried_from_fit_to_fit(setup, name, max_px, max_deg):
 def test_uncertain_light_is_not_carried(setup):
     """In dim light the light's direction is known to 2-45 degrees only; held from frame
     to frame it kept its error and biased the depth (bench tracking), so a fit passes it
-    on only where it determined it to within 2.5 degrees: at contrast 1.5 for few markers."""
+    on only where it determined it to within 2.5 degrees and the marker stands 5 noise
+    sigmas out: at contrast 1.5 for none."""
     fits, _, _ = _fit(setup, LIGHTING_CONDITIONS["dim_contrast1.5"], seed=40, offset_px=0.3)
-    assert sum(f.light is not None for f in fits) <= 2, [f.light for f in fits]
+    assert all(f.light is None for f in fits), [f.light for f in fits]
     fits, _, _ = _fit(setup, LIGHTING_CONDITIONS["office"], seed=40, offset_px=0.3)
     assert all(f.light is not None for f in fits)

@@ -30,7 +30,8 @@ pixel of each other (further apart, the fitted direction took up an offset of th
 outline instead: a start a pixel or more off, background texture).
 
 The light does not change between frames. A fit returns each marker's light (camera
-frame, ``MarkerFit.light``) when it determines it to within 2.5 degrees, and the next
+frame, ``MarkerFit.light``) when it determines it to within 2.5 degrees and the
+marker stands 5 noise sigmas out of the background (disc or limb), and the next
 fit of that marker given it (the tracker passes it on with the previous pose) runs
 once, the terminator held at it, and returns it one Gauss-Newton step further from its
 converged outline; frame by frame the two settle together. Where the light is less
@@ -125,7 +126,8 @@ class MarkerFit:
     light : (3,) unit direction towards the light at this marker (camera frame) for the
         terminator of the next fit of it: a fit given it holds it and returns it updated
         by one Gauss-Newton step (see :func:`measure_markers_many`); None when this fit
-        did not determine it to within 2.5 degrees
+        did not determine it to within 2.5 degrees or the marker is fainter than 5 noise
+        sigmas
     """
 
     circle: Circle | None
@@ -362,10 +364,12 @@ def _project_all(cameras, cam_of, axes):
 
 _LIGHT_STEPS = 7          # Gauss-Newton steps of the light's direction per pass that fits it
 #: a fit's light is passed on to the next fit of the marker (MarkerFit.light) only when
-#: the fit determines it this well (the larger axis of its uncertainty [rad]): in dim
-#: light (2-12 degrees) a light held from frame to frame keeps its error and biased the
-#: tool's depth by up to 0.15 mm more than fitting it anew (twice) in every frame
+#: the fit determines it this well (the larger axis of its uncertainty [rad]) and the
+#: marker (disc or limb) stands this far out of the noise [noise sigmas]: in dim light
+#: (2-45 degrees) a light held from frame to frame keeps its error and biased the tool's
+#: depth by up to 0.15 mm more than fitting it anew (twice) in every frame
 _LIGHT_CARRY_RAD = np.deg2rad(2.5)
+_LIGHT_CARRY_CONTRAST = 5.0
 _LIGHT_AGREE_PX = 0.5     # the fit with the light fitted is kept when it ends this close to the other [px]
 
 
@@ -665,6 +669,8 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
     cov_c = np.linalg.inv(NJ)[:, :2, :2] * (scale ** 2)[:, None, None]
     sigma_px = np.sqrt(np.maximum(0.5 * np.trace(cov_c, axis1=1, axis2=2), 1e-12)) * f
     moved = np.hypot(*(uv - uv0).T)
+    carry = ((np.linalg.norm(np.nan_to_num(light_all), axis=1) > 0.5) & (light_sigma < _LIGHT_CARRY_RAD)
+             & (np.maximum(np.abs(contrast), np.abs(limb)) >= _LIGHT_CARRY_CONTRAST))
     out = []
     for k in range(K):
         reason = ""
@@ -687,5 +693,5 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
                             n_edges=int(band[k].sum()), snr=float(snr[k]), contrast=float(contrast[k]),
                             limb_contrast=float(limb[k]), saturated=float(saturated[k]))
         out.append(MarkerFit(circle, float(snr[k]), float(contrast[k]), float(limb[k]), float(saturated[k]), reason,
-                             _unit(light_all[k]) if np.linalg.norm(light_all[k]) > 0.5 and light_sigma[k] < _LIGHT_CARRY_RAD else None))
+                             _unit(light_all[k]) if carry[k] else None))
     return out, converged, uv
