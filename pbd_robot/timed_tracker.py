@@ -77,6 +77,7 @@ class TimedTracker:
         self.last_details = None
         self._history: list[tuple[float, np.ndarray, tuple]] = []     # (t [s], T_cam_tool, observations)
         self._seeds: list = []             # the pairs that seeded the motion, to be measured again
+        self._light = None                 # ToolPose.light of the last pose found, for the next measurement
         self._lock = threading.RLock()     # the history, while measure reads it and commit writes it
         self._T_cams_cam = [np.eye(4), tracker.rig.T_cam2_cam]
         self._f = [tracker.rig.left.f_px, tracker.rig.right.f_px]
@@ -93,6 +94,7 @@ class TimedTracker:
         self._history.clear()
         self._seeds.clear()
         self.records.clear()
+        self._light = None
 
     def _motion(self, t_s: float, extra: tuple[float, np.ndarray] | None = None, causal: bool = True,
                 history: list | None = None) -> Motion | None:
@@ -125,13 +127,15 @@ class TimedTracker:
         c = self._T_cams_cam[camera][:3, :3] @ c + self._T_cams_cam[camera][:3, 3]
         return float(self.rig.camera(camera).project(c[None])[0, 1])
 
-    def _measure(self, pair, motion: Motion | None, start):
+    def _measure(self, pair, motion: Motion | None, start, light=None):
         """Track ``pair`` with the right camera's pose corrected for ``motion`` (and the
         streaks of the exposure modelled) when one is known, else from ``start``, widened
         when no motion is known. Returns (pose, the tracker used (its ``last_details``
         are this pair's), dt_L: when the left camera saw the tool's rows after the left
         frame's time [s], whether the gates were widened). Writes nothing of this
-        object's: pairs may be measured in several threads at once (:meth:`measure`)."""
+        object's: pairs may be measured in several threads at once (:meth:`measure`).
+        ``light``: the markers' light from the last pose (ToolPose.light), passed on with
+        the predicted start."""
         t_L = float(pair.t_s)
         tracker = copy.copy(self.tracker)          # its own last_details
         dt_L = 0.0
@@ -150,7 +154,7 @@ class TimedTracker:
             if self.timing.exposure_s > 0:
                 tracker = tracker.with_motion_blur(self._turns(motion, T_pred @ inv_T(B0), t_L - motion.t_s,
                                                                (dt_L, dt_R)))
-            start = ToolPose(T_at_L)
+            start = ToolPose(T_at_L, light=light)
         pose = tracker.track(pair.left, pair.right, start)
         wide = False
         if not pose.valid and (motion is None or motion.p_coef.shape[1] < 2) \
@@ -188,7 +192,8 @@ class TimedTracker:
             # apart): the search starts where it leads, with the right camera's view moved
             # to the left frame's time
             motion = self._motion(t_L)
-        pose, tracker, dt_L, wide = self._measure(pair, motion, previous)
+            light = self._light
+        pose, tracker, dt_L, wide = self._measure(pair, motion, previous, light)
         return Measured(pair, pose, tracker, dt_L, wide, motion)
 
     def commit(self, measured: "Measured"):
@@ -210,6 +215,7 @@ class TimedTracker:
         if not pose.valid:
             self._keep(pair, t_L, pose, ())
             return pose
+        self._light = pose.light
         obs = observations_from(self.last_details, t_L, t_R_stamp, self._min_sigma)
         # first guess at t_L: the pose found (it is at the left camera's view time)
         T0 = pose.T_cam_tool
@@ -297,7 +303,7 @@ class TimedTracker:
             if abs(times[k] - t) > 1e-9:
                 continue                                   # no longer in the history
             m = self._motion(t, causal=False)
-            pose, tracker, dt_L, _ = self._measure(pair, m, ToolPose(Ts[k]))
+            pose, tracker, dt_L, _ = self._measure(pair, m, ToolPose(Ts[k]), self._light)
             if not pose.valid:
                 continue
             obs = observations_from(tracker.last_details, t, float(pair.t_right_s), self._min_sigma)
