@@ -440,11 +440,11 @@ def _fit_light(A, C, q1, q2, nz, d, wts, coef, noise, steps=_LIGHT_STEPS):
     return lam.astype(np.float32)
 
 
-def _light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise, scale):
+def _light_step(Aw, Ninv, c, C, q1, q2, nz, g, e, wts, lam, noise, scale):
     """One Gauss-Newton step of the light's direction ``lam`` (K, 3) (basis of (q1, q2,
     nz)) on the residual ``e`` of a pass of :func:`_fit`, the outline held: the step of
-    :func:`_fit_light` from the model that pass built (Aw: its columns weighted, Nm: its
-    normal matrix, c: its coefficients, g: n.l; scale: the residual's sigma). Returns
+    :func:`_fit_light` from the model that pass built (Aw: its columns weighted, Ninv: its
+    normal matrix's inverse, c: its coefficients, g: n.l; scale: the residual's sigma). Returns
     the new direction (K, 3) and the direction's uncertainty (K,) [rad] (the larger
     axis of its covariance)."""
     f1, f2 = (x.astype(np.float32) for x in _tangent_basis(lam.astype(np.float64)))
@@ -452,7 +452,7 @@ def _light_step(Aw, Nm, c, C, q1, q2, nz, g, e, wts, lam, noise, scale):
     J = np.stack([lit * (fi[:, :1] * q1 + fi[:, 1:2] * q2 + fi[:, 2:3] * nz) for fi in (f1, f2)], axis=1)
     Jw = J * wts[:, None, :]
     M = (Aw @ J.transpose(0, 2, 1)).astype(np.float64)                     # (K, 13, 2)
-    NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) - M.transpose(0, 2, 1) @ np.linalg.solve(Nm, M)
+    NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) - M.transpose(0, 2, 1) @ (Ninv @ M)
     NJ += np.eye(2) * (noise ** 2)[:, None, None]
     step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
     step *= np.minimum(1.0, 0.25 / np.maximum(np.linalg.norm(step, axis=1), 1e-12))[:, None]
@@ -494,11 +494,12 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         if len(ia) == 0:
             break
         n = int(crops.count[ia].max())
-        U = crops.U[ia, :, :n]
-        d = (crops.d_blurred if blur_extra > 0 else crops.d)[ia, :n]
-        valid, wts, coef, lam = crops.valid[ia, :n], wts_all[ia, :n], coef_all[ia], lam_all[ia]
-        noise_a = noise[ia]
-        ax, alphas_a, r = axes[ia], alphas[ia], r_all[ia]
+        rows = slice(None) if len(ia) == K else ia       # all: views, not copies
+        U = crops.U[rows, :, :n]
+        d = (crops.d_blurred if blur_extra > 0 else crops.d)[rows, :n]
+        valid, wts, coef, lam = crops.valid[rows, :n], wts_all[rows, :n], coef_all[rows], lam_all[rows]
+        noise_a = noise[rows]
+        ax, alphas_a, r = axes[rows], alphas[rows], r_all[rows].copy()
         sigma = float(np.hypot(sig0, blur_extra))
         e1, e2 = _tangent_basis(ax)
         # the per-pixel work in single precision (a pixel's place to ~1e-4 px)
@@ -566,7 +567,8 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
         Aw = A * wts[:, None, :]
         Nm = (Aw @ A.transpose(0, 2, 1)).astype(np.float64)
         Nm += eye_nb * (1e-6 * np.trace(Nm, axis1=1, axis2=2) / NB + 1e-9)[:, None, None]
-        coef = np.linalg.solve(Nm, (Aw @ d[..., None]).astype(np.float64))[..., 0]
+        Ninv = np.linalg.inv(Nm)
+        coef = (Ninv @ (Aw @ d[..., None]).astype(np.float64))[..., 0]
         c = coef.astype(np.float32)
         e = d - (c[:, None, :] @ A)[:, 0, :]
         if light is None:
@@ -607,7 +609,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
             J = np.concatenate([J, size[:, None]], axis=1)
         J = J.astype(np.float32, copy=False)                        # (K, nparam, n)
         # variable projection: only what the intensity coefficients cannot absorb moves the outline
-        J = J - np.linalg.solve(Nm, (Aw @ J.transpose(0, 2, 1)).astype(np.float64)).astype(np.float32).transpose(0, 2, 1) @ A
+        J = J - (Ninv @ (Aw @ J.transpose(0, 2, 1)).astype(np.float64)).astype(np.float32).transpose(0, 2, 1) @ A
         Jw = J * wts[:, None, :]
         NJ = (Jw @ J.transpose(0, 2, 1)).astype(np.float64) + 1e-12 * np.eye(nparam)
         step = np.linalg.solve(NJ, (Jw @ e[..., None]).astype(np.float64))[..., 0]
@@ -639,7 +641,7 @@ def _fit(crops, cameras, cam_of, axes, alphas, uv, f, noise, config, fit_size, c
             # on each marker's last pass: how well the light is known; a held light one step further
             j = np.nonzero(done[ia] | (it == len(passes) - 1))[0]
             if len(j):
-                new, light_sigma[ia[j]] = _light_step(Aw[j], Nm[j], c[j], C[j], q1[j], q2[j], nz[j], g[j], e[j],
+                new, light_sigma[ia[j]] = _light_step(Aw[j], Ninv[j], c[j], C[j], q1[j], q2[j], nz[j], g[j], e[j],
                                                       wts_pass[j], lam[j], noise_a[j], scale_pass[j])
                 if light is not None:
                     light_all[ia[j]] = _light_in_camera(new, e1[j], e2[j], ax_pass[j])
