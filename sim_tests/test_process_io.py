@@ -99,3 +99,37 @@ def test_outputs_switch_at_planned_time_minus_lead_on_the_controller(ur_standin,
         if transit <= 1e-3 and send_late <= 0.5e-3:
             assert abs(tick_err) <= 2e-3, (e, tick_err)
             assert abs(err) <= 2e-3 + max(err - tick_err, 0.0), (e, err)    # + a late tick of the stand-in's
+
+
+def test_bench_process_io_states_the_clock_only_loops_share_beside_the_switches(tmp_path, capsys):
+    """``pbd-robot bench process-io``: every switch found on the stand-in's bits, and the
+    yardstick measured beside the stream, in its span: a clock-only loop's periods (about
+    one per period of the stream) and its share late by more than 2 ms, printed next to the
+    switches' share more than 2 ms off."""
+    from pbd_robot.cli import main
+    from pbd_robot.sim.ur_controller import free_loopback_host
+    out = tmp_path / "pio.json"
+    assert main(["bench", "process-io", "--duration-s", "2", "--host", free_loopback_host(), "--output", str(out)]) == 0
+    res = json.loads(out.read_text())["results"]
+    assert res["missing"] == 0 and res["switches"] >= 10
+    beside = res["clock_only_beside"]
+    streamed = res["stream_lateness"]["periods"]
+    assert 0.8 * streamed <= beside["periods"] <= streamed + 2
+    assert 0.0 <= beside["late_over_2ms"] <= 1.0 and beside["p50_s"] >= 0.0
+    assert res["off_over_2ms"] == pytest.approx(1.0 - res["within_2ms"])
+    text = capsys.readouterr().out
+    assert "clock-only loop beside the stream: periods late by more than 2 ms" in text and "more than 2 ms off" in text
+
+
+def test_clock_only_loop_beside_measures_its_own_periods_in_a_span():
+    """The yardstick's loop runs in a process of its own on its period; lateness(span) are
+    the periods that started in that span, none late by more than a few ms on an idle
+    wait (a loaded machine may delay some: the bound is loose)."""
+    from pbd_robot.bench.controller import ClockOnlyBeside
+    with ClockOnlyBeside(0.002) as beside:
+        t0 = time.monotonic()
+        time.sleep(0.5)
+        t1 = time.monotonic()
+    late = beside.lateness(t0, t1)
+    assert 150 <= len(late) <= 251 and np.all(late >= 0.0)
+    assert len(beside.lateness(t1 + 1.0, t1 + 2.0)) == 0

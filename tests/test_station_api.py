@@ -42,7 +42,7 @@ def _truth_demo(path, holes=2, seed=4):
 def test_teach_plan_dry_run_replay(station):
     st, app = station
     c = client(app, headers=BEARER)
-    job = c.post("/api/teach/start", json={"holes": 1, "max_duration_s": 1.2, "seed": 2}).json()
+    job = c.post("/api/teach/start", json={"holes": 1, "max_duration_s": 1.2, "seed": 2, "every_pair": True}).json()
     assert job["kind"] == "teach"
     # a second job is refused while one runs
     assert c.post("/api/plan", json={"demonstration_id": 1}).status_code in (400, 409)
@@ -53,7 +53,7 @@ def test_teach_plan_dry_run_replay(station):
         for _ in range(3):
             meta = live.receive_json()
             image = cv2.imdecode(np.frombuffer(live.receive_bytes(), np.uint8), cv2.IMREAD_COLOR)
-            assert meta["type"] == "frame" and image is not None and image.shape[1] == 640 * 2      # a third
+            assert meta["type"] == "frame" and image is not None and image.shape[1] == 480 * 2      # a quarter
             assert meta["read_unix_s"] <= meta["encoded_unix_s"] <= meta["sent_unix_s"]
             numbers.append(meta["frame"])
             live.send_text("next")
@@ -67,7 +67,7 @@ def test_teach_plan_dry_run_replay(station):
         time.sleep(0.1)
     assert c.post("/api/teach/process", json={"on": False}).json()["event"] == "process_off"
     taught = _wait(c, job)["result"]
-    # the synthetic rig: every pair is tracked and recorded (37 in 1.2 s at 30 fps)
+    # every_pair: every pair of the rig is tracked and recorded (37 in 1.2 s at 30 fps)
     assert taught["samples"] >= 30 and taught["skipped_frames"] == 0 and taught["stopped_by"] == "time limit"
     demo_file = st.store.root / "programs" / str(taught["program_id"]) / taught["file"]
     read = read_demo(demo_file)
@@ -153,12 +153,20 @@ def test_stop_mid_replay_within_one_period_and_override(station, tmp_path):
 
 
 def test_teach_with_the_rig_filming_at_its_frame_rate(station):
-    """every_pair false: the rig films as cameras do and the tracker takes the newest pair;
-    the pairs it had no time for are counted, none is recorded twice."""
+    """The default (every_pair false): the rig films as cameras do and the tracker takes the
+    newest pair; the pairs it had no time for are counted (in the live view's meta too),
+    none is recorded twice."""
     st, app = station
     c = client(app, headers=BEARER)
-    job = c.post("/api/teach/start", json={"holes": 1, "max_duration_s": 0.6, "seed": 2, "every_pair": False}).json()
+    job = c.post("/api/teach/start", json={"holes": 1, "max_duration_s": 0.6, "seed": 2}).json()
+    with c.websocket_connect(ws("/api/live"), headers={"origin": ORIGIN}) as live:
+        meta = {}
+        while "skipped_pairs" not in meta:          # the frames before the tracker's first result have none
+            meta = live.receive_json()
+            live.receive_bytes()
+            live.send_text("next")
     taught = _wait(c, job)["result"]
+    assert 0 <= meta["skipped_pairs"] <= taught["skipped_frames"]
     assert taught["stopped_by"] == "time limit" and taught["samples"] >= 2
     assert taught["samples"] <= taught["frames"]
     assert taught["frames"] + taught["skipped_frames"] <= 19          # 0.6 s at 30 fps: 19 pairs

@@ -454,6 +454,9 @@ def test_opencv_normal_is_standard_normal_to_the_tails():
     assert np.mean(np.abs(z) > 3.0) == pytest.approx(0.0027, rel=0.08)
     assert np.mean(np.abs(z) > 4.0) == pytest.approx(6.33e-5, rel=0.35)
     assert abs(np.corrcoef(z[:, :-1].ravel(), z[:, 1:].ravel())[0, 1]) < 3e-3     # neighbours independent
+    # another frame's noise (another seed) is another window of the field: independent of this one
+    z2 = R.OpenCVNormal(np.random.default_rng(6)).standard_normal((2000, 2000)).astype(np.float64)
+    assert abs(np.corrcoef(z.ravel(), z2.ravel())[0, 1]) < 3e-3
     with pytest.raises(TypeError):
         R.OpenCVNormal(np.random.default_rng(5)).standard_normal((2, 2), dtype=np.float64)
 

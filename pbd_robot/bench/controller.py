@@ -125,6 +125,61 @@ def clock_only_lateness(n: int, dt: float) -> np.ndarray:
     return late
 
 
+def _clock_only_child(conn, dt: float, max_s: float) -> None:
+    """The loop of :class:`ClockOnlyBeside`, in its own process: periods on an absolute
+    schedule until told to stop (or ``max_s``); sends back (start times, lateness) [s]."""
+    from ..robot.base import sleep_until
+    n = int(max_s / dt) + 1
+    starts, late = [0.0] * n, [0.0] * n          # allocated before the loop
+    conn.send("ready")
+    t0 = time.monotonic()
+    k = 0
+    while k < n and not conn.poll():
+        start = t0 + k * dt
+        sleep_until(start)
+        late[k] = time.monotonic() - start
+        starts[k] = start
+        k += 1
+    conn.send((starts[:k], late[:k]))
+
+
+class ClockOnlyBeside:
+    """A loop that only waits for its periods (``dt``, on an absolute schedule, the stream's
+    way of waiting: sleep, then spin), in a process of its own at the same priority, running
+    *while* the stream runs: what this machine allowed a loop in that same time (its phase
+    is its own; it sleeps nearly all the time, so it takes next to nothing from the stream).
+    ``lateness(t_from, t_to)``: its periods that started in that span (monotonic clock)."""
+
+    def __init__(self, dt: float, max_s: float = 600.0):
+        import multiprocessing as mp
+        self.dt = float(dt)
+        self._conn, child = mp.get_context("spawn").Pipe()
+        self._proc = mp.get_context("spawn").Process(target=_clock_only_child, args=(child, self.dt, float(max_s)),
+                                                     daemon=True)
+        self._starts = self._late = np.empty(0)
+
+    def __enter__(self):
+        self._proc.start()
+        if not self._conn.poll(60) or self._conn.recv() != "ready":
+            self._proc.kill()
+            raise RuntimeError("the clock-only loop's process did not start")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self._conn.send("stop")
+            if self._conn.poll(30):
+                starts, late = self._conn.recv()
+                self._starts, self._late = np.asarray(starts), np.asarray(late)
+        finally:
+            self._proc.join(5)
+            if self._proc.is_alive():
+                self._proc.kill()
+
+    def lateness(self, t_from: float, t_to: float) -> np.ndarray:
+        return self._late[(self._starts >= t_from) & (self._starts <= t_to)]
+
+
 def lateness_figures(lateness_s: np.ndarray, dt: float) -> dict:
     x = np.asarray(lateness_s, dtype=float)
     return {"periods": int(len(x)), "p50_s": float(np.percentile(x, 50)), "p99_s": float(np.percentile(x, 99)),

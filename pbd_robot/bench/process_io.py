@@ -12,9 +12,13 @@ the planned one (p50 / p99 / max of its size, and how many are within 2 ms), spl
 the tick's place on the schedule (what the client controls: the tick it chose) and the
 stand-in's own lateness at that tick (this machine, not the client: no real-time
 process); how many landed in the stand-in's tick nearest the planned time (the client's
-aim; the others were sent or carried late: a pause of this machine); the command's transit and wait for the tick; and, in the same run, a loop on
-the same schedule that only waits for its periods (what this machine allows) and the
-machine's pauses.
+aim; the others were sent or carried late: a pause of this machine); the command's transit
+and wait for the tick. The yardstick, measured at the same time: a loop with the stream's
+period that only waits for its periods, in a process of its own beside the stream
+(:class:`.controller.ClockOnlyBeside`): its share of periods late by more than 2 ms is what
+this machine allowed any loop in that span, printed beside the switches' share more than
+2 ms off and the stream's own periods' share so late. After the stream: the machine's pauses
+(a loop only reading the clock).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from dataclasses import replace
 import numpy as np
 
 from . import format_table, write_results
-from .controller import clock_only_lateness, machine_pauses, stream_urrobot
+from .controller import ClockOnlyBeside, machine_pauses, stream_urrobot
 
 OUTPUTS = (("digital_out[0]", 0), ("tool_digital_out[1]", 17))     # output, bit in actual_digital_output_bits
 
@@ -83,7 +87,7 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
     model = load_robot(robot)
     traj = switching_trajectory(model, duration_s, every_s, seed)
     load_before = os.getloadavg()[0]
-    with ControllerProcess(robot=robot, host=host) as ctl:
+    with ControllerProcess(robot=robot, host=host) as ctl, ClockOnlyBeside(traj.period_s) as beside:
         rep = stream_urrobot(ctl.host, traj, model)
         out = json.loads(ctl.control("outputs"))
     if not rep.completed:
@@ -107,14 +111,19 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
         wait.append(t_app - t_arr)
         aimed = t_tick + round((planned - t_tick) / dt) * dt             # the tick nearest, on its grid
         hit.append(abs(t_tick - aimed) < 0.5 * dt)
-    n_clock = int(min(rep.planned_s, 10.0) / dt) + 1
-    clock = clock_only_lateness(n_clock, dt)
+    # the clock-only loop beside the stream, in the stream's own span (URRobot's clock is this
+    # computer's monotonic clock, as the loop's)
+    clock = beside.lateness(rep.stream_start_s, rep.stream_start_s + float(rep.sent_s[-1]))
+    if len(clock) == 0:
+        raise InputError("the clock-only loop beside the stream measured no period")
     pauses = machine_pauses(min(rep.planned_s, 10.0), dt)
     lat = rep.lateness()
     E, TE = _dist(err), _dist(tick_err)
     hit = np.asarray(hit, dtype=bool)
     H = _dist(np.asarray(err)[hit]) if hit.any() else None
     within = float(np.mean(np.abs(err) <= 2e-3)) if err else 0.0
+    clock_late = float(np.mean(clock > 2e-3))
+    stream_late = float(np.mean(np.asarray(rep.lateness_s) > 2e-3))
     within_tick = float(np.mean(np.abs(tick_err) <= 2e-3)) if tick_err else 0.0
     us = lambda d: f"{d['p50_abs_s'] * 1e3:.2f} / {d['p99_abs_s'] * 1e3:.2f} / {d['max_abs_s'] * 1e3:.2f} ms"
     rows = [
@@ -122,6 +131,10 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
         ["applied - planned: |error| p50 / p99 / max", us(E), "<= 2 ms"],
         ["applied - planned: signed range", f"{E['min_s'] * 1e3:+.2f} .. {E['max_s'] * 1e3:+.2f} ms", ""],
         ["within 2 ms", f"{within * 100:.1f} %", "100 %"],
+        ["  more than 2 ms off", f"{(1 - within) * 100:.2f} %", "the clock-only loop's share below"],
+        ["clock-only loop beside the stream: periods late by more than 2 ms",
+         f"{clock_late * 100:.2f} % of {len(clock)}", "what the machine allowed"],
+        ["the stream's own periods late by more than 2 ms", f"{stream_late * 100:.2f} % of {len(rep.lateness_s)}", ""],
         ["the tick's place on its schedule - planned: |error| p50 / p99 / max", us(TE), "<= 2 ms"],
         ["  within 2 ms", f"{within_tick * 100:.1f} %", "100 %"],
         ["applied in the tick aimed at (the nearest the planned time)", f"{hit.sum()} of {len(hit)}", ""],
@@ -135,7 +148,7 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
          f"{np.percentile(wait, 50) * 1e3:.2f} / {np.max(wait) * 1e3:.2f} ms", f"< {dt * 1e3:g} ms"],
         ["stream lateness per period p50 / p99 / max",
          f"{lat['p50_s'] * 1e3:.2f} / {lat['p99_s'] * 1e3:.2f} / {lat['max_s'] * 1e3:.2f} ms", ""],
-        ["clock-only loop, same schedule: lateness p50 / p99 / max",
+        ["clock-only loop beside the stream (same time, period): lateness p50 / p99 / max",
          f"{np.percentile(clock, 50) * 1e3:.2f} / {np.percentile(clock, 99) * 1e3:.2f} / {clock.max() * 1e3:.2f} ms", ""],
         ["machine pauses (a loop only reading the clock)",
          f"{pauses['gaps_over_half_period']} over {dt * 500:.0f} ms in {pauses['duration_s']:g} s, "
@@ -149,8 +162,10 @@ def run(duration_s: float = 20.0, every_s: float = 0.1, robot: str = "ur5e", hos
            "applied_minus_planned": E, "within_2ms": within, "aimed_tick": int(hit.sum()),
            "aimed_tick_applied_minus_planned": H, "tick_minus_planned": TE, "tick_within_2ms": within_tick,
            "stand_in_tick_lateness_s": _dist(stand_in_late), "transit_s": _dist(transit), "wait_s": _dist(wait),
-           "stream_lateness": lat, "clock_only": {"p50_s": float(np.percentile(clock, 50)),
-                                                  "p99_s": float(np.percentile(clock, 99)), "max_s": float(clock.max())},
+           "stream_lateness": lat, "stream_late_over_2ms": stream_late, "off_over_2ms": 1 - within,
+           "clock_only_beside": {"periods": int(len(clock)), "late_over_2ms": clock_late,
+                                 "p50_s": float(np.percentile(clock, 50)), "p99_s": float(np.percentile(clock, 99)),
+                                 "max_s": float(clock.max())},
            "machine_pauses": pauses, "load_1min": [load_before, load],
            "errors_s": [float(x) for x in err], "tick_errors_s": [float(x) for x in tick_err]}
     path = write_results("process_io", doc, output)

@@ -136,7 +136,7 @@ def jog_standin(served, host: str, tid: int, offset_rad: float = 0.05) -> None:
         arm.move_joint(q, 1.0, 2.0)
 
 
-def _live(served, seconds: float, supersample: int = 2, every_pair: bool = True) -> dict:
+def _live(served, seconds: float, supersample: int = 2, every_pair: bool = False) -> dict:
     from ..station.browser import chromium, wait_for
     driver = chromium()
     try:
@@ -160,6 +160,8 @@ def _live(served, seconds: float, supersample: int = 2, every_pair: bool = True)
                 "latency_ms_p50": float(np.nanpercentile(lat, 50)), "latency_ms_p95": float(np.nanpercentile(lat, 95)),
                 "latency_ms_max": float(np.nanmax(lat)), "frames_shown": int(shown), "seconds": wall,
                 "overlay_age_frames": meta.get("overlay_age_frames"),
+                "tracked_fps": (meta["samples"] - meta0["samples"]) / wall,
+                "skipped_pairs": meta.get("skipped_pairs", 0) - meta0.get("skipped_pairs", 0),
                 "recorded_samples": done["result"].get("samples"), "tracked_frames": done["result"].get("frames"),
                 "skipped_frames": done["result"].get("skipped_frames")}
     finally:
@@ -235,7 +237,7 @@ def _page_killed(served, tid: int, host: str) -> float:
 
 
 def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=None, seed: int = 0,
-        supersample: int = 2, every_pair: bool = True) -> dict:
+        supersample: int = 2, every_pair: bool = False) -> dict:
     from ..station.browser import Served, browser_missing
     rng = np.random.default_rng(seed)
     load = os.getloadavg()
@@ -264,8 +266,8 @@ def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=Non
                     rows.append(("live view: frames shown in the page", f"{live['page_fps']:.1f} /s",
                                  f"{live['page_fps'] / max(live['source_fps'], 1e-9):.2f} x the source's "
                                  f"{live['source_fps']:.1f} /s (supersample {supersample}"
-                                 f"{', every pair tracked' if every_pair else ', the tracker takes the newest pair'}); tracker "
-                                 f"{live['tracker_fps']:.1f} /s"))
+                                 f"{', every pair tracked' if every_pair else ', the tracker takes the newest pair'}); "
+                                 f"tracker {live['tracked_fps']:.1f} /s, {live['skipped_pairs']} pairs skipped"))
                     rows.append(("live view: frame read -> drawn in the page", f"p50 {live['latency_ms_p50']:.0f} ms",
                                  f"p95 {live['latency_ms_p95']:.0f}, max {live['latency_ms_max']:.0f} ms"))
             tcp = standin_cell(served)

@@ -375,12 +375,18 @@ def draw_soft_disc(image: np.ndarray, center_px: np.ndarray, radius_px: float, r
 
 
 class OpenCVNormal:
-    """Standard normal draws for :func:`sensor` from OpenCV's generator (``cv2.randn``),
-    about 4x cheaper than numpy's for a full frame (a 1920x1080 frame: ~5 instead of ~21 ms
-    on one core): the same distribution, other numbers than ``rng`` would draw. Seeded
-    from ``rng`` (a numpy Generator), so a frame's noise is still reproducible from its
-    seed. Used where frames must come fast (the station's live view of the synthetic rig);
-    the default everywhere else is ``rng`` itself."""
+    """Standard normal draws for :func:`sensor` where frames must come fast (the station's
+    live view of the synthetic rig); the default everywhere else is ``rng`` itself.
+
+    Each draw is a window, at an offset and upright or flipped as drawn from ``rng``, of a field of
+    standard normals made once per process and shape (``cv2.randn``, ``FIELD_MARGIN`` px
+    larger than the shape each way): the same distribution as ``rng``'s, independent
+    between the pixels of a frame, and reproducible from the seed; only the noise of two
+    frames is the same field shifted (one of 2 * 64**2 windows). A 1920x1080 draw costs a
+    fraction of a millisecond instead of ~21 ms (numpy) or ~5 ms (``cv2.randn`` per
+    frame). The arrays returned are read-only views of the field."""
+
+    FIELD_MARGIN = 64
 
     def __init__(self, rng: np.random.Generator):
         self.rng = rng
@@ -388,10 +394,21 @@ class OpenCVNormal:
     def standard_normal(self, shape, dtype=np.float32) -> np.ndarray:
         if np.dtype(dtype) != np.float32:
             raise TypeError("OpenCVNormal draws float32 only")
-        out = np.empty(shape, np.float32)
-        cv2.setRNGSeed(int(self.rng.integers(1, 2 ** 31 - 1)))
-        cv2.randn(out, 0.0, 1.0)
-        return out
+        h, w = shape
+        m = self.FIELD_MARGIN
+        dv, du, flip = (int(x) for x in self.rng.integers(0, (m, m, 2)))
+        out = _normal_field(h + m, w + m)[dv:dv + h, du:du + w]
+        return out[::-1] if flip else out          # rows flipped: still contiguous along them
+
+
+@lru_cache(maxsize=4)
+def _normal_field(height: int, width: int) -> np.ndarray:
+    """(height, width) float32 standard normals from OpenCV's generator, read-only."""
+    out = np.empty((height, width), np.float32)
+    cv2.setRNGSeed(0x5EED)
+    cv2.randn(out, 0.0, 1.0)
+    out.setflags(write=False)
+    return out
 
 
 def sensor(radiance: np.ndarray, rng: np.random.Generator | OpenCVNormal, gain: float, noise_sigma: float,
@@ -405,7 +422,10 @@ def sensor(radiance: np.ndarray, rng: np.random.Generator | OpenCVNormal, gain: 
     scale = 255.0 * gain
     if noise_sigma > 0:
         grey = rng.standard_normal(img.shape, dtype=np.float32)
-        grey *= np.float32(noise_sigma)
+        if grey.flags.writeable:
+            grey *= np.float32(noise_sigma)
+        else:                                           # a view of OpenCVNormal's field
+            grey = grey * np.float32(noise_sigma)
         grey = cv2.scaleAdd(img, scale, grey)          # 255 * gain * radiance + read noise
     else:
         grey = img * np.float32(scale)

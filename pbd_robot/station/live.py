@@ -9,7 +9,8 @@ falls behind (the pairs it skipped are counted as ``overruns``). The teach loop 
 each tracking result (:meth:`LiveView.publish_track`); a viewer
 (:meth:`LiveView.wait_frame`, each from its own thread) gets the newest pair drawn with
 the newest result: the outlines the tracker found and the tool model's markers with their
-ids, from the pair it tracked last (``overlay_frame`` in the meta). A frame is drawn and
+ids, from the pair it tracked last (``overlay_frame`` in the meta; the image's status line
+says how many frames before the one shown it was). A frame is drawn and
 encoded once, when the first viewer asks for it (JPEG quality 70: a few ms), so
 a station nobody watches spends nothing on it and a slow viewer skips frames.
 
@@ -157,11 +158,14 @@ class LiveView:
             pair, frame_meta = self._frame
             pose, details, line, track_meta = self._track or (_NOT_YET, None, "waiting for the tracker", {})
             index = self._index
+        age = pair.index - track_meta["overlay_frame"] if "overlay_frame" in track_meta else 0
+        if age > 0:          # the outlines are where the tool was in the pair tracked last: say so
+            line = f"{line} | outlines {age} frames old"
         image = self._render(pair, pose, details, line)
         ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         meta = {**track_meta, **frame_meta, "encoded_unix_s": time.time()}
         if "overlay_frame" in meta:
-            meta["overlay_age_frames"] = pair.index - meta["overlay_frame"]
+            meta["overlay_age_frames"] = age
         frame = (index, meta, data.tobytes() if ok else b"")
         with self._cond:
             if self._jpeg is None or self._jpeg[0] < index:

@@ -13,9 +13,10 @@ from .jobs import Job
 from .storage import sha256_file
 
 PROCESS_EVENTS = {True: "process_on", False: "process_off"}
-#: the live view's image: each camera at a third of its size (1920x1080 -> 640x360), about
-#: what the page shows; 44 % of the pixels of half size to draw, encode, send and decode
-LIVE_SCALE = 1 / 3
+#: the live view's image: each camera at a quarter of its size (1920x1080 -> 480x270; both
+#: side by side 960 px wide, more than the page shows them): a quarter of the pixels of half
+#: size to draw, encode, send, decode and composite in the page
+LIVE_SCALE = 1 / 4
 
 
 class _Marks:
@@ -50,7 +51,7 @@ class Teaching:
 
     def start_teach(self, *, program: str | None = None, mode: str = "continuous", trigger: str = "none",
                     fps: float = 30.0, seed: int = 0, max_duration_s: float | None = None,
-                    holes: int | None = None, supersample: int = 2, every_pair: bool = True) -> Job:
+                    holes: int | None = None, supersample: int = 2, every_pair: bool = False) -> Job:
         from ..teach import TeachSettings
         settings = TeachSettings(mode=mode, trigger=trigger, max_duration_s=max_duration_s)
         if not fps > 0:
@@ -132,7 +133,8 @@ class Teaching:
                     "residual_mm": s.residual_m * 1e3, "reproj_px": s.reproj_px, "reason": s.reason,
                     "samples": s.samples, "events": s.events, "waypoints": s.waypoints, "lost_s": s.lost_s,
                     "tip_base_mm": None if tip is None else [float(x * 1e3) for x in tip],
-                    "reach": reach.state, "reach_reason": reach.reason, "read_unix_s": source.read_unix_s}
+                    "reach": reach.state, "reach_reason": reach.reason, "read_unix_s": source.read_unix_s,
+                    "skipped_pairs": source.overruns}
             live.publish_track(seen["pair"], pose, tracker.last_details, s.line(), meta)
             if len(path_batch) >= 3 or not valid:
                 self.hub.publish({"type": "teach", "status": meta, "path_add": list(path_batch)})

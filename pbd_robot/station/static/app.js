@@ -260,7 +260,9 @@ live((meta, blob, drawn) => {
     const fps = st.shown.length > 1 ? (st.shown.length - 1) / (st.shown[st.shown.length - 1] - st.shown[0]) : 0;
     const lat = st.latencyMs[st.latencyMs.length - 1];
     $("live-stats").textContent = `${fps.toFixed(1)} fps in the page, ${lat.toFixed(0)} ms from frame to page, ` +
-                                  (tracked ? `tracker ${meta.fps.toFixed(1)} fps` : "waiting for the tracker");
+                                  (tracked ? `tracker ${meta.fps.toFixed(1)} fps` +
+                                             (meta.skipped_pairs ? ` (newest pair; ${meta.skipped_pairs} skipped)` : "")
+                                           : "waiting for the tracker");
     if (lastUrl) URL.revokeObjectURL(lastUrl);
     lastUrl = url;
   };
