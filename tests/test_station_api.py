@@ -170,5 +170,6 @@ def test_teach_with_the_rig_filming_at_its_frame_rate(station):
     assert taught["stopped_by"] == "time limit" and taught["samples"] >= 2
     assert taught["samples"] <= taught["frames"]
     assert taught["frames"] + taught["skipped_frames"] <= 19          # 0.6 s at 30 fps: 19 pairs
+    assert taught["skipped_frames"] <= 3 * taught["frames"]          # the rig renders at most 4 pairs ahead
     read = read_demo(st.store.root / "programs" / str(taught["program_id"]) / taught["file"])
     assert len(read.demo) == taught["samples"] and np.all(np.diff(read.demo.times) > 0)

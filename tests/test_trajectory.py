@@ -480,3 +480,19 @@ def test_check_limits_requires_rest_at_both_ends():
         assert any(f"speed at the {where}" in str(v) and "rad/s" in str(v) for v in bad)
         rep = dry_run(cut, DryRunSettings(tracking=False), model)
         assert not rep.passed and rep.first.kind == "limit" and abs(rep.first.sample - edge) <= 2, rep.first
+
+
+def test_smoothing_weights_across_seconds_of_gap_stay_defined():
+    """A recording with seconds of gap (a slow tracker taking the newest pair, or the tool
+    lost): the samples beside the gap have fewer than order + 1 neighbours of any weight;
+    their fit falls to a lower order instead of a singular system. Rows sum to 1, a straight
+    line at constant speed is kept (to 1e-6 m), an isolated sample keeps its own value (to 1e-5)."""
+    from pbd_robot.trajectory.filtering import local_poly_weights
+    # the times of a station recording that failed to plan (tracker at 1.8 pairs/s)
+    t = np.concatenate([[0.0], np.cumsum(np.array([6, 1, 4, 2, 1, 1, 3, 1, 1, 32, 2, 56, 1, 2]) / 30.0)])
+    idx, w = local_poly_weights(t, 0.6, 3)
+    assert np.all(np.isfinite(w)) and np.allclose(w.sum(axis=1), 1.0)
+    x = 0.1 * t + 0.02
+    assert np.allclose(np.einsum("nk,nk->n", w, x[idx]), x, atol=1e-6)
+    y = np.where(np.arange(len(t)) == 11, 1.0, 0.0)         # alone, 1.07 s and 1.87 s from the others
+    assert np.einsum("nk,nk->n", w, y[idx])[11] == pytest.approx(1.0, abs=1e-5)

@@ -46,8 +46,8 @@ def register_bench(groups) -> None:
                    help="the synthetic rig's rendering for the live view: 2 (default, as teach) or 1 (4x cheaper)")
     p.add_argument("--every-pair", action="store_true",
                    help="every pair of the rig tracked and recorded, as teach --source sim (the live view then runs "
-                        "at the tracker's rate; default: the rig films at its frame rate as cameras do and the "
-                        "tracker takes the newest pair, as the station does)")
+                        "at the tracker's rate; default, as the station's: the tracker takes the newest of the pairs "
+                        "the rig renders, at most 4 ahead of it)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--output", help="JSON file (default bench_results/station.json)")
     p.set_defaults(run=_bench)

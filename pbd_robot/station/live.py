@@ -187,13 +187,15 @@ class LiveFeed:
 
     A thread reads ``source`` as fast as it delivers, but no faster than its frames' times
     (from the first pair on, as cameras run at their frame rate; a source slower than that
-    sets the pace), and publishes every pair to ``view`` with the wall time it arrived.
-    :meth:`read` returns the newest pair not yet read, waiting for one; the pairs it never
-    returned are counted in ``overruns`` (the tracker was slower than the source). With
-    ``every_pair`` (a source that renders its frames, like the synthetic rig: they exist
-    only once made, and ``teach --source sim`` records every one) :meth:`read` returns every
-    pair in order instead, and the thread reads at most ``ahead`` pairs before it: the view
-    then shows pairs as they are rendered, up to ``ahead`` before the tracker. Once ``stop``
+    sets the pace), and publishes every pair to ``view`` with the wall time it arrived. The
+    source renders its frames (the synthetic rig: they exist only once made), so the thread
+    reads at most ``ahead`` pairs beyond the last one :meth:`read` returned: the view shows
+    pairs as they are rendered, up to ``ahead`` before the tracker, and a slow tracker is not
+    starved by a rig rendering pairs it never takes. :meth:`read` returns the newest pair not
+    yet read, waiting for one; the pairs it never returned are counted in ``overruns`` (the
+    tracker was slower than the source; at most ``ahead - 1`` between two it took). With
+    ``every_pair`` (``teach --source sim`` records every pair) :meth:`read` returns every
+    pair in order instead, so the view runs at the tracker's rate. Once ``stop``
     is set :meth:`read` returns None (the recording ends). A fault of the source
     (SourceFault) is raised by :meth:`read` after the pairs before it.
     """
@@ -255,10 +257,9 @@ class LiveFeed:
                     self._newest = (pair, arrived, self._delivered)
                     if self.every_pair:
                         self._queue.append(self._newest)
-                        self._cond.notify_all()
-                        while len(self._queue) >= self.ahead and not (self._closing or self.stop.is_set()):
-                            self._cond.wait(0.1)
                     self._cond.notify_all()
+                    while self._delivered - self._taken >= self.ahead and not (self._closing or self.stop.is_set()):
+                        self._cond.wait(0.1)
         except BaseException as e:          # handed to the teach loop by read()
             with self._cond:
                 self._error = e
@@ -282,6 +283,7 @@ class LiveFeed:
                     self.overruns += number - self._taken - 1
                     self._taken = number
                     self.read_unix_s = arrived
+                    self._cond.notify_all()
                     return pair
                 if self._ended:
                     if self._error is not None:

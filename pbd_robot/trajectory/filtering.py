@@ -192,6 +192,12 @@ def local_poly_weights(times: np.ndarray, window_s: float, order: int, max_point
     Vk = V * k[..., None]
     A = np.matmul(Vk.transpose(0, 2, 1), V)                            # sum_w k V^T V per sample
     A[edge, 2:, 2:] += np.eye(order - 1) if order >= 2 else 0.0
+    # a sample whose window holds fewer than order + 1 samples of any weight (seconds of
+    # gap beside it: the tracker had no time, or the tool was lost) gets a lower-order fit,
+    # not a singular system: a ridge far below the weights' sum on the non-constant terms
+    # (the rows still sum to 1: the constant term's equation is untouched)
+    if order >= 1:
+        A[:, 1:, 1:] += 1e-9 * A[:, :1, :1] * np.eye(order)
     e0 = np.zeros(order + 1)
     e0[0] = 1.0
     x = np.linalg.solve(A, np.broadcast_to(e0, (n, order + 1))[..., None])[..., 0]
