@@ -152,13 +152,13 @@ def test_stop_mid_replay_within_one_period_and_override(station, tmp_path):
     assert steps.min() < 0.8 * steps.max()
 
 
-def test_teach_with_the_rig_filming_at_its_frame_rate(station):
-    """The default (every_pair false): the rig films as cameras do and the tracker takes the
-    newest pair; the pairs it had no time for are counted (in the live view's meta too),
+def test_teach_with_the_tracker_taking_the_newest_pair(station):
+    """every_pair false: the tracker takes the newest pair, as from cameras, the rig at most
+    2 ahead of it; the pair it had no time for is counted (in the live view's meta too),
     none is recorded twice."""
     st, app = station
     c = client(app, headers=BEARER)
-    job = c.post("/api/teach/start", json={"holes": 1, "max_duration_s": 0.6, "seed": 2}).json()
+    job = c.post("/api/teach/start", json={"holes": 1, "max_duration_s": 0.6, "seed": 2, "every_pair": False}).json()
     with c.websocket_connect(ws("/api/live"), headers={"origin": ORIGIN}) as live:
         meta = {}
         while "skipped_pairs" not in meta:          # the frames before the tracker's first result have none
@@ -169,7 +169,8 @@ def test_teach_with_the_rig_filming_at_its_frame_rate(station):
     assert 0 <= meta["skipped_pairs"] <= taught["skipped_frames"]
     assert taught["stopped_by"] == "time limit" and taught["samples"] >= 2
     assert taught["samples"] <= taught["frames"]
-    assert taught["frames"] + taught["skipped_frames"] <= 19          # 0.6 s at 30 fps: 19 pairs
-    assert taught["skipped_frames"] <= 3 * taught["frames"]          # the rig renders at most 4 pairs ahead
+    # 0.6 s at 30 fps from the first pair read: 19 pairs, and at most one skipped before it
+    assert taught["frames"] + taught["skipped_frames"] <= 20
+    assert taught["skipped_frames"] <= taught["frames"]              # the rig renders at most 2 pairs ahead
     read = read_demo(st.store.root / "programs" / str(taught["program_id"]) / taught["file"])
     assert len(read.demo) == taught["samples"] and np.all(np.diff(read.demo.times) > 0)

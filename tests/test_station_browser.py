@@ -45,8 +45,7 @@ def test_newcomer_path_in_a_browser(tmp_path):
         # tracker records poses and after the server's keep-alive timeout (5 s) has closed the
         # page's idle connections, record events: the case in which the page's requests hung
         # until the recording ended (the rig's render processes, forked, held those connections
-        # open). 8 s of the scripted operator: 241 pairs at 30 fps, all shown; the tracker takes the
-        # newest pair it has not had (the others are skipped, counted and said above the images).
+        # open). 8 s of the scripted operator: 241 pairs at 30 fps, every one tracked and recorded.
         by_id("teach-max").send_keys("8")
         by_id("teach-start").click()
         started = time.monotonic()
@@ -67,15 +66,12 @@ def test_newcomer_path_in_a_browser(tmp_path):
         tip = [float(x) for x in by_id("tip").text.split(",")]
         assert len(tip) == 3 and 100 < abs(tip[0]) + abs(tip[1]) < 1500          # mm, in the base frame
         assert "fps in the page" in by_id("live-stats").text
-        assert js("return window.station.stats.lastMeta.skipped_pairs") >= 0
-        wait_for(lambda: by_id("state").text != "teaching" or js("return window.station.stats.lastMeta.frame_t_s") >= 6.5,
-                 600, "6.5 s of the 8 (a path to see in the screenshot)")
+        wait_for(lambda: by_id("state").text != "teaching" or int(by_id("samples").text) >= 150, 600,
+                 "150 samples (a path to see in the screenshot)")
         driver.save_screenshot(str(shots / "station-1-teach.png"))
         wait_for(lambda: by_id("state").text == "taught", 600, "the recording to end")
         result = by_id("teach-result").text
-        samples, rest = result.split(" samples, 3 events, ")                 # of the 241 pairs, the tracked
-        duration_s = float(rest.split(" s (stopped by time limit)")[0])
-        assert 10 <= int(samples) <= 241 and 7.0 <= duration_s <= 8.0, result
+        assert "241 samples, 3 events, 8.0 s (stopped by time limit)" in result, result
 
         # 2 plan
         by_id("plan").click()

@@ -136,7 +136,7 @@ def jog_standin(served, host: str, tid: int, offset_rad: float = 0.05) -> None:
         arm.move_joint(q, 1.0, 2.0)
 
 
-def _live(served, seconds: float, supersample: int = 2, every_pair: bool = False) -> dict:
+def _live(served, seconds: float, supersample: int = 2, every_pair: bool = True) -> dict:
     from ..station.browser import chromium, wait_for
     driver = chromium()
     try:
@@ -237,7 +237,7 @@ def _page_killed(served, tid: int, host: str) -> float:
 
 
 def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=None, seed: int = 0,
-        supersample: int = 2, every_pair: bool = False) -> dict:
+        supersample: int = 2, every_pair: bool = True) -> dict:
     from ..station.browser import Served, browser_missing
     rng = np.random.default_rng(seed)
     load = os.getloadavg()

@@ -44,10 +44,9 @@ def register_bench(groups) -> None:
                                                           "keep-alive dead-man, the page killed mid-replay")
     p.add_argument("--supersample", type=int, choices=(1, 2), default=2,
                    help="the synthetic rig's rendering for the live view: 2 (default, as teach) or 1 (4x cheaper)")
-    p.add_argument("--every-pair", action="store_true",
-                   help="every pair of the rig tracked and recorded, as teach --source sim (the live view then runs "
-                        "at the tracker's rate; default, as the station's: the tracker takes the newest of the pairs "
-                        "the rig renders, at most 4 ahead of it)")
+    p.add_argument("--newest-pair", action="store_true",
+                   help="the tracker takes the newest of the pairs the rig renders, at most 2 ahead of it, as from "
+                        "cameras (default: every pair tracked and recorded, as teach --source sim and the station)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--output", help="JSON file (default bench_results/station.json)")
     p.set_defaults(run=_bench)
@@ -59,5 +58,5 @@ def _bench(args) -> int:
     if missing_dependencies():
         raise InputError(EXTRA_HINT)
     from ..bench.station import run
-    run(args.live_s, args.stops, args.standin, args.output, args.seed, args.supersample, args.every_pair)
+    run(args.live_s, args.stops, args.standin, args.output, args.seed, args.supersample, not args.newest_pair)
     return 0

@@ -57,13 +57,15 @@ class TeachBody(BaseModel):
     holes: Optional[int] = Field(None, description="holes the scripted operator touches (1..8, default all 8)")
     supersample: int = Field(2, description="the synthetic rig's rendering: 2 (default) or 1, 4x cheaper, edges "
                                             "slightly more aliased (a more fluid live view on a small computer)")
-    every_pair: bool = Field(False, description="the rig renders at most 4 pairs ahead of the tracker. false "
-                                                "(default): the tracker takes the newest pair, as from cameras (the "
-                                                "others, at most 3 between two it took, are skipped and counted: "
-                                                "skipped_pairs in the live view, skipped_frames in the result); the "
-                                                "live view shows every pair the rig renders. true: every pair is "
-                                                "tracked and recorded, as teach --source sim, so the live view runs "
-                                                "at the tracker's rate")
+    every_pair: bool = Field(True, description="true (default): every pair of the rig is tracked and recorded, as "
+                                               "teach --source sim (the rig renders at most 4 pairs ahead of the "
+                                               "tracker; the live view shows them as they are rendered, so at the "
+                                               "tracker's rate); false: the tracker takes the newest pair, as from "
+                                               "cameras, the rig at most 2 ahead of it (the live view shows up to "
+                                               "twice the tracker's rate; the pair skipped between two taken is "
+                                               "counted: skipped_pairs in the live view, skipped_frames in the "
+                                               "result; the recording is sparser and may miss the planner's path "
+                                               "tolerance at quick turns)")
 
 
 class ProcessBody(BaseModel):

@@ -13,6 +13,12 @@ from .jobs import Job
 from .storage import sha256_file
 
 PROCESS_EVENTS = {True: "process_on", False: "process_off"}
+#: pairs the rig renders ahead of the tracker: with every pair tracked, a buffer; when the
+#: tracker takes the newest pair, at most one skipped between two it takes, so the
+#: recording keeps at least every other pair (15 Hz at the rig's 30 fps: at 7.5 Hz the
+#: scripted operator's turns at the holes left the planner's 0.4 mm path tolerance) and the
+#: view shows up to twice the tracker's rate
+AHEAD = {True: 4, False: 2}
 #: the live view's image: each camera at a quarter of its size (1920x1080 -> 480x270; both
 #: side by side 960 px wide, more than the page shows them): a quarter of the pixels of half
 #: size to draw, encode, send, decode and composite in the page
@@ -51,7 +57,7 @@ class Teaching:
 
     def start_teach(self, *, program: str | None = None, mode: str = "continuous", trigger: str = "none",
                     fps: float = 30.0, seed: int = 0, max_duration_s: float | None = None,
-                    holes: int | None = None, supersample: int = 2, every_pair: bool = False) -> Job:
+                    holes: int | None = None, supersample: int = 2, every_pair: bool = True) -> Job:
         from ..teach import TeachSettings
         settings = TeachSettings(mode=mode, trigger=trigger, max_duration_s=max_duration_s)
         if not fps > 0:
@@ -112,7 +118,7 @@ class Teaching:
         tracker = self.tracker()
         source = LiveFeed(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers,
                                     executor=self.render_pool(), supersample=supersample, fast_noise=True), live,
-                          self._stop, every_pair=every_pair)
+                          self._stop, every_pair=every_pair, ahead=AHEAD[every_pair])
         seen: dict = {}
         path_batch: list[list[float]] = []
 
