@@ -165,11 +165,13 @@ class TimedTracker:
         """The tool's pose at ``pair.t_s`` (a ToolPose). ``previous``: a pose to search
         from when this tracker has no motion of its own yet (e.g. the caller's prediction).
 
-        A pose found is given only when it can be timed: when the right camera's outlines
-        can be brought to the left frame's time within MAX_TIMING_ERROR_M at the tip
-        (:meth:`_timing_error`); otherwise it is withheld (``withheld`` True, the reason
-        starting with "acquiring"), kept to seed the motion and measured again once the
-        motion is known. ``timing_error_m`` is the last pose's estimate.
+        A pose found is given only when it can be timed: when two earlier poses or more lie
+        within the motion's window (2 ``half_window_s``), or else when the right camera's
+        outlines can be brought to the left frame's time within MAX_TIMING_ERROR_M at the
+        tip (:meth:`_timing_error`); otherwise it is withheld (``withheld`` True, the
+        reason starting with "acquiring"), kept to seed the motion and measured again once
+        the motion is known. ``timing_error_m`` is the last pose's estimate (NaN when the
+        window's poses made one unnecessary).
 
         ``track`` is :meth:`measure` then :meth:`commit`."""
         return self.commit(self.measure(pair, previous))
@@ -229,7 +231,11 @@ class TimedTracker:
             m = self._motion(t_L)
             T, res = refine_timed(T, obs, self.timing, t_L, m, self.tracker.tool.P_tool, self._T_cams_cam, self._f)
             self._history[-1] = (t_L, T, obs)
-        error, basis = self._timing_error(t_L, T, obs)
+        # two earlier poses or more within the motion's window: the motion is known from
+        # them (the pose is given, as the motion bench measures it); fewer (just acquired,
+        # or pairs far apart): given when its timing uncertainty is small enough
+        known = sum(1 for h in self._history[:-1] if 0.0 < t_L - h[0] <= 2 * self.half_window_s + 1e-9) >= 2
+        error, basis = (float("nan"), "") if known else self._timing_error(t_L, T, obs)
         self.timing_error_m = error
         pose = replace(pose, T_cam_tool=T, reproj_px=float(np.sqrt(np.mean(res ** 2))))
         self._keep(pair, t_L, pose, obs, error)
