@@ -378,11 +378,11 @@ class OpenCVNormal:
     """Standard normal draws for :func:`sensor` where frames must come fast (the station's
     live view of the synthetic rig); the default everywhere else is ``rng`` itself.
 
-    Each draw is a window, at an offset and upright or flipped as drawn from ``rng``, of a field of
-    standard normals made once per process and shape (``cv2.randn``, ``FIELD_MARGIN`` px
-    larger than the shape each way): the same distribution as ``rng``'s, independent
-    between the pixels of a frame, and reproducible from the seed; only the noise of two
-    frames is the same field shifted (one of 2 * 64**2 windows). A 1920x1080 draw costs a
+    Each draw is a window, at an offset and upright or flipped as drawn from ``rng``, of
+    a field of standard normals made once per process and shape (``cv2.randn``,
+    ``FIELD_MARGIN`` px larger than the shape each way): the same distribution as
+    ``rng``'s, independent between the pixels of a frame, and reproducible from the seed;
+    only the noise of two frames is the same field shifted (one of 2 * 64**2 windows). A 1920x1080 draw costs a
     fraction of a millisecond instead of ~21 ms (numpy) or ~5 ms (``cv2.randn`` per
     frame). The arrays returned are read-only views of the field."""
 
