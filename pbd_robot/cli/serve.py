@@ -45,8 +45,8 @@ def register_bench(groups) -> None:
     p.add_argument("--supersample", type=int, choices=(1, 2), default=2,
                    help="the synthetic rig's rendering for the live view: 2 (default, as teach) or 1 (4x cheaper)")
     p.add_argument("--newest-pair", action="store_true",
-                   help="the rig films at its frame rate as cameras do and the tracker takes the newest pair "
-                        "(default: every pair tracked and recorded, as teach --source sim)")
+                   help="the tracker takes the newest of the pairs the rig renders, at most 2 ahead of it, as from "
+                        "cameras (default: every pair tracked and recorded, as teach --source sim and the station)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--output", help="JSON file (default bench_results/station.json)")
     p.set_defaults(run=_bench)
