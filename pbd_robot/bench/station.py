@@ -6,7 +6,8 @@
    arrived from the source to the moment the page has drawn it (the page's clock and the
    station's are this computer's). Yardsticks in the same run: the source's own rate (the
    pairs the synthetic rig delivered per second: the page cannot show more) and the
-   tracker's (the live view does not wait for it).
+   tracker's; and where the CPU went, per frame shown: the station process, the rig's
+   render processes, Chromium.
 2. **Stop** mid-replay on the simulated arm (and with ``--standin`` through the UR
    controller stand-in and ur_rtde): control periods between the request reaching the
    service and the arm's stop call (1 at most by construction), and the same in wall time.
@@ -136,6 +137,35 @@ def jog_standin(served, host: str, tid: int, offset_rad: float = 0.05) -> None:
         arm.move_joint(q, 1.0, 2.0)
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU time [s] (user + system) a process has used so far (0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _tree(pid: int) -> list[int]:
+    """``pid`` and all its descendants."""
+    from ..station.browser import children
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += children(p)
+    return out
+
+
+def _cpu_parts(served, driver) -> dict:
+    """CPU time so far [s] of the station process (tracking, drawing, encoding, the
+    WebSockets), its children (the rig's render processes) and Chromium (all processes)."""
+    from ..station.browser import browser_pid
+    station = served.proc.pid
+    return {"station": _cpu_s(station), "rig": sum(_cpu_s(p) for p in _tree(station) if p != station),
+            "chromium": sum(_cpu_s(p) for p in _tree(browser_pid(driver)))}
+
+
 def _live(served, seconds: float, supersample: int = 2, every_pair: bool = True) -> dict:
     from ..station.browser import chromium, wait_for
     driver = chromium()
@@ -146,10 +176,12 @@ def _live(served, seconds: float, supersample: int = 2, every_pair: bool = True)
         wait_for(lambda: (driver.execute_script("return window.station.stats.lastMeta") or {}).get("fps", 0) > 0,
                  300, "the first tracked frames")
         st0 = driver.execute_script("return window.station.stats")
+        cpu0 = _cpu_parts(served, driver)
         t0 = time.monotonic()
         time.sleep(seconds)
         st = driver.execute_script("return window.station.stats")
         wall = time.monotonic() - t0
+        cpu = {k: v - cpu0[k] for k, v in _cpu_parts(served, driver).items()}
         meta, meta0 = st["lastMeta"], st0["lastMeta"]
         _api(served, "POST", "/api/teach/stop")
         done = _job(served, job)
@@ -161,6 +193,9 @@ def _live(served, seconds: float, supersample: int = 2, every_pair: bool = True)
                 "latency_ms_max": float(np.nanmax(lat)), "frames_shown": int(shown), "seconds": wall,
                 "overlay_age_frames": meta.get("overlay_age_frames"),
                 "tracked_fps": (meta["samples"] - meta0["samples"]) / wall,
+                "cpu_ms_per_frame_shown": {k: 1e3 * v / max(shown, 1) for k, v in cpu.items()},
+                "rig_cpu_ms_per_pair": 1e3 * cpu["rig"] / max(meta["frame"] - meta0["frame"], 1),
+                "cpu_cores_used": sum(cpu.values()) / wall,
                 "skipped_pairs": meta.get("skipped_pairs", 0) - meta0.get("skipped_pairs", 0),
                 "recorded_samples": done["result"].get("samples"), "tracked_frames": done["result"].get("frames"),
                 "skipped_frames": done["result"].get("skipped_frames")}
@@ -270,6 +305,11 @@ def run(live_s: float = 20.0, stops: int = 10, standin: bool = False, output=Non
                                  f"tracker {live['tracked_fps']:.1f} /s, {live['skipped_pairs']} pairs skipped"))
                     rows.append(("live view: frame read -> drawn in the page", f"p50 {live['latency_ms_p50']:.0f} ms",
                                  f"p95 {live['latency_ms_p95']:.0f}, max {live['latency_ms_max']:.0f} ms"))
+                    c = live["cpu_ms_per_frame_shown"]
+                    rows.append(("live view: CPU per frame shown", f"{sum(c.values()):.0f} ms",
+                                 f"station (tracking, drawing, encoding, WebSockets) {c['station']:.0f}, rig's render "
+                                 f"processes {c['rig']:.0f} ({live['rig_cpu_ms_per_pair']:.0f} per pair), Chromium "
+                                 f"{c['chromium']:.0f} ms; {live['cpu_cores_used']:.2f} of {os.cpu_count()} cores"))
             tcp = standin_cell(served)
             tid = planned_program(served, tmp)
             sim = section("stop_sim", lambda: _stops(served, tid, "sim", stops, rng))
