@@ -391,7 +391,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
         load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
     delivered = int(round(result.duration_s * fps)) + 1
     return {"seconds": result.duration_s, "camera_fps": fps, "frames_delivered_per_camera": delivered,
-            "track_workers": track_workers,
+            "track_workers": track_workers, "stopped_by": result.stopped_by,
             "pairs_tracked": result.frames, "samples": result.samples, "lost_frames": result.lost_frames,
             "tracked_share": result.samples / delivered, "dropped_unpaired": result.dropped_pairs,
             "dropped_behind": result.late_frames, "rate_pairs_per_s": result.samples / max(result.duration_s, 1e-9),
@@ -449,6 +449,7 @@ def _report_live(v: dict) -> str:
         ["tracker per pair, p50 / p95 (the cameras deliver a pair every "
          f"{1e3 / v['camera_fps']:.1f} ms)", f"{v['track_p50_ms']:.0f} / {v['track_p95_ms']:.0f} ms: at that speed at "
                                              f"most {v['tracker_bound_share'] * 100:.0f} % of the pairs"],
+        ["stopped by", v.get("stopped_by", "")],
         ["pairs without a pose", f"{v['lost_frames']}" + "".join(
             f"; {n}x {why}" for why, n in list(v.get("no_pose_reasons", {}).items())[:2])],
         ["CPU used by the process", f"{v['cpu_cores_used']:.2f} cores"],
