@@ -259,8 +259,9 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
     """Per 1080p pair, median over ``frames`` pairs of a moving tool (0.1 m/s and
     10 deg/s, as a hand at 30 fps): the yardstick (plain HoughCircles on both full
     images), the tracker from scratch, and the tracker from the pose predicted as
-    ``teach`` predicts it (constant velocity from the last two), all in the same loop
-    (wall clock, and this process's CPU time: the machine may be shared)."""
+    ``teach`` predicts it (constant velocity from the last two) with the last pose's
+    light (``ToolPose.light``), all in the same loop (wall clock, and this process's
+    CPU time: the machine may be shared)."""
     from scipy.spatial.transform import Rotation
 
     from ..teach import predict_pose
@@ -273,6 +274,7 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
     w = rng.normal(size=3)
     w *= np.deg2rad(10.0) / np.linalg.norm(w)
     history: list = []
+    light = None            # ToolPose.light of the last pose, passed on with the prediction
     local_ok = 0
     for i in range(frames):
         t = i / 30.0
@@ -293,14 +295,15 @@ def speed_test(rig, tool, tracker: Tracker, frames: int, seed: int, rng: np.rand
         pose = cold
         if T_pred is not None:
             w0, c0 = time.perf_counter(), time.process_time()
-            pose = tracker.track(left, right, ToolPose(T_pred))
+            pose = tracker.track(left, right, ToolPose(T_pred, light=light))
             wall["local"].append(time.perf_counter() - w0)
             cpu["local"].append(time.process_time() - c0)
             local_ok += bool(pose.valid and tracker.last_details.local)
         if pose.valid:
             history = (history + [(t, pose.T_cam_tool)])[-2:]
+            light = pose.light
         else:
-            history = []
+            history, light = [], None
     med = {k: float(np.median(x)) if x else np.nan for k, x in wall.items()}
     med_cpu = {k: float(np.median(x)) if x else np.nan for k, x in cpu.items()}
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
@@ -388,7 +391,7 @@ def live_test(rig, tool, seconds: float = 60.0, clip_s: float = 4.0, fps: float 
         load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else np.nan
     delivered = int(round(result.duration_s * fps)) + 1
     return {"seconds": result.duration_s, "camera_fps": fps, "frames_delivered_per_camera": delivered,
-            "track_workers": track_workers,
+            "track_workers": track_workers, "stopped_by": result.stopped_by,
             "pairs_tracked": result.frames, "samples": result.samples, "lost_frames": result.lost_frames,
             "tracked_share": result.samples / delivered, "dropped_unpaired": result.dropped_pairs,
             "dropped_behind": result.late_frames, "rate_pairs_per_s": result.samples / max(result.duration_s, 1e-9),
@@ -446,6 +449,7 @@ def _report_live(v: dict) -> str:
         ["tracker per pair, p50 / p95 (the cameras deliver a pair every "
          f"{1e3 / v['camera_fps']:.1f} ms)", f"{v['track_p50_ms']:.0f} / {v['track_p95_ms']:.0f} ms: at that speed at "
                                              f"most {v['tracker_bound_share'] * 100:.0f} % of the pairs"],
+        ["stopped by", v.get("stopped_by", "")],
         ["pairs without a pose", f"{v['lost_frames']}" + "".join(
             f"; {n}x {why}" for why, n in list(v.get("no_pose_reasons", {}).items())[:2])],
         ["CPU used by the process", f"{v['cpu_cores_used']:.2f} cores"],

@@ -59,9 +59,13 @@ class TeachBody(BaseModel):
                                             "slightly more aliased (a more fluid live view on a small computer)")
     every_pair: bool = Field(True, description="true (default): every pair of the rig is tracked and recorded, as "
                                                "teach --source sim (the rig renders at most 4 pairs ahead of the "
-                                               "tracker; the live view shows them as they are rendered); false: the "
-                                               "rig films at its frame rate as cameras do and the tracker takes the "
-                                               "newest pair (pairs it had no time for are skipped and counted)")
+                                               "tracker; the live view shows them as they are rendered, so at the "
+                                               "tracker's rate); false: the tracker takes the newest pair, as from "
+                                               "cameras, the rig at most 2 ahead of it (the live view shows up to "
+                                               "twice the tracker's rate; the pair skipped between two taken is "
+                                               "counted: skipped_pairs in the live view, skipped_frames in the "
+                                               "result; the recording is sparser and may miss the planner's path "
+                                               "tolerance at quick turns)")
 
 
 class ProcessBody(BaseModel):

@@ -13,9 +13,16 @@ from .jobs import Job
 from .storage import sha256_file
 
 PROCESS_EVENTS = {True: "process_on", False: "process_off"}
-#: the live view's image: each camera at a third of its size (1920x1080 -> 640x360), about
-#: what the page shows; 44 % of the pixels of half size to draw, encode, send and decode
-LIVE_SCALE = 1 / 3
+#: pairs the rig renders ahead of the tracker: with every pair tracked, a buffer; when the
+#: tracker takes the newest pair, at most one skipped between two it takes, so the
+#: recording keeps at least every other pair (15 Hz at the rig's 30 fps: at 7.5 Hz the
+#: scripted operator's turns at the holes left the planner's 0.4 mm path tolerance) and the
+#: view shows up to twice the tracker's rate
+AHEAD = {True: 4, False: 2}
+#: the live view's image: each camera at a quarter of its size (1920x1080 -> 480x270; both
+#: side by side 960 px wide, more than the page shows them): a quarter of the pixels of half
+#: size to draw, encode, send, decode and composite in the page
+LIVE_SCALE = 1 / 4
 
 
 class _Marks:
@@ -111,7 +118,7 @@ class Teaching:
         tracker = self.tracker()
         source = LiveFeed(SimSource(hole_task(seed=seed, holes=holes), fps=fps, seed=seed, workers=self.sim_workers,
                                     executor=self.render_pool(), supersample=supersample, fast_noise=True), live,
-                          self._stop, every_pair=every_pair)
+                          self._stop, every_pair=every_pair, ahead=AHEAD[every_pair])
         seen: dict = {}
         path_batch: list[list[float]] = []
 
@@ -132,7 +139,8 @@ class Teaching:
                     "residual_mm": s.residual_m * 1e3, "reproj_px": s.reproj_px, "reason": s.reason,
                     "samples": s.samples, "events": s.events, "waypoints": s.waypoints, "lost_s": s.lost_s,
                     "tip_base_mm": None if tip is None else [float(x * 1e3) for x in tip],
-                    "reach": reach.state, "reach_reason": reach.reason, "read_unix_s": source.read_unix_s}
+                    "reach": reach.state, "reach_reason": reach.reason, "read_unix_s": source.read_unix_s,
+                    "skipped_pairs": source.overruns}
             live.publish_track(seen["pair"], pose, tracker.last_details, s.line(), meta)
             if len(path_batch) >= 3 or not valid:
                 self.hub.publish({"type": "teach", "status": meta, "path_add": list(path_batch)})
