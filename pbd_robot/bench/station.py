@@ -134,7 +134,14 @@ def jog_standin(served, host: str, tid: int, offset_rad: float = 0.05) -> None:
     q = np.array(tv["q_rad"][0])
     q[0] += offset_rad
     with connect_robot(f"ur://{host}", load_robot(tv["robot"]), 0.002) as arm:
-        arm.move_joint(q, 1.0, 2.0)
+        for _ in range(3):       # a loaded machine: the stand-in may not take the first move
+            arm.move_joint(q, 1.0, 2.0)
+            off = float(np.abs(arm.joint_positions() - q).max())
+            if off < 1e-3:
+                return
+            time.sleep(0.5)
+        raise RuntimeError(f"jogging the stand-in at {host} failed: its arm is {off:.4f} rad from the target "
+                           f"(state {arm.state().value}, fault {arm.fault()!r})")
 
 
 def _cpu_s(pid: int) -> float:
