@@ -615,7 +615,7 @@ def polar_circles(image: np.ndarray, camera, candidates: np.ndarray, config: Det
             near = (np.hypot(u - u_near, v - v_near) < 0.15 * r_near + 1.0) & (np.abs(r - r_near) < 0.1 * r_near + 1.0)
             u, v, r = np.where(near, u, u_near), np.where(near, v, v_near), np.where(near, r, r_near)
             # the support of the outline as the steepest differences found it (the limb
-            # model's weights, squared contrasts, vary more around an outline)
+            # model's weights, its edges' contrasts, vary more around an outline)
             rms, share = np.where(near, rms, rms_near), share_near
     # the coherence of the steepest differences at the outline or up to 1 px inside it
     # (shading steepens just inside a limb)
