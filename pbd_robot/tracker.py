@@ -27,9 +27,9 @@ from .geometry import transform_points
 from .pose import identify_markers, kabsch, refine_pose
 from .tool import Tool
 from .vision.camera import RayLookup, StereoRig
-from .vision.detect import (Circle, DetectorConfig, adapted_to_noise, estimate_noise, hough_candidates, polar_circles,
-                            refine_circles)
+from .vision.detect import Circle, DetectorConfig, adapted_to_noise, estimate_noise, hough_candidates, refine_circles
 from .vision.outline_fit import MarkerFit, measure_markers_many
+from .vision.polar import polar_circles
 from .vision.match import MatchConfig, StereoPoint, match_circles, triangulate
 from .errors import TrackingError
 
@@ -296,7 +296,7 @@ class Tracker:
 
     def _coarse_circles(self, images, noise, thorough: bool) -> tuple[list[Circle], list[Circle]]:
         """Per image, circle candidates of the reduced image (Hough), each checked and
-        located by its coherent edge (:func:`~pbd_robot.vision.detect.polar_circles`, all
+        located by its coherent edge (:func:`~pbd_robot.vision.polar.polar_circles`, all
         at once) or, ``thorough``, refined from its edge one by one (RANSAC over edge points).
         The right image in a second thread while this one does the left (OpenCV and the
         large array operations release the GIL)."""

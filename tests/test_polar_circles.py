@@ -1,4 +1,4 @@
-"""The fast check of circle candidates (vision.detect.polar_circles) against the renderer's
+"""The fast check of circle candidates (vision.polar.polar_circles) against the renderer's
 ground truth, with the renderer's sensor noise and textured backgrounds.
 
 polar_circles gives the full search its coarse outlines; the tracker then measures each
@@ -15,7 +15,8 @@ from pbd_robot.sim.stereo_rig import LIGHTING_CONDITIONS, Scene, default_rig, pr
 from pbd_robot.tool import load_tool
 from pbd_robot.tracker import Tracker
 from pbd_robot.vision.camera import RayLookup
-from pbd_robot.vision.detect import adapted_to_noise, estimate_noise, polar_circles
+from pbd_robot.vision.detect import adapted_to_noise, estimate_noise
+from pbd_robot.vision.polar import polar_circles
 
 
 @pytest.fixture(scope="module")
