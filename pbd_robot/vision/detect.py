@@ -175,9 +175,9 @@ def tool_regions(scaled: np.ndarray, scale: float, noise: float, reach_px: float
     noise_m = noise * m                              # averaged over (1 / m)^2 pixels
     texture = float(np.sqrt(max(float(d.mean()) ** 2 - (0.8 * noise_m) ** 2, 0.0)))
     mask = (d > max(k_noise * noise_m, k_texture * texture)).astype(np.uint8)
-    qh, qw = mask.shape
-    mask = np.pad(mask, ((0, -qh % 4), (0, -qw % 4)))
-    cells = mask.reshape(mask.shape[0] // 4, 4, mask.shape[1] // 4, 4).max(axis=(1, 3))
+    # pooled: the largest of each 4 x 4 cell (outside the map counts as 0)
+    cells = cv2.dilate(mask, np.ones((4, 4), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0)[::4, ::4]
     cell_px = 4.0 / m
     grow = 2 * int(np.ceil(reach_px / cell_px)) + 1
     cells = cv2.dilate(cells, cv2.getStructuringElement(cv2.MORPH_RECT, (grow, grow)))
