@@ -125,7 +125,7 @@ class Tracker:
         self._hub_tool = tool.sphere()[0]       # the centre of the sphere the rods point at (tool frame)
         self.last_details: TrackDetails | None = None
         self._turns = None          # per camera (markers, 3): each centre ray's turn over the exposure
-        # the second thread (the right image's noise and full search, half of the outline fits; no
+        # the second thread (the right image's full search, half of the outline fits; no
         # thread until first used; shared by the copies of with_right_camera / with_motion_blur)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracker-search")
         prepare_outline_fit()       # the outline fit's compiled code now, not in the first pair (says so if it compiles)
@@ -156,8 +156,7 @@ class Tracker:
         """Pose of the tool in a frame pair (grey uint8 images of the calibrated size)."""
         self._check_images(left, right)
         images = (left, right)
-        right_noise = self._pool.submit(estimate_noise, right)
-        noise = (estimate_noise(left), right_noise.result())
+        noise = (estimate_noise(left), estimate_noise(right))     # ~0.1 ms each: no second thread
         if previous is not None and previous.valid:
             # near the prediction; then wider around it (a fast move, a poor prediction)
             for coarse in (False, True):

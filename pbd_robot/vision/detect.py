@@ -92,13 +92,21 @@ class DetectorConfig:
 def estimate_noise(image: np.ndarray) -> float:
     """Standard deviation of the sensor noise [grey levels] (Immerkaer 1996: the image
     filtered by a kernel that cancels smooth structure, then the mean absolute response),
-    from eight bands of 16 rows across the middle half of the image."""
+    from eight bands of 16 rows across the middle half of the image (stacked into one
+    image, filtered at once in integers (exact), each band's first and last row and
+    column left out, as where the kernel reaches into the next band or the border)."""
     h, w = image.shape
-    kernel = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
     rows = np.linspace(h // 4, 3 * h // 4 - 16, 8).astype(int) if h >= 64 else [0]
     bands = [image[y:y + 16, w // 8: 7 * w // 8] for y in rows]
-    resp = [np.abs(cv2.filter2D(b.astype(np.float32), -1, kernel)[1:-1, 1:-1]) for b in bands if b.shape[0] > 2]
-    return float(np.sqrt(np.pi / 2) * np.mean([r.mean() for r in resp]) / 6.0)
+    bands = [b for b in bands if b.shape[0] > 2 and b.shape[1] > 2]
+    if not bands:
+        raise ValueError(f"an image of {w} x {h} px is too small to estimate its noise")
+    bh = bands[0].shape[0]
+    k = np.array([1, -2, 1], np.float32)        # the kernel [[1, -2, 1], [-2, 4, -2], [1, -2, 1]], separable
+    resp = cv2.sepFilter2D(np.concatenate(bands), cv2.CV_16S, k, k)   # |response| <= 16 * 255
+    total = sum(cv2.norm(resp[i * bh + 1:(i + 1) * bh - 1, 1:-1], cv2.NORM_L1) for i in range(len(bands)))
+    mean_abs = total / (len(bands) * (bh - 2) * (resp.shape[1] - 2))
+    return float(np.sqrt(np.pi / 2) * mean_abs / 6.0)
 
 
 def adapted_to_noise(config: DetectorConfig, noise: float) -> DetectorConfig:
@@ -453,9 +461,13 @@ def _refine_one(image: np.ndarray, camera: Camera, u: float, v: float, r: float,
 
 def merge_duplicates(circles: list[Circle]) -> list[Circle]:
     """Keep the best-supported of outlines that coincide (centre and radius within 1.5 px)."""
-    circles = sorted(circles, key=lambda c: (c.sigma_px, c.rms_px))
-    kept: list[Circle] = []
-    for c in circles:
-        if all(np.hypot(*(c.uv - k.uv)) > 1.5 or abs(c.radius_px - k.radius_px) > 1.5 for k in kept):
-            kept.append(c)
-    return kept
+    if len(circles) < 2:
+        return list(circles)
+    order = np.lexsort(([c.rms_px for c in circles], [c.sigma_px for c in circles]))   # by sigma, then RMS
+    uv = np.array([circles[i].uv for i in order])
+    r = np.array([circles[i].radius_px for i in order])
+    same = (np.hypot(*(uv[:, None, :] - uv[None, :, :]).transpose(2, 0, 1)) <= 1.5) & (np.abs(r[:, None] - r[None, :]) <= 1.5)
+    kept = np.zeros(len(order), bool)
+    for i in range(len(order)):
+        kept[i] = not (same[i] & kept).any()
+    return [circles[i] for i in order[kept]]
