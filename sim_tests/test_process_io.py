@@ -136,7 +136,7 @@ def test_bench_process_io_states_the_clock_only_loops_share_beside_the_switches(
     from pbd_robot.cli import main
     from pbd_robot.sim.ur_controller import free_loopback_host
     out = tmp_path / "pio.json"
-    assert main(["bench", "process-io", "--duration-s", "2", "--host", free_loopback_host(), "--output", str(out)]) == 0
+    assert main(["bench", "process-io", "--duration-s", "2", "--host", free_loopback_host(), "--out", str(out)]) == 0
     res = json.loads(out.read_text())["results"]
     assert res["missing"] == 0 and res["switches"] >= 10
     beside = res["clock_only_beside"]

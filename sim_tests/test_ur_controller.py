@@ -634,7 +634,7 @@ def test_bench_controller_writes_its_figures(tmp_path, capsys, short_traj):
     path = save_trajectory(short_traj, tmp_path / "t.json")
     out = tmp_path / "controller.json"
     assert main(["bench", "controller", "--trajectory", str(path), "--host", free_loopback_host(),
-                 "--output", str(out)]) == 0
+                 "--out", str(out)]) == 0
     doc = json.loads(out.read_text())
     res = doc["results"]
     assert doc["benchmark"] == "controller" and res["via"] == "urrobot" and res["trajectory"] == str(path)
@@ -663,7 +663,7 @@ def test_bench_faults_names_every_protective_stop(tmp_path, capsys):
     from pbd_robot.cli import main
     from pbd_robot.sim.ur_controller import free_loopback_host
     out = tmp_path / "faults.json"
-    assert main(["bench", "faults", "--runs", "3", "--host", free_loopback_host(), "--output", str(out)]) == 0
+    assert main(["bench", "faults", "--runs", "3", "--host", free_loopback_host(), "--out", str(out)]) == 0
     res = json.loads(out.read_text())["results"]
     assert res["named_right"] == 3 and res["causes"] == ["protective stop"], res
     for r in res["runs_detail"]:

@@ -35,7 +35,7 @@ def register(commands, groups) -> None:
     p.add_argument("--unreachable-poses", type=int, default=10000, help="unreachable poses (default 10000)")
     p.add_argument("--path-samples", type=int, default=5000, help="samples of the demonstrated-like path (default 5000)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--output", help="JSON file (default bench_results/kinematics.json)")
+    p.add_argument("--out", dest="output", help="JSON file (default bench_results/kinematics.json)")
     p.set_defaults(run=_bench)
 
 

@@ -54,7 +54,7 @@ def register(commands, groups) -> None:
     p.add_argument("--cell-demos", type=int, default=50,
                    help="random demonstrations in the default cell, some near the table, each dry-run (default 50)")
     p.add_argument("--robot", default="ur5e")
-    p.add_argument("--output", help="JSON file (default bench_results/trajectory.json)")
+    p.add_argument("--out", dest="output", help="JSON file (default bench_results/trajectory.json)")
     p.set_defaults(run=_bench)
 
 

@@ -69,7 +69,7 @@ def register(commands, groups) -> None:
     p.add_argument("--duration-s", type=float, default=60.0, help="trajectory length [s] (default 60)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeat", type=int, default=2, help="runs per case, the fastest counts (default 2)")
-    p.add_argument("--output", help="JSON file (default bench_results/dryrun.json)")
+    p.add_argument("--out", dest="output", help="JSON file (default bench_results/dryrun.json)")
     p.set_defaults(run=_bench)
 
 

@@ -48,7 +48,7 @@ def register_bench(groups) -> None:
                    help="the tracker takes the newest of the pairs the rig renders, at most 2 ahead of it, as from "
                         "cameras (default: every pair tracked and recorded, as teach --source sim and the station)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--output", help="JSON file (default bench_results/station.json)")
+    p.add_argument("--out", dest="output", help="JSON file (default bench_results/station.json)")
     p.set_defaults(run=_bench)
 
 

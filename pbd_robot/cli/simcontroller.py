@@ -29,7 +29,7 @@ def register(commands, groups) -> None:
     b.add_argument("--host", default="127.0.0.1", help="loopback address for the stand-in (default 127.0.0.1)")
     b.add_argument("--via", choices=("urrobot", "rtde"), default="urrobot",
                    help="stream through the URRobot backend (default) or straight through rtde_control")
-    b.add_argument("--output", help="JSON file (default bench_results/controller.json)")
+    b.add_argument("--out", dest="output", help="JSON file (default bench_results/controller.json)")
     b.set_defaults(run=_bench)
 
     io = groups["bench"].add_parser("process-io", help="process outputs switched during a stream through ur_rtde's "
@@ -39,7 +39,7 @@ def register(commands, groups) -> None:
     io.add_argument("--robot", default="ur5e", help="robot description (default ur5e)")
     io.add_argument("--host", default="127.0.0.1", help="loopback address for the stand-in (default 127.0.0.1)")
     io.add_argument("--seed", type=int, default=0, help="the joint moves and the switch times")
-    io.add_argument("--output", help="JSON file (default bench_results/process_io.json)")
+    io.add_argument("--out", dest="output", help="JSON file (default bench_results/process_io.json)")
     io.set_defaults(run=_bench_process_io)
 
     f = groups["bench"].add_parser("faults", help="protective stops injected mid-stream through ur_rtde and the stand-in: "
@@ -48,7 +48,7 @@ def register(commands, groups) -> None:
     f.add_argument("--robot", default="ur5e", help="robot description (default ur5e)")
     f.add_argument("--host", default="127.0.0.1", help="loopback address for the stand-in (default 127.0.0.1)")
     f.add_argument("--seed", type=int, default=0, help="where the stops are injected")
-    f.add_argument("--output", help="JSON file (default bench_results/faults.json)")
+    f.add_argument("--out", dest="output", help="JSON file (default bench_results/faults.json)")
     f.set_defaults(run=_bench_faults)
 
 

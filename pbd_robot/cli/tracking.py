@@ -64,7 +64,7 @@ def register(commands, groups) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the webcams (default 30)")
     p.add_argument("--holes", type=int, default=3, help="holes of the task (3..6; default 3: the first row)")
     p.add_argument("--seed", type=int, default=0, help="tremor and sensor noise")
-    p.add_argument("--output", help="JSON file (default bench_results/switch.json)")
+    p.add_argument("--out", dest="output", help="JSON file (default bench_results/switch.json)")
     p.set_defaults(run=_bench_switch)
 
     p = groups["bench"].add_parser("tracking", help="tracker accuracy, robustness and speed on the synthetic rig")
