@@ -306,7 +306,8 @@ def _kernel_constants(limb_sigma: float) -> tuple:
                               np.sin(2 * theta)], 1)
         out += [np.cos(theta), np.sin(theta), _angular_basis(n_angles, order).astype(np.float64), fit_basis]
     g, Q, smooth, _ = _limb_basis(tuple(np.round(np.arange(-4.0, 4.01, 0.5), 6)), round(limb_sigma, 3), 0.25, 64, 6)
-    out += [_angular_basis(64, 6).astype(np.float64), np.ascontiguousarray(Q.transpose(2, 0, 1), np.float64),
+    out += [_angular_basis(64, 6).astype(np.float64),
+            np.ascontiguousarray(Q.transpose(1, 2, 0), np.float64).reshape(Q.shape[1], -1),   # (J, 3 G): 3 q + t
             g.astype(np.float64),
             smooth.astype(np.float64)]
     return tuple(out)
@@ -315,7 +316,7 @@ def _kernel_constants(limb_sigma: float) -> tuple:
 def _check(image: np.ndarray, c: np.ndarray, config: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
     """The compiled polar check of candidates c (M, 3) [px]: (u, v, r, rms, share, F) (N, 6)
     of the candidates that went through it all, and their F ratios as the ones that did."""
-    cos_w, sin_w, B_w, basis_w, cos_n, sin_n, B_n, basis_n, B_limb, Q, g, smooth = _kernel_constants(
+    cos_w, sin_w, B_w, basis_w, cos_n, sin_n, B_n, basis_n, B_limb, QJ, g, smooth = _kernel_constants(
         float(np.hypot(config.blur_px, _REMAP_SIGMA)))
     image = np.ascontiguousarray(image)
     t = np.linspace(0.4, 1.6, 36)
@@ -327,7 +328,7 @@ def _check(image: np.ndarray, c: np.ndarray, config: DetectorConfig) -> tuple[np
     out = np.empty((len(best), 7))
     polar_kernel.polar_narrow(image, np.ascontiguousarray(first[best, :3]), t, cos_w, sin_w, B_w, basis_w,
                               config.r_min_px * 0.7, config.r_max_px * 1.3, cos_n, sin_n, B_n, basis_n,
-                              B_limb, Q, g, smooth, 0.25, out)
+                              B_limb, QJ, g, smooth, 0.25, out)
     return out[out[:, 6] > 0, :6]
 
 

@@ -30,23 +30,34 @@ def _profiles(image, u, v, s, cos, sin, prof):
     """prof[a, j] = the image at (u, v) + s[j] (cos[a], sin[a]), as cv2.remap samples a
     uint8 image with INTER_LINEAR and BORDER_REPLICATE (OpenCV 5: bilinear, rounded to a
     grey level; here in double precision, not single: one sample in ~10^4 a grey level
-    apart)."""
+    apart). Per direction the places first, then the samples (without the border's
+    clamping when the whole ray lies inside): half the time of one loop doing both."""
     H, W = image.shape
+    J = s.shape[0]
+    fx, fy = np.empty(J), np.empty(J)
+    xi, yi = np.empty(J, np.int64), np.empty(J, np.int64)
     for a in range(cos.shape[0]):
         ca, sa = cos[a], sin[a]
-        for j in range(s.shape[0]):
+        inside = True
+        for j in range(J):
             x, y = np.float64(np.float32(u + ca * s[j])), np.float64(np.float32(v + sa * s[j]))
             xf, yf = math.floor(x), math.floor(y)
-            fx, fy = x - xf, y - yf
-            x0, y0 = int(xf), int(yf)
-            if x0 >= 0 and y0 >= 0 and x0 < W - 1 and y0 < H - 1:
-                xa, xb, ya, yb = x0, x0 + 1, y0, y0 + 1
-            else:
-                xa, xb = min(max(x0, 0), W - 1), min(max(x0 + 1, 0), W - 1)
-                ya, yb = min(max(y0, 0), H - 1), min(max(y0 + 1, 0), H - 1)
-            top = image[ya, xa] * (1.0 - fx) + image[ya, xb] * fx
-            bottom = image[yb, xa] * (1.0 - fx) + image[yb, xb] * fx
-            prof[a, j] = np.rint(top * (1.0 - fy) + bottom * fy)
+            fx[j], fy[j] = x - xf, y - yf
+            xi[j], yi[j] = int(xf), int(yf)
+            inside &= (xi[j] >= 0) & (yi[j] >= 0) & (xi[j] < W - 1) & (yi[j] < H - 1)
+        if inside:
+            for j in range(J):
+                x0, y0 = xi[j], yi[j]
+                top = image[y0, x0] * (1.0 - fx[j]) + image[y0, x0 + 1] * fx[j]
+                bottom = image[y0 + 1, x0] * (1.0 - fx[j]) + image[y0 + 1, x0 + 1] * fx[j]
+                prof[a, j] = np.rint(top * (1.0 - fy[j]) + bottom * fy[j])
+        else:
+            for j in range(J):
+                xa, xb = min(max(xi[j], 0), W - 1), min(max(xi[j] + 1, 0), W - 1)
+                ya, yb = min(max(yi[j], 0), H - 1), min(max(yi[j] + 1, 0), H - 1)
+                top = image[ya, xa] * (1.0 - fx[j]) + image[ya, xb] * fx[j]
+                bottom = image[yb, xa] * (1.0 - fx[j]) + image[yb, xb] * fx[j]
+                prof[a, j] = np.rint(top * (1.0 - fy[j]) + bottom * fy[j])
 
 
 @jit
@@ -200,15 +211,16 @@ def _fit_outline(radius, w_in, basis):
 
 
 @jit
-def _limb_edges(prof, B, Q, g, smooth, grid_step, edge, wt):
+def _limb_edges(prof, B, QJ, g, smooth, grid_step, edge, wt):
     """Per direction the outline's place in the profiles prof (A, J) by the model of a
     sphere's limb (see polar._limb_edges): the profiles less their mean, kept to the
     angular orders of B (A, K); per direction the edge place of g (G,) whose model basis
-    Q (G, 3, J) explains the most, to a fraction of grid_step by a parabola: edge (A,)
-    [px from the current outline], and what it explains beyond the smooth profiles
-    ``smooth`` (J, 3): wt (A,)."""
+    (three terms, QJ (J, 3 G): column 3 q + t, term t of place q) explains the most, to a
+    fraction of grid_step by a parabola: edge (A,) [px from the current outline], and what
+    it explains beyond the smooth profiles ``smooth`` (J, 3): wt (A,)."""
     A, J = prof.shape
     G = g.shape[0]
+    n = QJ.shape[1]
     p = np.empty((A, J))
     for a in range(A):
         m = 0.0
@@ -220,22 +232,23 @@ def _limb_edges(prof, B, Q, g, smooth, grid_step, edge, wt):
     low = np.empty((A, J))
     _low_orders(p, B, low)
     energy = np.empty(G)
+    part = np.empty(n)
     for a in range(A):
         pl = low[a]
+        for k in range(n):
+            part[k] = 0.0
+        for j in range(J):          # all places' projections at once (contiguous, vectorised)
+            pj = pl[j]
+            for k in range(n):
+                part[k] += pj * QJ[j, k]
         for q in range(G):
-            e = 0.0
-            for t in range(Q.shape[1]):
-                part = 0.0
-                for j in range(J):
-                    part += pl[j] * Q[q, t, j]
-                e += part * part
-            energy[q] = e
+            energy[q] = part[3 * q] ** 2 + part[3 * q + 1] ** 2 + part[3 * q + 2] ** 2
         e_smooth = 0.0
         for t in range(smooth.shape[1]):
-            part = 0.0
+            acc = 0.0
             for j in range(J):
-                part += pl[j] * smooth[j, t]
-            e_smooth += part * part
+                acc += pl[j] * smooth[j, t]
+            e_smooth += acc * acc
         best = 0
         for q in range(1, G):
             if energy[q] > energy[best]:
@@ -283,7 +296,7 @@ def polar_wide(image, c, t, cos, sin, B, basis, out):
 
 @jit
 def polar_narrow(image, c, t, cos_w, sin_w, B_w, basis_w, r_lo, r_hi, cos_n, sin_n, B_n, basis_n,
-                 B_limb, Q, g, smooth, grid_step, out):
+                 B_limb, QJ, g, smooth, grid_step, out):
     """The rest of the polar check of candidates c (M, 3) from :func:`polar_wide`: the
     second wide pass; twice narrow (+-3 px about the outline, the outermost edges), once
     by the limb model (+-4 px; kept where it moves the outline a pixel or two at most).
@@ -317,7 +330,7 @@ def polar_narrow(image, c, t, cos_w, sin_w, B_w, basis_w, r_lo, r_hi, cos_n, sin
         prof = np.empty((A, J))
         _profiles(image, u, v, s, cos_n, sin_n, prof)
         edge = np.empty(A)
-        _limb_edges(prof, B_limb, Q, g, smooth, grid_step, edge, w)
+        _limb_edges(prof, B_limb, QJ, g, smooth, grid_step, edge, w)
         for a in range(A):
             radius[a] = r + edge[a]
         du, dv, rho, rms, _ = _fit_outline(radius, w, basis_n)
