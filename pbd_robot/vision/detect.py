@@ -177,9 +177,10 @@ def tool_regions(scaled: np.ndarray, scale: float, noise: float, reach_px: float
     one box per connected region."""
     hh, hw = scaled.shape
     m = 0.5 * scale                                  # the map's scale against full resolution
-    small = cv2.resize(scaled, (hw // 2, hh // 2), interpolation=cv2.INTER_AREA).astype(np.float32)
+    small = cv2.resize(scaled, (hw // 2, hh // 2), interpolation=cv2.INTER_AREA)
     k = 2 * int(np.ceil(reach_px * m)) + 1
-    d = cv2.absdiff(small, cv2.blur(small, (k, k), borderType=cv2.BORDER_REFLECT))
+    # (the box filter of the uint8 map straight to floats: half the time of blurring floats)
+    d = cv2.absdiff(small.astype(np.float32), cv2.boxFilter(small, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REFLECT))
     noise_m = noise * m                              # averaged over (1 / m)^2 pixels
     texture = float(np.sqrt(max(float(d.mean()) ** 2 - (0.8 * noise_m) ** 2, 0.0)))
     mask = (d > max(k_noise * noise_m, k_texture * texture)).astype(np.uint8)
