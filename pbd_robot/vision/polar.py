@@ -356,11 +356,12 @@ def _circles(camera, u, v, r, rms, share, F, n_angles: int) -> list[Circle]:
     if len(u) == 0:
         return []
     uv = np.column_stack([u, v])
-    out = []
-    for i, (uv_i, axis) in enumerate(zip(uv, camera.rays(uv))):          # the centre rays all at once
-        n_edges = int(round(share[i] * n_angles))
-        sigma = max(float(rms[i]), 0.05) * np.sqrt(2.0 / max(n_edges, 1)) / max(share[i], 0.3)
-        out.append(Circle(uv=uv_i, radius_px=float(r[i]), axis=axis, alpha=float(r[i]) / camera.f_px,
-                          sigma_px=float(sigma), rms_px=float(rms[i]), coverage=float(share[i]), n_edges=n_edges,
-                          snr=float(np.sqrt(F[i]))))
+    n_edges = np.round(share * n_angles).astype(int)
+    sigma = np.maximum(rms, 0.05) * np.sqrt(2.0 / np.maximum(n_edges, 1)) / np.maximum(share, 0.3)
+    f = camera.f_px
+    out = [Circle(uv=uv_i, radius_px=r_i, axis=axis, alpha=r_i / f, sigma_px=sigma_i, rms_px=rms_i, coverage=share_i,
+                  n_edges=n_i, snr=snr_i)
+           for uv_i, axis, r_i, sigma_i, rms_i, share_i, n_i, snr_i in zip(
+               uv, camera.rays(uv), r.tolist(), sigma.tolist(), rms.tolist(), share.tolist(), n_edges.tolist(),
+               np.sqrt(F).tolist())]         # the centre rays all at once
     return merge_duplicates(out)

@@ -63,9 +63,27 @@ def _profiles(image, u, v, s, cos, sin, prof):
 @jit
 def _low_orders(X, B, out):
     """out = B B' X: the columns of X (A, J) kept to the span of B's orthonormal columns
-    (A, K), the low angular orders."""
+    (A, K), the low angular orders. With many directions and few samples (the narrow
+    passes: 64 x 9 or 17) as dot products over the directions (long, contiguous: about
+    half the time), else along the rows."""
     A, J = X.shape
     K = B.shape[1]
+    if A >= 3 * J:
+        Xt, Bt = X.T.copy(), B.T.copy()
+        coef_t = np.empty((J, K))
+        for j in range(J):
+            for k in range(K):
+                acc = 0.0
+                for a in range(A):
+                    acc += Bt[k, a] * Xt[j, a]
+                coef_t[j, k] = acc
+        for a in range(A):
+            for j in range(J):
+                acc = 0.0
+                for k in range(K):
+                    acc += B[a, k] * coef_t[j, k]
+                out[a, j] = acc
+        return
     coef = np.zeros((K, J))
     for k in range(K):
         for a in range(A):
