@@ -8,7 +8,10 @@ Here a marker's passes run in one compiled function (numba, ``nogil``), in doubl
 precision, each pass two sweeps over its pixels: the model's columns and their normal
 equations, then the residual and the outline's Jacobian (variable projection in the
 normal equations: with M = A W J', the projected J'WJ is J'WJ - 2 M'X + X'NX, X = N^-1 M).
-Every marker stops on its own convergence.
+Every marker stops on its own convergence. Each sweep is a few short loops over the
+pixels one after the other rather than one long one: a pixel's chain of square root,
+angle, table look-up and columns is long, and short loops let the processor work on
+several pixels at once (a fifth less time than one loop).
 
 The compiled code is cached on disk (beside this file or in the user's cache folder);
 :func:`~pbd_robot.vision.outline_fit.prepare_outline_fit` compiles it up front, saying so,
@@ -78,6 +81,23 @@ def _limb(t, tab):
     return C, tab[2, i] + w * tab[3, i], tab[4, i] + w * tab[5, i]
 
 
+@jit
+def _angle(s, c):
+    """atan2(s, c) for s >= 0: by its series where s / c < 0.1 (a ring's pixels, at most a
+    few degrees from the centre ray; the error below 1e-14 rad), in less than half the time."""
+    z = s / c if c > 0.0 else 1.0
+    if z < 0.1:
+        z2 = z * z
+        return z * (1.0 - z2 * (1.0 / 3.0 - z2 * (0.2 - z2 * (1.0 / 7.0 - z2 * (1.0 / 9.0 - z2 * (1.0 / 11.0))))))
+    return math.atan2(s, c)
+
+
+@jit
+def _gauss(t):
+    """exp(-t^2 / 2), 0 beyond |t| = 12 (below 1e-31)."""
+    return math.exp(-0.5 * t * t) if abs(t) < 12.0 else 0.0
+
+
 # the per-pixel quantities of a pass (rows of G, one column per pixel)
 _C, _DC, _H, _DH, _Q1, _Q2, _RHO, _NZ, _SIG, _ROOTR, _ROOT1, _P1, _P2, _P3, _SIN, _DX, _DY, _G, _IN = range(19)
 
@@ -128,7 +148,7 @@ def _terminator(A, Aw, G, wts, d, lam, N, b):
 
 
 @jit
-def _fit_light(A, Aw, G, d, wts, coef, noise):
+def _fit_light(A, Aw, G, d, wts, coef, noise, N12, b12):
     """The light's direction (3,) unit, basis of (q1, q2, nz) (the surface normal's
     components along e1, e2 and towards the camera): Gauss-Newton on the model's residual
     with the outline held (A: the model's columns, the terminator's last, rewritten here;
@@ -144,11 +164,8 @@ def _fit_light(A, Aw, G, d, wts, coef, noise):
     (dim light, frontal light on a bright background) the outline moved 0.1-0.4 px to
     make up for it, towards the side the light comes from."""
     n = G.shape[1]
-    N = np.zeros((NB, NB))
-    b = np.zeros(NB)
-    gram(A, Aw, NB - 1, N)
-    for a in range(NB - 1):
-        b[a] = dot(Aw[a], d)
+    N = N12.copy()
+    b = b12.copy()
     lam = coef[1:4].copy()
     norm = math.sqrt(lam[0] ** 2 + lam[1] ** 2 + lam[2] ** 2)
     lam = lam / norm if norm > 1e-9 else np.zeros(3)
@@ -268,7 +285,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
         inv_sa = 1.0 / sa
         te1 = turn[0] * e1[0] + turn[1] * e1[1] + turn[2] * e1[2]
         te2 = turn[0] * e2[0] + turn[1] * e2[1] + turn[2] * e2[2]
-        inv_sigma, rootr_sharp = 1.0 / sigma, math.sqrt(sigma / r)
+        rootr_sharp = math.sqrt(sigma / r)
         # sweep 1: the model's columns at each pixel (the terminator's below)
         for i in range(n):
             u0, u1, u2 = U[i, 0], U[i, 1], U[i, 2]
@@ -276,16 +293,21 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             p2 = e2[0] * u0 + e2[1] * u1 + e2[2] * u2
             p3 = ax[0] * u0 + ax[1] * u1 + ax[2] * u2
             sin_t = math.sqrt(p1 * p1 + p2 * p2)
-            theta = math.atan2(sin_t, p3)
-            sig, inv_sig, rootr = sigma, inv_sigma, rootr_sharp
+            theta = _angle(sin_t, p3)
+            sig, rootr = sigma, rootr_sharp
             if moving:
                 # motion blur: the streak's length along this pixel's direction from the centre [px]
                 along = (p1 * te1 + p2 * te2) / max(sin_t, 1e-12) * f
                 sig = math.sqrt(sigma * sigma + along * along / 12.0)
-                inv_sig, rootr = 1.0 / sig, math.sqrt(sig / r)
+                rootr = math.sqrt(sig / r)
             si = (theta - alpha) * f                       # signed distance to the outline [px]
-            t = si * inv_sig
-            C, h, dh = _limb(t, tab)
+            s[i] = si
+            G[_P1, i], G[_P2, i], G[_P3, i], G[_SIN, i], G[_SIG, i], G[_ROOTR, i] = p1, p2, p3, sin_t, sig, rootr
+        for i in range(n):
+            G[_C, i], G[_H, i], G[_DH, i] = _limb(s[i] / G[_SIG, i], tab)
+        for i in range(n):
+            p1, p2, sin_t, rootr = G[_P1, i], G[_P2, i], G[_SIN, i], G[_ROOTR, i]
+            C, h = G[_C, i], G[_H, i]
             dx, dy = p1 * inv_sa, p2 * inv_sa              # the background plane's coordinates (outline radii)
             rho_raw = sin_t * inv_sa
             rho = min(rho_raw, 1.0)
@@ -301,26 +323,26 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             wi = wts[i]
             for a in range(NB - 1):
                 Aw[a, i] = A[a, i] * wi
-            G[_C, i], G[_DC, i], G[_H, i], G[_DH, i] = C, math.exp(-0.5 * t * t) * (-inv_sig / _SQRT_2PI), h, dh
-            G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i], G[_SIG, i] = q1, q2, rho, nz, sig
-            G[_ROOTR, i], G[_ROOT1, i], G[_P1, i], G[_P2, i], G[_P3, i] = rootr, root1, p1, p2, p3
-            G[_SIN, i], G[_DX, i], G[_DY, i], G[_IN, i] = sin_t, dx, dy, 1.0 if rho_raw < 1.0 else 0.0
-            s[i] = si
-        # the terminator's light: held, or on the first passes from the linear terms or fitted
-        if mode == HELD:
-            lam = _in_basis(light, e1, e2, ax)
-        elif it <= reweight_last:
-            if mode == LIT:
-                lam = _fit_light(A, Aw, G, d, wts, coef, noise)
-            else:
-                norm = math.sqrt(coef[1] ** 2 + coef[2] ** 2 + coef[3] ** 2)
-                lam = coef[1:4] / max(norm, 1e-9)
-        # the normal equations of the 13 coefficients
+            G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i] = q1, q2, rho, nz
+            G[_ROOT1, i], G[_DX, i], G[_DY, i], G[_IN, i] = root1, dx, dy, 1.0 if rho_raw < 1.0 else 0.0
+        for i in range(n):
+            sig = G[_SIG, i]
+            G[_DC, i] = _gauss(s[i] / sig) * (-1.0 / (sig * _SQRT_2PI))
+        # the normal equations of the 13 coefficients (the terminator's row and column
+        # below, for its light: held, or on the first passes from the linear terms or fitted)
         N = np.zeros((NB, NB))
         b = np.zeros(NB)
         gram(A, Aw, NB - 1, N)
         for a in range(NB - 1):
             b[a] = dot(Aw[a], d)
+        if mode == HELD:
+            lam = _in_basis(light, e1, e2, ax)
+        elif it <= reweight_last:
+            if mode == LIT:
+                lam = _fit_light(A, Aw, G, d, wts, coef, noise, N, b)
+            else:
+                norm = math.sqrt(coef[1] ** 2 + coef[2] ** 2 + coef[3] ** 2)
+                lam = coef[1:4] / max(norm, 1e-9)
         _terminator(A, Aw, G, wts, d, lam, N, b)
         Ninv = solve(regularised(N), np.eye(NB))
         coef = mat_vec(Ninv, b)
@@ -335,8 +357,9 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
                 model += c[a] * A[a, i]
             ei = d[i] - model
             e[i] = ei
+            we[i] = wts[i] * ei
+        for i in range(n):
             wi = wts[i]
-            we[i] = wi * ei
             C, dC, h, dh = G[_C, i], G[_DC, i], G[_H, i], G[_DH, i]
             q1, q2, rho, nz, sig = G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i], G[_SIG, i]
             rootr, root1, g = G[_ROOTR, i], G[_ROOT1, i], G[_G, i]
