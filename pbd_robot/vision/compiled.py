@@ -135,11 +135,17 @@ def dot(x, y):
 
 
 @jit
-def gram(A, Aw, rows, N):
-    """N[a, c] = Aw[a] . A[c] for a, c < rows (symmetric; the pixels' sums as dot products)."""
+def gram(A, w, rows, d, N, b):
+    """The weighted normal equations of the rows of A (k, n) for a, c < rows: N[a, c] =
+    sum_i w_i A[a, i] A[c, i] (symmetric) and b[a] = sum_i w_i A[a, i] d_i (the pixels' sums
+    as dot products, each row weighted once)."""
+    weighted = np.empty(A.shape[1])
     for a in range(rows):
+        for i in range(A.shape[1]):
+            weighted[i] = A[a, i] * w[i]
+        b[a] = dot(weighted, d)
         for c in range(a, rows):
-            N[a, c] = dot(Aw[a], A[c])
+            N[a, c] = dot(weighted, A[c])
             N[c, a] = N[a, c]
 
 

@@ -262,26 +262,29 @@ def _fit(crops, cameras, ring, mode, cam_of, axes, alphas, uv0, f, noise, turns,
     passes = np.array(([extra] if extra > 0 else []) + [0.0] * config.fit_iterations)
     mode = mode.astype(np.int64)
 
-    def run(tasks):
+    def args(tasks):
         c = np.ascontiguousarray
-        return fit_markers(crops.U, crops.d, crops.d_blurred, crops.valid, crops.x, crops.y, crops.saturated,
-                           crops.start, crops.count, ring[tasks].astype(np.int64), c(axes[tasks]), c(alphas[tasks]),
-                           c(f[tasks]), c(noise[tasks]), c(turns[tasks]), c(lights[tasks]), mode[tasks], _LIMB_TABLE,
-                           sig0, passes, 2 if extra > 0 else 1, config.fit_tol_px, bool(fit_size))
+        return (crops.U, crops.d, crops.d_blurred, crops.valid, crops.x, crops.y, crops.saturated, crops.start,
+                crops.count, ring[tasks].astype(np.int64), c(axes[tasks]), c(alphas[tasks]), c(f[tasks]),
+                c(noise[tasks]), c(turns[tasks]), c(lights[tasks]), mode[tasks], _LIMB_TABLE, sig0, passes,
+                2 if extra > 0 else 1, config.fit_tol_px, bool(fit_size))
     everything = np.arange(len(ring))
     if pool is None or len(ring) < 2:
-        res, NJ, coef = run(everything)
+        res, NJ, coef = fit_markers(*args(everything))
     else:
-        # two halves of about equal work (pixels; a fit of the light costs about three)
-        work = count * np.where(mode == LIT, 3.0, 1.0)
+        # two halves of about equal work (pixels; a fit of the light costs about 1.6 times
+        # one without), both halves' arguments made here before the other thread starts:
+        # it then needs the GIL only to start the compiled fit, which releases it
+        work = count * np.where(mode == LIT, 1.6, 1.0)
         half = np.zeros(len(ring), bool)
         load = [0.0, 0.0]
         for t in np.argsort(-work, kind="stable"):
             side = int(load[1] < load[0])
             half[t] = bool(side)
             load[side] += work[t]
-        other = pool.submit(run, everything[half])
-        mine = run(everything[~half])
+        theirs_args, mine_args = args(everything[half]), args(everything[~half])
+        other = pool.submit(fit_markers, *theirs_args)
+        mine = fit_markers(*mine_args)
         theirs = other.result()
         res, NJ, coef = (np.empty((len(ring),) + a.shape[1:]) for a in mine)
         for out, a, b in zip((res, NJ, coef), mine, theirs):

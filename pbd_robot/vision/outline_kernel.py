@@ -99,7 +99,7 @@ def _gauss(t):
 
 
 # the per-pixel quantities of a pass (rows of G, one column per pixel)
-_C, _DC, _H, _DH, _Q1, _Q2, _RHO, _NZ, _SIG, _ROOTR, _ROOT1, _P1, _P2, _P3, _SIN, _DX, _DY, _G, _IN = range(19)
+_C, _DC, _H, _DH, _Q1, _Q2, _RHO, _NZ, _INV_SIG, _ROOTR, _ROOT1, _P1, _P2, _P3, _SIN, _DX, _DY, _G, _IN = range(19)
 
 
 @jit
@@ -116,12 +116,12 @@ def _light_jacobian(G, c12, f1, f2, wts, Jl, Jlw):
 
 
 @jit
-def _light_normal(A, Aw, Jl, Jlw, rhs_of):
+def _light_normal(A, Jl, Jlw, rhs_of):
     """(M (13, 2) = A W Jl', Jl W Jl' (2, 2), Jl W rhs_of (2,))."""
     M = np.empty((NB, 2))
     for a in range(NB):
-        M[a, 0] = dot(Aw[a], Jl[0])
-        M[a, 1] = dot(Aw[a], Jl[1])
+        M[a, 0] = dot(A[a], Jlw[0])
+        M[a, 1] = dot(A[a], Jlw[1])
     JJ = np.empty((2, 2))
     JJ[0, 0] = dot(Jlw[0], Jl[0])
     JJ[0, 1] = JJ[1, 0] = dot(Jlw[0], Jl[1])
@@ -133,28 +133,31 @@ def _light_normal(A, Aw, Jl, Jlw, rhs_of):
 
 
 @jit
-def _terminator(A, Aw, G, wts, d, lam, N, b):
+def _terminator(A, G, wts, d, lam, N, b):
     """The terminator's column C min(0, n.l) for the light ``lam`` (basis of q1, q2, nz)
-    into A (and Aw, G) and the last row and column of the normal equations N, b."""
+    into A (and G) and the last row and column of the normal equations N, b."""
     last = NB - 1
-    for i in range(G.shape[1]):
+    n = G.shape[1]
+    for i in range(n):
         g = lam[0] * G[_Q1, i] + lam[1] * G[_Q2, i] + lam[2] * G[_NZ, i]
         G[_G, i] = g
         A[last, i] = G[_C, i] * min(g, 0.0)
-        Aw[last, i] = A[last, i] * wts[i]
+    weighted = np.empty(n)
+    for i in range(n):
+        weighted[i] = A[last, i] * wts[i]
     for a in range(NB):
-        N[a, last] = N[last, a] = dot(Aw[a], A[last])
-    b[last] = dot(Aw[last], d)
+        N[a, last] = N[last, a] = dot(weighted, A[a])
+    b[last] = dot(weighted, d)
 
 
 @jit
-def _fit_light(A, Aw, G, d, wts, coef, noise, N12, b12):
+def _fit_light(A, G, d, wts, coef, noise, N12, b12):
     """The light's direction (3,) unit, basis of (q1, q2, nz) (the surface normal's
     components along e1, e2 and towards the camera): Gauss-Newton on the model's residual
     with the outline held (A: the model's columns, the terminator's last, rewritten here;
-    Aw: A weighted), from the linear terms of a fit without the quadratic terms, itself
-    from the linear terms of the previous pass's coefficients ``coef`` (zeros on the first
-    pass: no terminator).
+    N12, b12: the normal equations of the others), from the linear terms of a fit without
+    the quadratic terms, itself from the linear terms of the previous pass's coefficients
+    ``coef`` (zeros on the first pass: no terminator).
 
     Taking l from the linear terms of the full fit (a fixed point) is not enough: where
     the sphere is in shadow the model is flat for whatever direction the terminator's
@@ -169,7 +172,7 @@ def _fit_light(A, Aw, G, d, wts, coef, noise, N12, b12):
     lam = coef[1:4].copy()
     norm = math.sqrt(lam[0] ** 2 + lam[1] ** 2 + lam[2] ** 2)
     lam = lam / norm if norm > 1e-9 else np.zeros(3)
-    _terminator(A, Aw, G, wts, d, lam, N, b)
+    _terminator(A, G, wts, d, lam, N, b)
     sel = np.array([0, 1, 2, 3, 9, 10, 11, 12])
     Nr = regularised(N)
     sub = np.empty((8, 8))
@@ -185,14 +188,14 @@ def _fit_light(A, Aw, G, d, wts, coef, noise, N12, b12):
         lam[0], lam[1], lam[2] = 0.0, 0.0, 1.0
     Jl, Jlw = np.empty((2, n)), np.empty((2, n))
     for _ in range(_LIGHT_STEPS):
-        _terminator(A, Aw, G, wts, d, lam, N, b)
+        _terminator(A, G, wts, d, lam, N, b)
         Nr = regularised(N)
         cf = solve_vec(Nr, b)
         f1, f2 = tangent_basis(lam)
         _light_jacobian(G, cf[NB - 1], f1, f2, wts, Jl, Jlw)
         # variable projection in the normal equations: with M = A W J', the projected
         # J'WJ is J'WJ - M' N^-1 M, and J'We (e orthogonal to A) is J'Wd - M' coef
-        M, JJ, Jd = _light_normal(A, Aw, Jl, Jlw, d)
+        M, JJ, Jd = _light_normal(A, Jl, Jlw, d)
         NJ = JJ - mat_mat(M.T.copy(), solve(Nr, M))
         NJ[0, 0] += noise * noise
         NJ[1, 1] += noise * noise
@@ -206,10 +209,10 @@ def _fit_light(A, Aw, G, d, wts, coef, noise, N12, b12):
 
 
 @jit
-def _light_step(A, Aw, G, e, wts, Ninv, c12, lam, noise, scale):
+def _light_step(A, G, e, wts, Ninv, c12, lam, noise, scale):
     """One Gauss-Newton step of the light's direction ``lam`` (basis of q1, q2, nz) on the
-    residual ``e`` of a pass, the outline held (A, Aw, Ninv: that pass's columns, weighted
-    columns, inverse normal matrix; c12 its terminator's coefficient; scale: the
+    residual ``e`` of a pass, the outline held (A, Ninv: that pass's columns and
+    inverse normal matrix; c12 its terminator's coefficient; scale: the
     residual's sigma). Returns (the new direction (3,), its uncertainty [rad]: the larger
     axis of its covariance)."""
     if lam[0] ** 2 + lam[1] ** 2 + lam[2] ** 2 < 0.25:      # no light (a fit without shading)
@@ -218,7 +221,7 @@ def _light_step(A, Aw, G, e, wts, Ninv, c12, lam, noise, scale):
     f1, f2 = tangent_basis(lam)
     Jl, Jlw = np.empty((2, n)), np.empty((2, n))
     _light_jacobian(G, c12, f1, f2, wts, Jl, Jlw)
-    M, JJ, Je = _light_normal(A, Aw, Jl, Jlw, e)
+    M, JJ, Je = _light_normal(A, Jl, Jlw, e)
     NJ = JJ - mat_mat(M.T.copy(), mat_mat(Ninv, M))
     NJ[0, 0] += noise * noise
     NJ[1, 1] += noise * noise
@@ -266,7 +269,6 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
     done = n < 12
     moving = turn[0] != 0.0 or turn[1] != 0.0 or turn[2] != 0.0
     A = np.empty((NB, n))           # the model's columns, one column of A per pixel
-    Aw = np.empty((NB, n))          # ... weighted
     G = np.empty((19, n))
     J = np.empty((3, n))            # d(model)/d(parameter)
     Jw = np.empty((3, n))
@@ -285,8 +287,19 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
         inv_sa = 1.0 / sa
         te1 = turn[0] * e1[0] + turn[1] * e1[1] + turn[2] * e1[2]
         te2 = turn[0] * e2[0] + turn[1] * e2[1] + turn[2] * e2[2]
-        rootr_sharp = math.sqrt(sigma / r)
-        # sweep 1: the model's columns at each pixel (the terminator's below)
+        inv_sigma, rootr_sharp = 1.0 / sigma, math.sqrt(sigma / r)
+        # the terminator's light: held, or on the first passes from the linear terms or
+        # fitted (after the sweep, by _fit_light), else the last pass's
+        lam_known = True
+        if mode == HELD:
+            lam = _in_basis(light, e1, e2, ax)
+        elif it <= reweight_last:
+            if mode == LIT:
+                lam_known = False
+            else:
+                norm = math.sqrt(coef[1] ** 2 + coef[2] ** 2 + coef[3] ** 2)
+                lam = coef[1:4] / max(norm, 1e-9)
+        # sweep 1: the model's columns at each pixel
         for i in range(n):
             u0, u1, u2 = U[i, 0], U[i, 1], U[i, 2]
             p1 = e1[0] * u0 + e1[1] * u1 + e1[2] * u2
@@ -294,17 +307,17 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             p3 = ax[0] * u0 + ax[1] * u1 + ax[2] * u2
             sin_t = math.sqrt(p1 * p1 + p2 * p2)
             theta = _angle(sin_t, p3)
-            sig, rootr = sigma, rootr_sharp
+            inv_sig, rootr = inv_sigma, rootr_sharp
             if moving:
                 # motion blur: the streak's length along this pixel's direction from the centre [px]
                 along = (p1 * te1 + p2 * te2) / max(sin_t, 1e-12) * f
                 sig = math.sqrt(sigma * sigma + along * along / 12.0)
-                rootr = math.sqrt(sig / r)
+                inv_sig, rootr = 1.0 / sig, math.sqrt(sig / r)
             si = (theta - alpha) * f                       # signed distance to the outline [px]
             s[i] = si
-            G[_P1, i], G[_P2, i], G[_P3, i], G[_SIN, i], G[_SIG, i], G[_ROOTR, i] = p1, p2, p3, sin_t, sig, rootr
+            G[_P1, i], G[_P2, i], G[_P3, i], G[_SIN, i], G[_INV_SIG, i], G[_ROOTR, i] = p1, p2, p3, sin_t, inv_sig, rootr
         for i in range(n):
-            G[_C, i], G[_H, i], G[_DH, i] = _limb(s[i] / G[_SIG, i], tab)
+            G[_C, i], G[_H, i], G[_DH, i] = _limb(s[i] * G[_INV_SIG, i], tab)
         for i in range(n):
             p1, p2, sin_t, rootr = G[_P1, i], G[_P2, i], G[_SIN, i], G[_ROOTR, i]
             C, h = G[_C, i], G[_H, i]
@@ -320,30 +333,25 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             A[4, i], A[5, i], A[6, i] = C * rho * rho, C * (q1 * q1 - q2 * q2), C * q1 * q2
             A[7, i], A[8, i] = nz * q1, nz * q2
             A[9, i], A[10, i], A[11, i] = out, out * dx, out * dy
-            wi = wts[i]
-            for a in range(NB - 1):
-                Aw[a, i] = A[a, i] * wi
+            if lam_known:
+                # the terminator's column, its light known before the sweep
+                g = lam[0] * q1 + lam[1] * q2 + lam[2] * nz
+                G[_G, i] = g
+                A[NB - 1, i] = C * min(g, 0.0)
             G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i] = q1, q2, rho, nz
             G[_ROOT1, i], G[_DX, i], G[_DY, i], G[_IN, i] = root1, dx, dy, 1.0 if rho_raw < 1.0 else 0.0
         for i in range(n):
-            sig = G[_SIG, i]
-            G[_DC, i] = _gauss(s[i] / sig) * (-1.0 / (sig * _SQRT_2PI))
-        # the normal equations of the 13 coefficients (the terminator's row and column
-        # below, for its light: held, or on the first passes from the linear terms or fitted)
+            inv_sig = G[_INV_SIG, i]
+            G[_DC, i] = _gauss(s[i] * inv_sig) * (-inv_sig / _SQRT_2PI)
+        # the normal equations of the 13 coefficients
         N = np.zeros((NB, NB))
         b = np.zeros(NB)
-        gram(A, Aw, NB - 1, N)
-        for a in range(NB - 1):
-            b[a] = dot(Aw[a], d)
-        if mode == HELD:
-            lam = _in_basis(light, e1, e2, ax)
-        elif it <= reweight_last:
-            if mode == LIT:
-                lam = _fit_light(A, Aw, G, d, wts, coef, noise, N, b)
-            else:
-                norm = math.sqrt(coef[1] ** 2 + coef[2] ** 2 + coef[3] ** 2)
-                lam = coef[1:4] / max(norm, 1e-9)
-        _terminator(A, Aw, G, wts, d, lam, N, b)
+        if lam_known:
+            gram(A, wts, NB, d, N, b)
+        else:
+            gram(A, wts, NB - 1, d, N, b)
+            lam = _fit_light(A, G, d, wts, coef, noise, N, b)
+            _terminator(A, G, wts, d, lam, N, b)
         Ninv = solve(regularised(N), np.eye(NB))
         coef = mat_vec(Ninv, b)
         if mode != HELD:
@@ -361,7 +369,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
         for i in range(n):
             wi = wts[i]
             C, dC, h, dh = G[_C, i], G[_DC, i], G[_H, i], G[_DH, i]
-            q1, q2, rho, nz, sig = G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i], G[_SIG, i]
+            q1, q2, rho, nz, inv_sig = G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i], G[_INV_SIG, i]
             rootr, root1, g = G[_ROOTR, i], G[_ROOT1, i], G[_G, i]
             dx, dy = G[_DX, i], G[_DY, i]
             # the model's jump across the outline (inside minus outside), its slope in nz and in q
@@ -369,8 +377,8 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
                   + c[12] * min(g, 0.0) - c[9] - c[10] * dx - c[11] * dy)
             in_shadow = c[12] * C if g < 0.0 else 0.0
             cn = c[3] + c[7] * q1 + c[8] * q2
-            sin_safe = max(G[_SIN, i], 1e-9)
-            dnz_ds = rootr * root1 * dh / sig
+            inv_sin = 1.0 / max(G[_SIN, i], 1e-9)
+            dnz_ds = rootr * root1 * dh * inv_sig
             dnz_drho = rootr * h * 0.5 / root1
             # a tangent turn delta_i of the axis moves the signed distance by -f u_i (u: the
             # unit direction of the pixel from the centre), rho by -u_i w and q_i by -w
@@ -380,8 +388,8 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             B = cs * dC * f + (cn + in_shadow * lam[2]) * dnz + C * (2.0 * c[4]) * rho * w
             S1 = C * (c[1] + 2.0 * c[5] * q1 + c[6] * q2) + nz * c[7] + in_shadow * lam[0]
             S2 = C * (c[2] + c[6] * q1 - 2.0 * c[5] * q2) + nz * c[8] + in_shadow * lam[1]
-            J[0, i] = -(G[_P1, i] / sin_safe * B + w * S1)
-            J[1, i] = -(G[_P2, i] / sin_safe * B + w * S2)
+            J[0, i] = -(G[_P1, i] * inv_sin * B + w * S1)
+            J[1, i] = -(G[_P2, i] * inv_sin * B + w * S2)
             if fit_size:
                 k = -ca / sa * G[_IN, i]
                 dq1, dq2, drho = q1 * k, q2 * k, rho * k
@@ -401,7 +409,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             for q in range(p, npar):
                 JJ[p, q] = JJ[q, p] = dot(Jw[p], J[q])
             for a in range(NB):
-                M[a, p] = dot(Aw[a], J[p])
+                M[a, p] = dot(A[a], Jw[p])
         sw, swee = 0.0, dot(we, e)
         for i in range(n):
             sw += wts[i]
@@ -441,7 +449,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             done = biggest * f < tol_px
         if blur_extra <= 0 and (done or it == last):
             # on the last pass: how well the light is known; a held light one step further
-            new, light_sigma = _light_step(A, Aw, G, e, wts, Ninv, coef[NB - 1], lam, noise, scale_pass)
+            new, light_sigma = _light_step(A, G, e, wts, Ninv, coef[NB - 1], lam, noise, scale_pass)
             if mode == HELD:
                 light_out = new[0] * e1 + new[1] * e2 - new[2] * ax_pass
         if it <= reweight_last:
@@ -459,21 +467,29 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
         xm += x[i]
         ym += y[i]
     xm, ym = xm / max(n, 1), ym / max(n, 1)
-    pv = np.empty(3)
+    inv_r = 1.0 / r
+    s0, s1, s2, s11, s12, s22, sd0, sd1, sd2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for i in range(n):
         wi = wts[i]
         ssr_model += wi * e[i] * e[i]
-        pv[0], pv[1], pv[2] = 1.0, (x[i] - xm) / r, (y[i] - ym) / r
-        for a in range(3):
-            Pd[a] += wi * pv[a] * d_sharp[i]
-            for c in range(3):
-                P[a, c] += wi * pv[a] * pv[c]
-    for a in range(3):
-        P[a, a] += 1e-9
+        px, py = (x[i] - xm) * inv_r, (y[i] - ym) * inv_r
+        wx, wy, wd = wi * px, wi * py, wi * d_sharp[i]
+        s0 += wi
+        s1 += wx
+        s2 += wy
+        s11 += wx * px
+        s12 += wx * py
+        s22 += wy * py
+        sd0 += wd
+        sd1 += wd * px
+        sd2 += wd * py
+    P[0, 0], P[0, 1], P[0, 2], P[1, 1], P[1, 2], P[2, 2] = s0 + 1e-9, s1, s2, s11 + 1e-9, s12, s22 + 1e-9
+    P[1, 0], P[2, 0], P[2, 1] = s1, s2, s12
+    Pd[0], Pd[1], Pd[2] = sd0, sd1, sd2
     cb = solve_vec(P, Pd)
     ssr_bg, disc, disc_sat, band, band_w = 0.0, 0.0, 0.0, 0.0, 0.0
     for i in range(n):
-        eb = d_sharp[i] - cb[0] - cb[1] * (x[i] - xm) / r - cb[2] * (y[i] - ym) / r
+        eb = d_sharp[i] - cb[0] - cb[1] * (x[i] - xm) * inv_r - cb[2] * (y[i] - ym) * inv_r
         ssr_bg += wts[i] * eb * eb
         if s[i] < 0.0:
             disc += 1.0
