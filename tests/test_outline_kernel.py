@@ -1,9 +1,10 @@
-"""The outline fit's compiled kernel: its shortcuts for the per-pixel functions."""
+"""The outline fit's compiled kernel and its figures: shortcuts checked against the plain ways."""
 
 import math
 
 import numpy as np
 
+from pbd_robot.vision.outline_fit import _centre_trace
 from pbd_robot.vision.outline_kernel import _angle, _gauss
 
 
@@ -22,3 +23,13 @@ def test_gauss():
     t = np.linspace(-20.0, 20.0, 4001)
     got = np.array([_gauss(x) for x in t])
     assert np.allclose(got, np.exp(-0.5 * t * t), rtol=1e-15, atol=1e-31)
+
+
+def test_centre_trace_is_that_of_the_inverse():
+    rng = np.random.default_rng(1)
+    for npar in (2, 3):
+        B = rng.normal(size=(50, npar, npar))
+        NJ = np.zeros((50, 3, 3))
+        NJ[:, :npar, :npar] = B @ B.transpose(0, 2, 1) + 0.1 * np.eye(npar)
+        want = np.trace(np.linalg.inv(NJ[:, :npar, :npar])[:, :2, :2], axis1=1, axis2=2)
+        assert np.allclose(_centre_trace(NJ, npar), want, rtol=1e-9)

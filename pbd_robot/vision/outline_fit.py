@@ -224,14 +224,14 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
     per_marker = (np.repeat(np.arange(len(jobs)), sizes), np.concatenate(ax_all), np.concatenate(al_all),
                   np.concatenate(uv_all), np.concatenate(f_all), np.concatenate(noise_all), np.concatenate(turns_all),
                   lights)
-    fits, ok, uv = _fit(crops, [j[1] for j in jobs], ring, mode, *(x[ring] for x in per_marker), config=config,
-                        fit_size=fit_size, gate_px=gate_px, widen=widen, coarse=coarse, pool=pool)
-    chosen = fits[:K]
+    fit_of, ok, uv = _fit(crops, [j[1] for j in jobs], ring, mode, *(x[ring] for x in per_marker), config=config,
+                          fit_size=fit_size, gate_px=gate_px, widen=widen, coarse=coarse, pool=pool)
+    task = np.arange(K)
     lit = np.arange(K, len(ring))
-    agree = ok[unheld] & ok[lit] & (np.hypot(*(uv[lit] - uv[unheld]).T) < _LIGHT_AGREE_PX) if len(lit) else []
-    for k, t, use in zip(unheld, lit, agree):
-        if use:
-            chosen[k] = fits[t]
+    if len(lit):
+        agree = ok[unheld] & ok[lit] & (np.hypot(*(uv[lit] - uv[unheld]).T) < _LIGHT_AGREE_PX)
+        task[unheld[agree]] = lit[agree]
+    chosen = [fit_of(t) for t in task.tolist()]
     out, i = [], 0
     for n in sizes:
         out.append(chosen[i:i + n])
@@ -248,12 +248,25 @@ def _project_all(cameras, cam_of, axes):
     return uv
 
 
+def _centre_trace(NJ: np.ndarray, npar: int) -> np.ndarray:
+    """Per task, the trace of the centre's (first 2 x 2) block of the inverse of NJ[:, :npar,
+    :npar] (npar 2 or 3), by cofactors (np.linalg.inv of a stack of small matrices costs
+    more than the rest of the figures)."""
+    m = NJ
+    if npar == 2:
+        return (m[:, 0, 0] + m[:, 1, 1]) / (m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0])
+    det = (m[:, 0, 0] * (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1])
+           - m[:, 0, 1] * (m[:, 1, 0] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 0])
+           + m[:, 0, 2] * (m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0]))
+    return (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1] + m[:, 0, 0] * m[:, 2, 2] - m[:, 0, 2] * m[:, 2, 0]) / det
+
+
 def _fit(crops, cameras, ring, mode, cam_of, axes, alphas, uv0, f, noise, turns, lights, *, config, fit_size,
          gate_px, widen, coarse, pool=None):
     """The fit of each task t (ring ``ring[t]`` of ``crops``, light ``mode[t]``, from the
     expected outline axes[t], alphas[t], seen at uv0[t] [px]; the others per task too) by
-    the compiled kernel, then its acceptance and figures. Returns (the fits, converged
-    (T,) bool, uv (T, 2) the fitted centres [px])."""
+    the compiled kernel, then its acceptance and figures. Returns (a function of t: task
+    t's MarkerFit, converged (T,) bool, uv (T, 2) the fitted centres [px])."""
     count = crops.count[ring]
     margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * alphas * f)
     gate = margin if gate_px is None else np.full(len(ring), float(gate_px))
@@ -301,33 +314,33 @@ def _fit(crops, cameras, ring, mode, cam_of, axes, alphas, uv0, f, noise, turns,
     snr = np.sqrt(np.maximum(ssr_bg - ssr_model, 0.0)) / np.maximum(scale, 1e-6)
     contrast = (coef[:, :_N_SHADE] @ _DISC_MEAN - coef[:, 9]) / noise
     limb = (coef[:, :_N_SHADE] @ _LIMB_MEAN - coef[:, 9]) / noise
-    npar = 3 if fit_size else 2
-    cov_c = np.linalg.inv(NJ[:, :npar, :npar])[:, :2, :2] * (scale ** 2)[:, None, None]
-    sigma_px = np.sqrt(np.maximum(0.5 * np.trace(cov_c, axis1=1, axis2=2), 1e-12)) * f
+    sigma_px = np.sqrt(np.maximum(0.5 * _centre_trace(NJ, 3 if fit_size else 2) * scale ** 2, 1e-12)) * f
     moved = np.hypot(*(uv - uv0).T)
-    carry = ((np.linalg.norm(np.nan_to_num(light_all), axis=1) > 0.5) & (light_sigma < _LIGHT_CARRY_RAD)
+    carry = ((np.einsum("ij,ij->i", light_all, light_all) > 0.25) & (light_sigma < _LIGHT_CARRY_RAD)
              & (np.maximum(np.abs(contrast), np.abs(limb)) >= _LIGHT_CARRY_CONTRAST))
-    out = []
-    for k in range(len(ring)):
-        reason = ""
-        if count[k] < 12:
+    rms = scale / noise
+    count_l, conv_l, moved_l, gate_l, r_l = count.tolist(), converged.tolist(), moved.tolist(), gate.tolist(), r.tolist()
+    snr_l, con_l, limb_l, sat_l, cov_l = snr.tolist(), contrast.tolist(), limb.tolist(), saturated.tolist(), coverage.tolist()
+
+    def fit_of(k: int) -> MarkerFit:
+        reason, circle = "", None
+        if count_l[k] < 12:
             reason = "outside the image"
-        elif not converged[k]:
+        elif not conv_l[k]:
             reason = "the fit did not converge"
-        elif moved[k] > gate[k]:
-            reason = f"the outline is {moved[k]:.1f} px from where it was expected"
-        elif not config.r_min_px * 0.7 <= r[k] <= config.r_max_px * 1.3:
-            reason = f"outline radius {r[k]:.1f} px out of range"
-        elif snr[k] < config.min_snr:
-            reason = f"too faint (signal {snr[k]:.1f} x noise)"
-        elif coverage[k] < config.min_coverage:
-            reason = f"only {coverage[k] * 100:.0f} % of the outline fits"
-        circle = None
-        if not reason:
-            circle = Circle(uv=uv[k].copy(), radius_px=float(r[k]), axis=axes[k].copy(), alpha=float(alphas[k]),
-                            sigma_px=float(sigma_px[k]), rms_px=float(scale[k] / noise[k]), coverage=float(coverage[k]),
-                            n_edges=int(n_band[k]), snr=float(snr[k]), contrast=float(contrast[k]),
-                            limb_contrast=float(limb[k]), saturated=float(saturated[k]))
-        out.append(MarkerFit(circle, float(snr[k]), float(contrast[k]), float(limb[k]), float(saturated[k]), reason,
-                             _unit(light_all[k]) if carry[k] else None))
-    return out, converged, uv
+        elif moved_l[k] > gate_l[k]:
+            reason = f"the outline is {moved_l[k]:.1f} px from where it was expected"
+        elif not config.r_min_px * 0.7 <= r_l[k] <= config.r_max_px * 1.3:
+            reason = f"outline radius {r_l[k]:.1f} px out of range"
+        elif snr_l[k] < config.min_snr:
+            reason = f"too faint (signal {snr_l[k]:.1f} x noise)"
+        elif cov_l[k] < config.min_coverage:
+            reason = f"only {cov_l[k] * 100:.0f} % of the outline fits"
+        else:
+            circle = Circle(uv=uv[k].copy(), radius_px=r_l[k], axis=axes[k].copy(), alpha=float(alphas[k]),
+                            sigma_px=float(sigma_px[k]), rms_px=float(rms[k]), coverage=cov_l[k],
+                            n_edges=int(n_band[k]), snr=snr_l[k], contrast=con_l[k], limb_contrast=limb_l[k],
+                            saturated=sat_l[k])
+        return MarkerFit(circle, snr_l[k], con_l[k], limb_l[k], sat_l[k], reason,
+                         _unit(light_all[k]) if carry[k] else None)
+    return fit_of, converged, uv

@@ -99,7 +99,7 @@ def _gauss(t):
 
 
 # the per-pixel quantities of a pass (rows of G, one column per pixel)
-_C, _DC, _H, _DH, _Q1, _Q2, _RHO, _NZ, _INV_SIG, _ROOTR, _ROOT1, _P1, _P2, _P3, _SIN, _DX, _DY, _G, _IN = range(19)
+_C, _DC, _H, _DH, _Q1, _Q2, _NZ, _INV_SIG, _ROOTR, _ROOT1, _P1, _P2, _P3, _SIN, _G = range(15)
 
 
 @jit
@@ -269,7 +269,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
     done = n < 12
     moving = turn[0] != 0.0 or turn[1] != 0.0 or turn[2] != 0.0
     A = np.empty((NB, n))           # the model's columns, one column of A per pixel
-    G = np.empty((19, n))
+    G = np.empty((15, n))
     J = np.empty((3, n))            # d(model)/d(parameter)
     Jw = np.empty((3, n))
     we = np.empty(n)
@@ -315,7 +315,8 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
                 inv_sig, rootr = 1.0 / sig, math.sqrt(sig / r)
             si = (theta - alpha) * f                       # signed distance to the outline [px]
             s[i] = si
-            G[_P1, i], G[_P2, i], G[_P3, i], G[_SIN, i], G[_INV_SIG, i], G[_ROOTR, i] = p1, p2, p3, sin_t, inv_sig, rootr
+            G[_P1, i], G[_P2, i], G[_P3, i], G[_SIN, i] = p1, p2, p3, sin_t
+            G[_INV_SIG, i], G[_ROOTR, i] = inv_sig, rootr
         for i in range(n):
             G[_C, i], G[_H, i], G[_DH, i] = _limb(s[i] * G[_INV_SIG, i], tab)
         for i in range(n):
@@ -338,8 +339,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
                 g = lam[0] * q1 + lam[1] * q2 + lam[2] * nz
                 G[_G, i] = g
                 A[NB - 1, i] = C * min(g, 0.0)
-            G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i] = q1, q2, rho, nz
-            G[_ROOT1, i], G[_DX, i], G[_DY, i], G[_IN, i] = root1, dx, dy, 1.0 if rho_raw < 1.0 else 0.0
+            G[_Q1, i], G[_Q2, i], G[_NZ, i], G[_ROOT1, i] = q1, q2, nz, root1
         for i in range(n):
             inv_sig = G[_INV_SIG, i]
             G[_DC, i] = _gauss(s[i] * inv_sig) * (-inv_sig / _SQRT_2PI)
@@ -369,9 +369,13 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
         for i in range(n):
             wi = wts[i]
             C, dC, h, dh = G[_C, i], G[_DC, i], G[_H, i], G[_DH, i]
-            q1, q2, rho, nz, inv_sig = G[_Q1, i], G[_Q2, i], G[_RHO, i], G[_NZ, i], G[_INV_SIG, i]
+            q1, q2, nz, inv_sig = G[_Q1, i], G[_Q2, i], G[_NZ, i], G[_INV_SIG, i]
             rootr, root1, g = G[_ROOTR, i], G[_ROOT1, i], G[_G, i]
-            dx, dy = G[_DX, i], G[_DY, i]
+            # (the plane's coordinates and rho again as in sweep 1: fewer rows to store)
+            dx, dy = G[_P1, i] * inv_sa, G[_P2, i] * inv_sa
+            rho_raw = G[_SIN, i] * inv_sa
+            rho = min(rho_raw, 1.0)
+            inside = 1.0 if rho_raw < 1.0 else 0.0
             # the model's jump across the outline (inside minus outside), its slope in nz and in q
             cs = (c[0] + c[1] * q1 + c[2] * q2 + c[4] * rho * rho + c[5] * (q1 * q1 - q2 * q2) + c[6] * q1 * q2
                   + c[12] * min(g, 0.0) - c[9] - c[10] * dx - c[11] * dy)
@@ -383,7 +387,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             # a tangent turn delta_i of the axis moves the signed distance by -f u_i (u: the
             # unit direction of the pixel from the centre), rho by -u_i w and q_i by -w
             # (w = p3 / sin(alpha) inside the outline, 0 outside)
-            w = G[_P3, i] * inv_sa * G[_IN, i]
+            w = G[_P3, i] * inv_sa * inside
             dnz = dnz_ds * f + dnz_drho * w
             B = cs * dC * f + (cn + in_shadow * lam[2]) * dnz + C * (2.0 * c[4]) * rho * w
             S1 = C * (c[1] + 2.0 * c[5] * q1 + c[6] * q2) + nz * c[7] + in_shadow * lam[0]
@@ -391,7 +395,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
             J[0, i] = -(G[_P1, i] * inv_sin * B + w * S1)
             J[1, i] = -(G[_P2, i] * inv_sin * B + w * S2)
             if fit_size:
-                k = -ca / sa * G[_IN, i]
+                k = -ca / sa * inside
                 dq1, dq2, drho = q1 * k, q2 * k, rho * k
                 dnz_a = -dnz_ds * f + dnz_drho * drho - 0.5 * nz / alpha
                 J[2, i] = (-cs * dC * f + cn * dnz_a
