@@ -17,6 +17,7 @@ expected marker, the model fit of its image, is in :mod:`pbd_robot.vision.outlin
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import cv2
@@ -134,8 +135,8 @@ def hough_candidates(image: np.ndarray, config: DetectorConfig = DetectorConfig(
     s = config.hough_scale
     if roi is not None:
         if scaled is not None:
-            sx0, sy0, sx1, sy1 = (int(np.floor(roi[0] * s)), int(np.floor(roi[1] * s)),
-                                  int(np.ceil(roi[2] * s)), int(np.ceil(roi[3] * s)))
+            sx0, sy0, sx1, sy1 = (math.floor(roi[0] * s), math.floor(roi[1] * s),
+                                  math.ceil(roi[2] * s), math.ceil(roi[3] * s))
             scaled = scaled[sy0:sy1, sx0:sx1]
             x0, y0 = sx0 / s, sy0 / s
         else:
@@ -208,9 +209,9 @@ def _hough(small: np.ndarray, s: float, r_min_px: float, r_max_px: float, blur_s
     mag = sobel_magnitude_grid(np.ascontiguousarray(small))
     k = int(0.999 * (mag.size - 1))
     strong = float(np.partition(mag, k)[k])          # the 99.9th percentile
-    param1 = float(np.clip(0.4 * strong, 10.0, config.hough_param1))
-    r_min = max(2, int(np.floor(r_min_px * s)))
-    r_max = max(r_min + 1, int(np.ceil(r_max_px * s)))
+    param1 = min(max(0.4 * strong, 10.0), config.hough_param1)      # (plain floats: this runs per region box)
+    r_min = max(2, math.floor(r_min_px * s))
+    r_max = max(r_min + 1, math.ceil(r_max_px * s))
     found = cv2.HoughCircles(small, cv2.HOUGH_GRADIENT, dp=1.0, minDist=max(3.0, r_min * 1.0),
                              param1=param1, param2=config.hough_param2,
                              minRadius=r_min, maxRadius=r_max)
