@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from pbd_robot.vision.outline_fit import _centre_trace
-from pbd_robot.vision.outline_kernel import _angle, _gauss
+from pbd_robot.vision.outline_kernel import _angle, _gauss_slope
 
 
 def test_angle_is_atan2():
@@ -19,10 +19,19 @@ def test_angle_is_atan2():
     assert np.abs(got - np.arctan2(s, c)).max() < 1e-14
 
 
-def test_gauss():
-    t = np.linspace(-20.0, 20.0, 4001)
-    got = np.array([_gauss(x) for x in t])
-    assert np.allclose(got, np.exp(-0.5 * t * t), rtol=1e-15, atol=1e-31)
+def test_gauss_slope_is_that_of_math_exp():
+    # the blurred edge's slope -phi(s / sigma) / sigma at a ring's distances (s [px]) for
+    # the sharp and the coarse blur and a streak's; 0 beyond 12 sigma
+    s = np.concatenate([np.linspace(-40.0, 12.0, 20001), [0.0, -1e-300, 5e-324]])
+    for sigma in (0.76, 1.42, 3.0):
+        inv_sig = np.full(len(s), 1.0 / sigma)
+        got = np.empty(len(s))
+        _gauss_slope(s, inv_sig, got, np.empty(len(s), np.int64))
+        t = s * inv_sig
+        want = np.array([math.exp(-0.5 * x * x) * (-inv_sig[0] / math.sqrt(2.0 * math.pi)) if abs(x) < 12.0 else 0.0
+                         for x in t])
+        assert np.array_equal(got == 0.0, want == 0.0)
+        assert np.all(np.abs(got - want) <= 4.0 * np.spacing(np.abs(want)))     # a few roundings apart
 
 
 def test_centre_trace_is_that_of_the_inverse():

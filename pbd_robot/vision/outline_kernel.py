@@ -92,10 +92,31 @@ def _angle(s, c):
     return math.atan2(s, c)
 
 
+_LOG2E = 1.4426950408889634
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
+
+
 @jit
-def _gauss(t):
-    """exp(-t^2 / 2), 0 beyond |t| = 12 (below 1e-31)."""
-    return math.exp(-0.5 * t * t) if abs(t) < 12.0 else 0.0
+def _gauss_slope(s, inv_sig, out, bits):
+    """out[i] = -phi(t) inv_sig[i] with t = s[i] inv_sig[i] and phi the unit Gaussian (0
+    beyond |t| = 12): the blurred edge's slope. exp by its own reduction (t^2 / 2 = k ln 2 +
+    r) and series (within an ulp of math.exp, the slope within 4), in loops without calls
+    that the compiler vectorises: half the time of math.exp. bits: int64 work, like s."""
+    n = len(s)
+    for i in range(n):
+        t = s[i] * inv_sig[i]
+        x = max(-0.5 * t * t, -72.0)
+        k = math.floor(x * _LOG2E + 0.5)
+        r = (x - k * _LN2_HI) - k * _LN2_LO
+        p = 1.0 + r * (1.0 + r * (1.0 / 2 + r * (1.0 / 6 + r * (1.0 / 24 + r * (1.0 / 120 + r * (1.0 / 720 + r * (
+            1.0 / 5040 + r * (1.0 / 40320 + r * (1.0 / 362880 + r * (1.0 / 3628800 + r * (1.0 / 39916800 + r * (
+                1.0 / 479001600 + r * (1.0 / 6227020800)))))))))))))
+        out[i] = p
+        bits[i] = (np.int64(k) + 1023) << 52          # 2^k
+    scale = bits.view(np.float64)
+    for i in range(n):
+        t = s[i] * inv_sig[i]
+        out[i] = out[i] * scale[i] * (-inv_sig[i] / _SQRT_2PI) if abs(t) < 12.0 else 0.0
 
 
 # the per-pixel quantities of a pass (rows of G, one column per pixel)
@@ -270,6 +291,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
     moving = turn[0] != 0.0 or turn[1] != 0.0 or turn[2] != 0.0
     A = np.empty((NB, n))           # the model's columns, one column of A per pixel
     G = np.empty((15, n))
+    bits = np.empty(n, np.int64)
     J = np.empty((3, n))            # d(model)/d(parameter)
     Jw = np.empty((3, n))
     we = np.empty(n)
@@ -340,9 +362,7 @@ def _fit_one(U, d_sharp, d_blur, valid, x, y, sat, ax0, alpha0, f, noise, turn, 
                 G[_G, i] = g
                 A[NB - 1, i] = C * min(g, 0.0)
             G[_Q1, i], G[_Q2, i], G[_NZ, i], G[_ROOT1, i] = q1, q2, nz, root1
-        for i in range(n):
-            inv_sig = G[_INV_SIG, i]
-            G[_DC, i] = _gauss(s[i] * inv_sig) * (-inv_sig / _SQRT_2PI)
+        _gauss_slope(s, G[_INV_SIG], G[_DC], bits)
         # the normal equations of the 13 coefficients
         N = np.zeros((NB, NB))
         b = np.zeros(NB)
