@@ -144,12 +144,13 @@ def refine_pose(T_cam_tool: np.ndarray, observations: list[tuple[int, int, np.nd
     (2 * len(observations),) in pixels, unweighted).
     """
     n = len(observations)
-    cams = np.array([o[0] for o in observations])
-    P_tool = np.ascontiguousarray(tool_P[np.array([o[1] for o in observations])], dtype=np.float64)
-    meas = np.array([o[2][:2] / o[2][2] for o in observations], dtype=np.float64).reshape(n, 2)
+    cams = np.array([o[0] for o in observations], dtype=np.intp)
+    P_tool = np.ascontiguousarray(tool_P[np.array([o[1] for o in observations], dtype=np.intp)], dtype=np.float64)
+    axes = np.array([o[2] for o in observations], dtype=np.float64).reshape(n, 3)
+    meas = axes[:, :2] / axes[:, 2:3]
     w = np.array([1.0 / o[3] for o in observations], dtype=np.float64)
-    T_c = np.array([T_cams_cam[c] for c in cams], dtype=np.float64).reshape(n, 4, 4)
-    fc = np.array([f_px[c] for c in cams], dtype=np.float64)
+    T_c = np.asarray(T_cams_cam, dtype=np.float64)[cams]
+    fc = np.asarray(f_px, dtype=np.float64)[cams]
     T = np.array(T_cam_tool, dtype=np.float64)
     res = np.empty(2 * n)
     _refine_pose_kernel(T, P_tool, meas, w, T_c, fc, iterations, res)

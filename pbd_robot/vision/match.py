@@ -10,10 +10,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
 import numpy as np
 
 from .camera import StereoRig
+from .compiled import jit
 from .detect import Circle
 
 
@@ -55,15 +58,10 @@ class MatchConfig:
                 & (r_est <= self.radius_high * r_marker + self.radius_abs_m))
 
 
-def _normalized(axis: np.ndarray) -> np.ndarray:
-    return axis[:2] / axis[2]
-
-
 def triangulate(rig: StereoRig, x_left: np.ndarray, x_right: np.ndarray) -> np.ndarray:
     """Points (N, 3) in the left camera frame [m] from normalized image coordinates
     (N, 2) in each camera, after the optimal correction onto the epipolar geometry."""
-    x_left, x_right = optimal_correction(rig.essential(), np.asarray(x_left, np.float64).reshape(-1, 2),
-                                         np.asarray(x_right, np.float64).reshape(-1, 2))
+    x_left, x_right = optimal_correction(rig.essential(), x_left, x_right)
     P1, P2 = rig.projection_matrices()
     X = cv2.triangulatePoints(P1, P2, x_left.T, x_right.T)
     return (X[:3] / X[3]).T
@@ -74,23 +72,37 @@ def optimal_correction(E: np.ndarray, x_left: np.ndarray, x_right: np.ndarray) -
     x_right (N, 2) that satisfy the epipolar constraint x_right' E x_left = 0 exactly
     (least squares in the image: the correction of Hartley and Sturm, as cv2.correctMatches),
     by Lindstrom's two-step closed form ("Triangulation made easy", CVPR 2010, niter2):
-    the same points to ~1e-11 (1e-8 px), all points at once, ~10x faster for one
-    point and ~100x for fifty (cv2.correctMatches: ~90 us per point)."""
-    S_E = E[:2, :2]
-    h_left = np.column_stack([x_left, np.ones(len(x_left))])
-    h_right = np.column_stack([x_right, np.ones(len(x_right))])
-    n_right = (h_left @ E.T)[:, :2]           # the constraint's gradient in the right image
-    n_left = (h_right @ E)[:, :2]             # ... and in the left one
-    a = np.einsum("ni,ij,nj->n", n_right, S_E, n_left)
-    b = 0.5 * (np.sum(n_right ** 2, axis=1) + np.sum(n_left ** 2, axis=1))
-    c = np.einsum("ni,ij,nj->n", h_right, E, h_left)
-    d = np.sqrt(np.maximum(b * b - a * c, 0.0))
-    lam = c / (b + d)
-    d_right, d_left = lam[:, None] * n_right, lam[:, None] * n_left
-    n_right = n_right - d_left @ S_E.T
-    n_left = n_left - d_right @ S_E
-    lam = lam * 2.0 * d / (np.sum(n_right ** 2, axis=1) + np.sum(n_left ** 2, axis=1))
-    return x_left - lam[:, None] * n_left, x_right - lam[:, None] * n_right
+    the same points to ~1e-11 (1e-8 px), compiled, point by point (~2 us for five
+    points; cv2.correctMatches: ~90 us per point)."""
+    x_left = np.ascontiguousarray(x_left, dtype=np.float64).reshape(-1, 2)
+    x_right = np.ascontiguousarray(x_right, dtype=np.float64).reshape(-1, 2)
+    out_left, out_right = np.empty_like(x_left), np.empty_like(x_right)
+    _optimal_correction_kernel(np.ascontiguousarray(E, dtype=np.float64), x_left, x_right, out_left, out_right)
+    return out_left, out_right
+
+
+@jit
+def _optimal_correction_kernel(E, x_left, x_right, out_left, out_right):
+    """:func:`optimal_correction` into out_left, out_right (N, 2)."""
+    for i in range(x_left.shape[0]):
+        u, v = x_left[i, 0], x_left[i, 1]
+        p, q = x_right[i, 0], x_right[i, 1]
+        # the constraint's gradient in the right image (E x_left)[:2] and in the left one (x_right' E)[:2]
+        nr0 = E[0, 0] * u + E[0, 1] * v + E[0, 2]
+        nr1 = E[1, 0] * u + E[1, 1] * v + E[1, 2]
+        nl0 = p * E[0, 0] + q * E[1, 0] + E[2, 0]
+        nl1 = p * E[0, 1] + q * E[1, 1] + E[2, 1]
+        a = nr0 * (E[0, 0] * nl0 + E[0, 1] * nl1) + nr1 * (E[1, 0] * nl0 + E[1, 1] * nl1)
+        b = 0.5 * (nr0 * nr0 + nr1 * nr1 + nl0 * nl0 + nl1 * nl1)
+        c = p * nr0 + q * nr1 + (E[2, 0] * u + E[2, 1] * v + E[2, 2])
+        d = math.sqrt(max(b * b - a * c, 0.0))
+        lam = c / (b + d)
+        dr0, dr1, dl0, dl1 = lam * nr0, lam * nr1, lam * nl0, lam * nl1
+        nr0, nr1 = nr0 - (E[0, 0] * dl0 + E[0, 1] * dl1), nr1 - (E[1, 0] * dl0 + E[1, 1] * dl1)
+        nl0, nl1 = nl0 - (dr0 * E[0, 0] + dr1 * E[1, 0]), nl1 - (dr0 * E[0, 1] + dr1 * E[1, 1])
+        lam = lam * 2.0 * d / (nr0 * nr0 + nr1 * nr1 + nl0 * nl0 + nl1 * nl1)
+        out_left[i, 0], out_left[i, 1] = u - lam * nl0, v - lam * nl1
+        out_right[i, 0], out_right[i, 1] = p - lam * nr0, q - lam * nr1
 
 
 def match_circles(rig: StereoRig, left: list[Circle], right: list[Circle], marker_radii_m: np.ndarray,
@@ -104,8 +116,10 @@ def match_circles(rig: StereoRig, left: list[Circle], right: list[Circle], marke
         return []
     E = rig.essential()
     f_right = rig.right.f_px
-    xl = np.array([_normalized(c.axis) for c in left])
-    xr = np.array([_normalized(c.axis) for c in right])
+    axes_l = np.array([c.axis for c in left])
+    axes_r = np.array([c.axis for c in right])
+    xl = axes_l[:, :2] / axes_l[:, 2:3]
+    xr = axes_r[:, :2] / axes_r[:, 2:3]
     hl = np.column_stack([xl, np.ones(len(xl))])
     hr = np.column_stack([xr, np.ones(len(xr))])
     lines = hl @ E.T                                            # (L, 3) epipolar lines in the right image
@@ -117,17 +131,12 @@ def match_circles(rig: StereoRig, left: list[Circle], right: list[Circle], marke
     d_left = np.linalg.norm(P, axis=1)
     P_right = P @ rig.R.T + rig.T
     d_right = np.linalg.norm(P_right, axis=1)
-    r_left = d_left * np.sin([left[i].alpha for i in ii])
-    r_right = d_right * np.sin([right[j].alpha for j in jj])
+    r_left = d_left * np.sin(np.array([c.alpha for c in left])[ii])
+    r_right = d_right * np.sin(np.array([c.alpha for c in right])[jj])
     z_lo, z_hi = config.depth_range_m
-    out = []
-    for k, (i, j) in enumerate(zip(ii, jj)):
-        if not (z_lo < P[k, 2] < z_hi and z_lo < P_right[k, 2] < z_hi):
-            continue
-        r = 0.5 * (r_left[k] + r_right[k])
-        if abs(r_left[k] - r_right[k]) > config.radius_agree_rel * r + 0.5e-3:
-            continue
-        if not np.any(config.compatible(r, marker_radii_m)):
-            continue
-        out.append(StereoPoint(P[k], float(r), int(i), int(j), float(dist[i, j])))
-    return out
+    r = 0.5 * (r_left + r_right)
+    keep = ((z_lo < P[:, 2]) & (P[:, 2] < z_hi) & (z_lo < P_right[:, 2]) & (P_right[:, 2] < z_hi)
+            & ~(np.abs(r_left - r_right) > config.radius_agree_rel * r + 0.5e-3)
+            & config.compatible(r[:, None], np.asarray(marker_radii_m)[None]).any(axis=1))
+    return [StereoPoint(P[k], float(r[k]), int(ii[k]), int(jj[k]), float(dist[ii[k], jj[k]]))
+            for k in np.nonzero(keep)[0]]
