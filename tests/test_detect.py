@@ -171,3 +171,44 @@ def test_fits_the_same_in_a_second_thread(setup):
         assert (a.circle is None) == (b.circle is None) and a.reason == b.reason
         if a.circle is not None:
             assert np.array_equal(a.circle.uv, b.circle.uv) and a.snr == b.snr
+
+
+def test_rings_read_one_pixel_in_every():
+    """gather_rings: all pixels of the ring, a checkerboard (every 2) or every other row
+    and column (every 4), each within the ring."""
+    from pbd_robot.vision.outline_rings import gather_rings
+    H, W = 80, 90
+    image = np.random.default_rng(0).integers(1, 255, (H, W)).astype(np.uint8)
+    grid = np.zeros((H, W, 2))
+    u, v, reach, inner = np.array([40.3]), np.array([38.7]), np.array([25.0]), np.array([9.0])
+    got = {}
+    for every in (1, 2, 4):
+        count, U, d, x, y, valid = gather_rings(image, grid, u, v, reach, inner, np.array([every]), np.zeros((1, 3)))
+        r2 = (x - u[0]) ** 2 + (y - v[0]) ** 2
+        assert np.all((r2 <= reach[0] ** 2) & (r2 >= inner[0] ** 2)) and count[0] == len(x)
+        assert np.array_equal(d, image[y.astype(int), x.astype(int)])
+        if every == 2:
+            assert np.all((x + y) % 2 == 0)
+        if every == 4:
+            assert np.all(x % 2 == 0) and np.all(y % 2 == 0)
+        got[every] = len(x)
+    assert got[1] == pytest.approx(np.pi * (25.0 ** 2 - 9.0 ** 2), rel=0.03)
+    assert got[2] / got[1] == pytest.approx(0.5, rel=0.03) and got[4] / got[1] == pytest.approx(0.25, rel=0.05)
+
+
+@pytest.mark.parametrize("name, max_px", [("office", 0.5), ("frontal_bright_background", 0.5), ("dim", 1.5)])
+def test_wide_fit_without_the_light_on_a_quarter_of_the_pixels(setup, name, max_px):
+    """The full search's first fit (coarse, without the light's direction) reads one pixel
+    in four of the outlines larger than DetectorConfig.fit_quarter_radius_px: from starts
+    2 px off it still brings them well within the narrow fit's reach (its margin: 3.5 px)."""
+    from pbd_robot.vision.detect import DetectorConfig
+    rig, tool, T, _ = setup
+    config = DetectorConfig(fit_light=False)
+    r_true = rig.left.f_px * tool.radii_m / np.linalg.norm(transform_points(T, tool.P_tool), axis=1)
+    err = []
+    for seed in (5, 6, 7):
+        fits, uv_true, _ = _fit(setup, LIGHTING_CONDITIONS[name], seed=seed, offset_px=2.0, coarse=True, config=config)
+        large = [(f, uv) for f, uv, r in zip(fits, uv_true, r_true) if r > config.fit_quarter_radius_px]
+        assert len(large) >= 3 and all(f.circle is not None for f, _ in large), [f.reason for f, _ in large]
+        err += [np.hypot(*(f.circle.uv - uv)) for f, uv in large]
+    assert max(err) < max_px, err

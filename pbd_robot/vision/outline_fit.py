@@ -129,7 +129,7 @@ def prepare_outline_fit(log=None) -> None:
     grid = np.zeros((24, 24, 2))
     grid.setflags(write=False)          # as RayLookup.grid()
     Crops([(np.zeros((24, 24), np.uint8), grid, np.array([[12.0, 12.0]]), np.array([6.0]), np.array([2.0]),
-            np.array([True]), np.zeros((1, 3)))], 0.0)
+            np.array([2]), np.zeros((1, 3)))], 0.0)
     _prepared = True
     if not cached:
         say(f"outline fit ready ({time.perf_counter() - t0:.0f} s)")
@@ -191,9 +191,13 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
         margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * r)
         inner = np.maximum(0.0, r - widen * np.maximum(config.fit_inside_px, config.fit_inside_rel * r))
         # every other pixel where the outline is large; in the wide fit (coarse: a ring
-        # twice as wide) from half that radius (the full search: 5 % less of its time)
-        sparse = r > config.fit_sparse_radius_px / widen
-        prepared.append((image, camera.grid(), uv, r + margin, inner, sparse,
+        # twice as wide) from half that radius (the full search: 5 % less of its time);
+        # in the wide fit without the light (the full search's first, which only brings
+        # the outline into the narrow fit's reach) one in four beyond fit_quarter_radius_px
+        every = np.where(r > config.fit_sparse_radius_px / widen, 2, 1)
+        if coarse and not config.fit_light:
+            every[r > config.fit_quarter_radius_px] = 4
+        prepared.append((image, camera.grid(), uv, r + margin, inner, every,
                          np.asarray(strips, float).reshape(-1, 3)))
         f_all.append(np.full(len(axes), f))
         ax_all.append(axes)

@@ -15,8 +15,8 @@ from .compiled import jit
 
 class Crops:
     """The pixels around each expected outline of one or more images: a ring from ``inner``
-    to ``reach`` [px] around the expected centre, clipped to the image, every other pixel
-    (a checkerboard) where ``sparse``; a strip along the rod that carries the sphere left
+    to ``reach`` [px] around the expected centre, clipped to the image, one pixel in
+    ``every`` (1: all; 2: a checkerboard; 4: every other row and column); a strip along the rod that carries the sphere left
     out (weight 0). Flat arrays, the rings one after the other: ring k is
     ``start[k] : start[k] + count[k]`` of ``U`` (n, 3) the pixels' unit rays (camera
     frame), ``d`` their grey levels (``d_blurred``: blurred by ``extra_blur`` [px]),
@@ -25,12 +25,12 @@ class Crops:
 
     def __init__(self, jobs: list, extra_blur: float):
         parts, rings = [], []
-        for image, grid, uv, reach, inner, sparse, strip in jobs:
+        for image, grid, uv, reach, inner, every, strip in jobs:
             uv = np.asarray(uv, np.float64).reshape(-1, 2)
             ring = (np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]),
                     np.asarray(reach, np.float64).reshape(-1), np.asarray(inner, np.float64).reshape(-1))
             parts.append(gather_rings(np.ascontiguousarray(image), grid, *ring,
-                                      np.asarray(sparse, np.bool_).reshape(-1),
+                                      np.asarray(every, np.int64).reshape(-1),
                                       np.ascontiguousarray(np.asarray(strip, np.float64).reshape(-1, 3))))
             rings.append(ring)
         count, U, d, x, y, valid = (np.concatenate([p[i] for p in parts]) for i in range(6))
@@ -59,10 +59,10 @@ class Crops:
 
 
 @jit
-def gather_rings(image, grid, u, v, reach, inner, sparse, strip):
+def gather_rings(image, grid, u, v, reach, inner, every, strip):
     """The rings of one image (see :class:`Crops`): per ring k the pixels whose centre is
-    within reach[k] and at least inner[k] from (u[k], v[k]) [px], every other one where
-    sparse[k], row by row. Returns (count (K,), U (n, 3), d, x, y, valid (n,))."""
+    within reach[k] and at least inner[k] from (u[k], v[k]) [px], one in every[k] (1, 2:
+    those with x + y even, 4: those with x and y even), row by row. Returns (count (K,), U (n, 3), d, x, y, valid (n,))."""
     H, W = image.shape
     K = len(u)
     cap = 0
@@ -81,10 +81,13 @@ def gather_rings(image, grid, u, v, reach, inner, sparse, strip):
             continue
         sx, sy, half = strip[k, 0], strip[k, 1], strip[k, 2]
         start = n
+        e = every[k]
         for yy in range(y0, y1):
+            if e == 4 and yy % 2 != 0:
+                continue
             oy = yy - v[k]
             for xx in range(x0, x1):
-                if sparse[k] and (xx + yy) % 2 != 0:
+                if (e == 2 and (xx + yy) % 2 != 0) or (e == 4 and xx % 2 != 0):
                     continue
                 ox = xx - u[k]
                 r2 = ox * ox + oy * oy
