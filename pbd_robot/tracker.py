@@ -120,7 +120,10 @@ class Tracker:
         r_min_px = min(self._f) * tool.radii_m.min() / z1
         r_max_px = max(self._f) * tool.radii_m.max() / z0
         self._detector = replace(det, r_min_px=max(det.r_min_px, 0.8 * r_min_px), r_max_px=min(det.r_max_px, 1.2 * r_max_px))
-        self._detector_unlit = replace(self._detector, fit_light=False)     # the fit without the light's direction
+        # the full search's first fit, which only brings the outlines from the coarse pose into
+        # the narrow fit's reach: without the light's direction, large outlines sparser
+        self._detector_unlit = replace(self._detector, fit_light=False,
+                                       fit_quarter_radius_px=self.ROUGH_QUARTER_RADIUS_PX)
         self._lookup = [RayLookup(rig.left), RayLookup(rig.right)]
         self._hub_tool = tool.sphere()[0]       # the centre of the sphere the rods point at (tool frame)
         self.last_details: TrackDetails | None = None
@@ -418,6 +421,10 @@ class Tracker:
             pose = self._search(images, noise, tuple(merge_duplicates(b + s) for b, s in zip(both, small)))
         self.last_details = replace(self.last_details, thorough=True)
         return pose
+
+    #: the full search's first outline fit reads one pixel in four of outlines larger than this [px]
+    #: (smaller: some ~17 px outlines did not converge from the coarse pose, a 10 px one ended 1.6 px off)
+    ROUGH_QUARTER_RADIUS_PX = 16.0
 
     #: the regions searched first from scratch reach this far beyond an outline's largest radius [px]
     REGION_MARGIN_PX = 8.0

@@ -199,11 +199,12 @@ def test_rings_read_one_pixel_in_every():
 @pytest.mark.parametrize("name, max_px", [("office", 0.5), ("frontal_bright_background", 0.5), ("dim", 1.5)])
 def test_wide_fit_without_the_light_on_a_quarter_of_the_pixels(setup, name, max_px):
     """The full search's first fit (coarse, without the light's direction) reads one pixel
-    in four of the outlines larger than DetectorConfig.fit_quarter_radius_px: from starts
+    in four of the outlines larger than Tracker.ROUGH_QUARTER_RADIUS_PX: from starts
     2 px off it still brings them well within the narrow fit's reach (its margin: 3.5 px)."""
+    from pbd_robot.tracker import Tracker
     from pbd_robot.vision.detect import DetectorConfig
     rig, tool, T, _ = setup
-    config = DetectorConfig(fit_light=False)
+    config = DetectorConfig(fit_light=False, fit_quarter_radius_px=Tracker.ROUGH_QUARTER_RADIUS_PX)
     r_true = rig.left.f_px * tool.radii_m / np.linalg.norm(transform_points(T, tool.P_tool), axis=1)
     err = []
     for seed in (5, 6, 7):

@@ -79,7 +79,8 @@ class DetectorConfig:
     fit_inside_px: float = 5.0        # ... and this far inside it [px] ...
     fit_inside_rel: float = 0.7       # ... or this share of its radius, whichever is more
     fit_sparse_radius_px: float = 14.0   # larger outlines: every other pixel (a checkerboard) is enough (coarse: half of it)
-    fit_quarter_radius_px: float = 16.0  # the wide fit without the light (the full search's first): one pixel in four beyond this
+    fit_quarter_radius_px: float = math.inf  # the wide fit (coarse) reads one pixel in four of outlines larger than this
+                                             # [px] (the tracker's first fit of the full search: 16)
     fit_coarse_blur_px: float = 1.2   # extra blur of the first pass when starting coarse [px]
     fit_iterations: int = 8           # passes at the sharp scale, at most
     fit_tol_px: float = 0.02          # converged when no step exceeds this [px]

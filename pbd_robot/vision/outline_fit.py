@@ -191,11 +191,10 @@ def measure_markers_many(jobs: list, config: DetectorConfig = DetectorConfig(), 
         margin = widen * np.maximum(config.fit_margin_px, config.fit_margin_rel * r)
         inner = np.maximum(0.0, r - widen * np.maximum(config.fit_inside_px, config.fit_inside_rel * r))
         # every other pixel where the outline is large; in the wide fit (coarse: a ring
-        # twice as wide) from half that radius (the full search: 5 % less of its time);
-        # in the wide fit without the light (the full search's first, which only brings
-        # the outline into the narrow fit's reach) one in four beyond fit_quarter_radius_px
+        # twice as wide) from half that radius (the full search: 5 % less of its time),
+        # one in four beyond fit_quarter_radius_px
         every = np.where(r > config.fit_sparse_radius_px / widen, 2, 1)
-        if coarse and not config.fit_light:
+        if coarse:
             every[r > config.fit_quarter_radius_px] = 4
         prepared.append((image, camera.grid(), uv, r + margin, inner, every,
                          np.asarray(strips, float).reshape(-1, 3)))
