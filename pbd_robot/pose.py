@@ -166,14 +166,13 @@ def _refine_pose_kernel(T, P_tool, meas, w, T_c, fc, iterations, res):
     n = P_tool.shape[0]
     J = np.empty((2 * n, 6))
     rw = np.empty(2 * n)
+    P, Pc, A = np.empty(3), np.empty(3), np.empty((2, 3))
     done = False
     for it in range(iterations + 1):
         last = done or it == iterations         # only the residuals at the final pose
         for i in range(n):
-            P = np.empty(3)
             for a in range(3):
                 P[a] = T[a, 0] * P_tool[i, 0] + T[a, 1] * P_tool[i, 1] + T[a, 2] * P_tool[i, 2] + T[a, 3]
-            Pc = np.empty(3)
             for a in range(3):
                 Pc[a] = T_c[i, a, 0] * P[0] + T_c[i, a, 1] * P[1] + T_c[i, a, 2] * P[2] + T_c[i, a, 3]
             x, y, z = Pc[0], Pc[1], Pc[2]
@@ -183,7 +182,6 @@ def _refine_pose_kernel(T, P_tool, meas, w, T_c, fc, iterations, res):
                 continue
             # d(projection)/d(Pc) times the camera's rotation: (2, 3)
             s = fc[i] * w[i]
-            A = np.empty((2, 3))
             for b in range(3):
                 A[0, b] = s * (T_c[i, 0, b] / z - x / (z * z) * T_c[i, 2, b])
                 A[1, b] = s * (T_c[i, 1, b] / z - y / (z * z) * T_c[i, 2, b])

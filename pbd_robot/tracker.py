@@ -175,7 +175,7 @@ class Tracker:
         P_cam = transform_points(T_cam_tool, self.tool.P_tool)
         out = []
         for c in range(2):
-            P = P_cam if c == 0 else transform_points(self._T_cams_cam[c], P_cam)     # (the left camera: the tool pose's frame)
+            P = transform_points(self._T_cams_cam[c], P_cam)
             dist = np.linalg.norm(P, axis=1)
             out.append((P / dist[:, None], np.arcsin(np.clip(self.tool.radii_m / dist, 0.0, 1.0))))
         return out

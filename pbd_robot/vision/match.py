@@ -8,9 +8,8 @@ two centre rays, then the linear method, in normalized image coordinates.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np

@@ -16,8 +16,8 @@ from .compiled import jit
 class Crops:
     """The pixels around each expected outline of one or more images: a ring from ``inner``
     to ``reach`` [px] around the expected centre, clipped to the image, one pixel in
-    ``every`` (1: all; 2: a checkerboard; 4: every other row and column); a strip along the rod that carries the sphere left
-    out (weight 0). Flat arrays, the rings one after the other: ring k is
+    ``every`` (1: all; 2: a checkerboard; 4: every other row and column); a strip along
+    the rod that carries the sphere left out (weight 0). Flat arrays, the rings one after the other: ring k is
     ``start[k] : start[k] + count[k]`` of ``U`` (n, 3) the pixels' unit rays (camera
     frame), ``d`` their grey levels (``d_blurred``: blurred by ``extra_blur`` [px]),
     ``x``, ``y`` their pixel coordinates, ``valid`` 1 where read (0: saturated, black,
@@ -62,7 +62,8 @@ class Crops:
 def gather_rings(image, grid, u, v, reach, inner, every, strip):
     """The rings of one image (see :class:`Crops`): per ring k the pixels whose centre is
     within reach[k] and at least inner[k] from (u[k], v[k]) [px], one in every[k] (1, 2:
-    those with x + y even, 4: those with x and y even), row by row. Returns (count (K,), U (n, 3), d, x, y, valid (n,))."""
+    those with x + y even, 4: those with x and y even), row by row. Returns (count (K,),
+    U (n, 3), d, x, y, valid (n,))."""
     H, W = image.shape
     K = len(u)
     cap = 0

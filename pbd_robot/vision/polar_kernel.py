@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from .compiled import jit, solve_vec
+from .compiled import dot, jit, solve_vec
 
 @jit
 def _profiles(image, u, v, s, cos, sin, prof):
@@ -73,16 +73,10 @@ def _low_orders(X, B, out):
         coef_t = np.empty((J, K))
         for j in range(J):
             for k in range(K):
-                acc = 0.0
-                for a in range(A):
-                    acc += Bt[k, a] * Xt[j, a]
-                coef_t[j, k] = acc
+                coef_t[j, k] = dot(Bt[k], Xt[j])
         for a in range(A):
             for j in range(J):
-                acc = 0.0
-                for k in range(K):
-                    acc += B[a, k] * coef_t[j, k]
-                out[a, j] = acc
+                out[a, j] = dot(B[a], coef_t[j])
         return
     coef = np.zeros((K, J))
     for k in range(K):
